@@ -1,0 +1,37 @@
+// marionette/kernels/simd/arch/avx512.hpp: the SIMD vocabulary on AVX-512F (16 float lanes).
+// Only vec.hpp includes this file.
+#pragma once
+#include <immintrin.h>
+
+namespace marionette::simd {
+
+constexpr int kLanes = 16;
+constexpr const char* kIsa = "avx512";
+
+struct VecF {
+  __m512 v;
+};
+
+inline VecF zero() { return {_mm512_setzero_ps()}; }
+inline VecF set1(float x) { return {_mm512_set1_ps(x)}; }
+inline VecF load(const float* p) { return {_mm512_load_ps(p)}; }   // p 64-byte aligned
+inline VecF loadu(const float* p) { return {_mm512_loadu_ps(p)}; }
+inline void store(float* p, VecF a) { _mm512_store_ps(p, a.v); }
+inline void storeu(float* p, VecF a) { _mm512_storeu_ps(p, a.v); }
+inline __mmask16 tail_mask(int n) { return __mmask16((1u << n) - 1u); }
+// The first n (0 <= n <= kLanes) lanes; the others read as 0 and are not written.
+inline VecF load_partial(const float* p, int n) { return {_mm512_maskz_loadu_ps(tail_mask(n), p)}; }
+inline void store_partial(float* p, VecF a, int n) { _mm512_mask_storeu_ps(p, tail_mask(n), a.v); }
+inline VecF add(VecF a, VecF b) { return {_mm512_add_ps(a.v, b.v)}; }
+inline VecF sub(VecF a, VecF b) { return {_mm512_sub_ps(a.v, b.v)}; }
+inline VecF mul(VecF a, VecF b) { return {_mm512_mul_ps(a.v, b.v)}; }
+inline VecF fma(VecF a, VecF b, VecF c) { return {_mm512_fmadd_ps(a.v, b.v, c.v)}; }  // a*b + c
+inline VecF max(VecF a, VecF b) { return {_mm512_max_ps(a.v, b.v)}; }
+inline VecF min(VecF a, VecF b) { return {_mm512_min_ps(a.v, b.v)}; }
+inline float hsum(VecF a) { return _mm512_reduce_add_ps(a.v); }
+// Lanes where a > b take x, the others y.
+inline VecF select_gt(VecF a, VecF b, VecF x, VecF y) {
+  return {_mm512_mask_blend_ps(_mm512_cmp_ps_mask(a.v, b.v, _CMP_GT_OQ), y.v, x.v)};
+}
+
+}  // namespace marionette::simd

@@ -1,0 +1,32 @@
+// marionette/kernels/simd/arch/scalar.hpp: the SIMD vocabulary with one lane, for the `none` build and
+// for machines without AVX2. Kernels written against the vocabulary compile to plain loops here.
+#pragma once
+#include <algorithm>
+
+namespace marionette::simd {
+
+constexpr int kLanes = 1;
+constexpr const char* kIsa = "scalar";
+
+struct VecF {
+  float v;
+};
+
+inline VecF zero() { return {0.f}; }
+inline VecF set1(float x) { return {x}; }
+inline VecF load(const float* p) { return {*p}; }
+inline VecF loadu(const float* p) { return {*p}; }
+inline void store(float* p, VecF a) { *p = a.v; }
+inline void storeu(float* p, VecF a) { *p = a.v; }
+inline VecF load_partial(const float* p, int n) { return {n > 0 ? *p : 0.f}; }
+inline void store_partial(float* p, VecF a, int n) { if (n > 0) *p = a.v; }
+inline VecF add(VecF a, VecF b) { return {a.v + b.v}; }
+inline VecF sub(VecF a, VecF b) { return {a.v - b.v}; }
+inline VecF mul(VecF a, VecF b) { return {a.v * b.v}; }
+inline VecF fma(VecF a, VecF b, VecF c) { return {a.v * b.v + c.v}; }
+inline VecF max(VecF a, VecF b) { return {std::max(a.v, b.v)}; }
+inline VecF min(VecF a, VecF b) { return {std::min(a.v, b.v)}; }
+inline float hsum(VecF a) { return a.v; }
+inline VecF select_gt(VecF a, VecF b, VecF x, VecF y) { return {a.v > b.v ? x.v : y.v}; }
+
+}  // namespace marionette::simd
