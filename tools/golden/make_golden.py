@@ -38,7 +38,7 @@ CASES = {}
 def save(case, name, value):
     if isinstance(value, torch.Tensor):
         value = value.detach().cpu().numpy()
-    arr = np.ascontiguousarray(value)
+    arr = np.array(value, order="C")  # (np.ascontiguousarray would turn a 0-d array into 1-d)
     if arr.dtype.kind == "f":
         arr = arr.astype("<f8")
     elif arr.dtype.kind in "iu":
