@@ -118,11 +118,15 @@ TEST_CASE("Module: a shared parameter is listed once; bad and duplicate names ar
       register_module("a", a);
       register_module("b", b);
       b.register_parameter("tied", a.weight);  // the same node under a second name
+      register_module("a_again", a);           // the same module under a second name
     }
   } t;
   auto names = names_of(t);
   CHECK(names == std::vector<std::string>{"a.weight", "a.bias", "b.weight", "b.bias"});
   CHECK(t.num_parameters() == 12);
+  CHECK(t.named_modules().size() == 3);
+  t.eval();
+  CHECK_FALSE(t.a.is_training());
 
   Leaf<double> l(2, 2);
   CHECK(error_message([&] { l.register_parameter("weight", Var<double>::parameter(Tensor<double>::ones({1}))); })
@@ -255,6 +259,7 @@ TEST_CASE_TEMPLATE("layers: parameter names, shapes and PyTorch-default init bou
   nn::GroupNorm<T> gn(4, 64);
   CHECK(stats(gn.weight.value()).mean == 1);
   CHECK(stats(gn.bias.value()).max_abs == 0);
+  CHECK(nn::GroupNorm<T>(2, 4, 1e-5, false).num_parameters() == 0);
   CHECK(error_message([] { nn::GroupNorm<T>(5, 64); }).find("64 channels cannot be split into 5 groups") !=
         std::string::npos);
 

@@ -168,15 +168,21 @@ class Module {
     MARIONETTE_CHECK(!taken(params_) && !taken(buffers_) && !taken(children_), type_name_, ": name '", name,
                      "' is already registered");
   }
+  // Depth-first, each module once (a module registered twice is visited under its first path).
   template <class F>
   void visit(const std::string& prefix, F&& f) const {
+    std::unordered_set<const Module*> seen;
+    visit_rec(prefix, f, seen);
+  }
+  template <class F>
+  void visit_rec(const std::string& prefix, F& f, std::unordered_set<const Module*>& seen) const {
+    if (!seen.insert(this).second) return;
     f(prefix, *this);
-    for (const auto& [n, c] : children_) c->visit(prefix + n + ".", f);
+    for (const auto& [n, c] : children_) c->visit_rec(prefix + n + ".", f, seen);
   }
   template <class F>
   void visit_mut(F&& f) {
-    f(*this);
-    for (auto& [n, c] : children_) c->visit_mut(f);
+    visit("", [&](const std::string&, const Module& m) { f(const_cast<Module&>(m)); });
   }
   template <class E, class ShapeOf>
   void check_same_structure(const char* what, const std::vector<std::pair<std::string, E>>& dst,
