@@ -1,0 +1,151 @@
+// marionette/kernels/cpu/gru.hpp: the fast float GRU cell (same contract and math as
+// kernels/reference/gru.hpp).
+//
+// One step is six small products (x and h against the r, z, n blocks of W_ih and W_hh) and a handful of
+// elementwise gate operations. At batch 1 the products are matrix-vector (2.3 MFLOP, 4.5 MB of weights
+// at I = 224, H = 512), so the cost is reading the weights once and not paying framework overhead.
+// Both passes are a single parallel region over chunks of hidden units [j0, j1): a chunk owns rows
+// j0..j1 of each gate block, so it computes its gates, the elementwise math and its rows of dW_ih, dW_hh,
+// db_ih, db_hh without touching another chunk's memory. Only dx and dh (a sum over all 3H rows) need a
+// reduction: each chunk writes a partial (B, I) / (B, H) product that is summed in chunk order afterwards.
+// The products are Eigen (single-threaded inside a chunk: Eigen does not nest inside a parallel region);
+// with one chunk, Eigen may use its own threads for a large batch.
+#pragma once
+#include <Eigen/Core>
+#include <algorithm>
+#include <cmath>
+#include <vector>
+
+#include "../../core/parallel.hpp"
+#include "../reference/gru.hpp"
+
+namespace marionette::kernels::cpu {
+
+using ref::GruShape;
+
+namespace gru_detail {
+using RowMat = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+using CMap = Eigen::Map<const RowMat>;
+using Map = Eigen::Map<RowMat>;
+using Stride = Eigen::OuterStride<>;
+using CStrided = Eigen::Map<const RowMat, 0, Stride>;
+using Strided = Eigen::Map<RowMat, 0, Stride>;
+
+// Hidden units per chunk: at least this many, so small problems stay on one thread.
+inline index_t hidden_grain(const GruShape& s) {
+  const index_t flops_per_unit = 6 * s.B * (s.I + s.H);
+  return std::max<index_t>(16, 200000 / std::max<index_t>(flops_per_unit, 1));
+}
+
+inline float sigmoid(float v) { return 1.f / (1.f + std::exp(-v)); }
+}  // namespace gru_detail
+
+// Same contract as ref::gru_cell_forward (float). saved: (4, B, H) = r, z, n, hn.
+inline void gru_cell_forward(float* h_new, float* saved, const float* x, const float* h, const float* w_ih,
+                             const float* w_hh, const float* b_ih, const float* b_hh, const GruShape& s) {
+  using namespace gru_detail;
+  const index_t B = s.B, I = s.I, H = s.H;
+  if (B * H == 0) return;
+  float* r = saved;
+  float* z = saved + B * H;
+  float* n = saved + 2 * B * H;
+  float* hn = saved + 3 * B * H;
+  const CMap X(x, B, I), Hm(h, B, H), Wih(w_ih, 3 * H, I), Whh(w_hh, 3 * H, H);
+  parallel_for(0, H, hidden_grain(s), [&](index_t j0, index_t j1) {
+    const index_t nj = j1 - j0;
+    RowMat gi(B, 3 * nj), gh(B, 3 * nj);  // columns [g * nj, (g + 1) * nj): gate g of this chunk's units
+    for (index_t g = 0; g < 3; ++g) {
+      gi.middleCols(g * nj, nj).noalias() = X * Wih.middleRows(g * H + j0, nj).transpose();
+      gh.middleCols(g * nj, nj).noalias() = Hm * Whh.middleRows(g * H + j0, nj).transpose();
+    }
+    for (index_t b = 0; b < B; ++b) {
+      const float* pi = gi.data() + b * 3 * nj;
+      const float* ph = gh.data() + b * 3 * nj;
+      for (index_t jj = 0; jj < nj; ++jj) {
+        const index_t j = j0 + jj, o = b * H + j;
+        float ar = pi[jj] + ph[jj], az = pi[nj + jj] + ph[nj + jj], ain = pi[2 * nj + jj], ahn = ph[2 * nj + jj];
+        if (b_ih) {
+          ar += b_ih[j];
+          az += b_ih[H + j];
+          ain += b_ih[2 * H + j];
+        }
+        if (b_hh) {
+          ar += b_hh[j];
+          az += b_hh[H + j];
+          ahn += b_hh[2 * H + j];
+        }
+        const float rv = sigmoid(ar), zv = sigmoid(az), nv = std::tanh(ain + rv * ahn);
+        r[o] = rv;
+        z[o] = zv;
+        n[o] = nv;
+        hn[o] = ahn;
+        h_new[o] = nv + zv * (h[o] - nv);  // (1 - z) n + z h
+      }
+    }
+  });
+}
+
+// Same contract as ref::gru_cell_backward (float): accumulates into every non-null gradient.
+inline void gru_cell_backward(float* dx, float* dh, float* dw_ih, float* dw_hh, float* db_ih, float* db_hh,
+                              const float* dh_new, const float* saved, const float* x, const float* h,
+                              const float* w_ih, const float* w_hh, const GruShape& s) {
+  using namespace gru_detail;
+  const index_t B = s.B, I = s.I, H = s.H;
+  if (B * H == 0) return;
+  const float* r = saved;
+  const float* z = saved + B * H;
+  const float* n = saved + 2 * B * H;
+  const float* hn = saved + 3 * B * H;
+  const CMap X(x, B, I), Hm(h, B, H), Wih(w_ih, 3 * H, I), Whh(w_hh, 3 * H, H);
+  const index_t grain = hidden_grain(s);
+  const int chunks = parallel_chunks(H, grain);
+  // Per-chunk partial products for dx and dh, summed in chunk order below.
+  std::vector<float> part_dx(dx ? std::size_t(chunks * B * I) : 0), part_dh(dh ? std::size_t(chunks * B * H) : 0);
+  parallel_for_chunks(0, H, grain, [&](index_t j0, index_t j1, int chunk) {
+    const index_t nj = j1 - j0;
+    RowMat dgi(B, 3 * nj), dgh(B, 3 * nj);
+    for (index_t b = 0; b < B; ++b) {
+      float* gi = dgi.data() + b * 3 * nj;
+      float* gh = dgh.data() + b * 3 * nj;
+      for (index_t jj = 0; jj < nj; ++jj) {
+        const index_t o = b * H + j0 + jj;
+        const float g = dh_new[o], rv = r[o], zv = z[o], nv = n[o];
+        const float dan = g * (1.f - zv) * (1.f - nv * nv);
+        const float dar = dan * hn[o] * rv * (1.f - rv);
+        const float daz = g * (h[o] - nv) * zv * (1.f - zv);
+        gi[jj] = gh[jj] = dar;
+        gi[nj + jj] = gh[nj + jj] = daz;
+        gi[2 * nj + jj] = dan;
+        gh[2 * nj + jj] = dan * rv;
+      }
+    }
+    for (index_t g = 0; g < 3; ++g) {
+      const auto dgi_g = dgi.middleCols(g * nj, nj);
+      const auto dgh_g = dgh.middleCols(g * nj, nj);
+      const index_t row0 = g * H + j0;
+      if (dw_ih) Map(dw_ih + row0 * I, nj, I).noalias() += dgi_g.transpose() * X;
+      if (dw_hh) Map(dw_hh + row0 * H, nj, H).noalias() += dgh_g.transpose() * Hm;
+      if (db_ih) Eigen::Map<Eigen::RowVectorXf>(db_ih + row0, nj) += dgi_g.colwise().sum();
+      if (db_hh) Eigen::Map<Eigen::RowVectorXf>(db_hh + row0, nj) += dgh_g.colwise().sum();
+    }
+    if (dx) {
+      Map pdx(part_dx.data() + std::size_t(chunk) * B * I, B, I);
+      pdx.noalias() = dgi.middleCols(0, nj) * Wih.middleRows(j0, nj);
+      for (index_t g = 1; g < 3; ++g) pdx.noalias() += dgi.middleCols(g * nj, nj) * Wih.middleRows(g * H + j0, nj);
+    }
+    if (dh) {
+      Map pdh(part_dh.data() + std::size_t(chunk) * B * H, B, H);
+      pdh.noalias() = dgh.middleCols(0, nj) * Whh.middleRows(j0, nj);
+      for (index_t g = 1; g < 3; ++g) pdh.noalias() += dgh.middleCols(g * nj, nj) * Whh.middleRows(g * H + j0, nj);
+      // The direct path h' = ... + z h, for this chunk's units (disjoint from other chunks' units).
+      Strided pd(part_dh.data() + std::size_t(chunk) * B * H + j0, B, nj, Stride(H));
+      pd += (CStrided(dh_new + j0, B, nj, Stride(H)).array() * CStrided(z + j0, B, nj, Stride(H)).array()).matrix();
+    }
+  });
+  for (int c = 0; c < chunks; ++c) {
+    if (dx) Map(dx, B, I) += CMap(part_dx.data() + std::size_t(c) * B * I, B, I);
+    if (dh) Map(dh, B, H) += CMap(part_dh.data() + std::size_t(c) * B * H, B, H);
+  }
+}
+
+}  // namespace marionette::kernels::cpu
