@@ -1,0 +1,191 @@
+// conv3d and conv_transpose3d: gradient checks in double (reference kernels), the fast float kernels against
+// the reference float kernels on awkward shapes (forward and all three gradients, accumulation), and the
+// shape errors.
+#include <marionette/marionette.hpp>
+#include <marionette/ops/conv3d.hpp>
+
+#include "testing.hpp"
+
+using namespace marionette;
+using namespace mt_test;
+
+namespace {
+
+struct Case {
+  index_t N, Ci, Co, D, H, W;
+  int k, s, p;
+  bool bias;
+  int op = 0;  // output_padding (transposed only)
+};
+
+std::string describe(const Case& c) {
+  return detail::concat("N", c.N, " Ci", c.Ci, " Co", c.Co, " ", c.D, "x", c.H, "x", c.W, " k", c.k, " s", c.s,
+                        " p", c.p, c.bias ? " bias" : " nobias", " op", c.op);
+}
+
+// Gradients in double: every input (x, w, b) is checked by central differences and for accumulation.
+void gradcheck_conv(const Case& c, bool transposed) {
+  INFO(describe(c));
+  const index_t wi = transposed ? c.Ci : c.Co, wo = transposed ? c.Co : c.Ci;
+  auto x = rand_var({c.N, c.Ci, c.D, c.H, c.W}, 101);
+  auto w = rand_var({wi, wo, c.k, c.k, c.k}, 102);
+  std::vector<Var<double>> in{x, w};
+  if (c.bias) in.push_back(rand_var({c.Co}, 103));
+  if (transposed) {
+    ConvTranspose3dParams p{c.s, c.p, c.op};
+    expect_gradcheck(
+        [p](const auto& v) { return conv_transpose3d(v[0], v[1], v.size() > 2 ? v[2] : Var<double>(), p); }, in);
+  } else {
+    Conv3dParams p{c.s, c.p};
+    expect_gradcheck([p](const auto& v) { return conv3d(v[0], v[1], v.size() > 2 ? v[2] : Var<double>(), p); },
+                     in);
+  }
+}
+
+Var<float> rand_fvar(const Shape& s, std::uint64_t seed) {
+  Rng rng(seed);
+  return Var<float>(Tensor<float>::uniform(s, rng, -1, 1), true);
+}
+
+// The fast float path (through the op, so also the op's wiring) against the reference float kernels called
+// directly. Gradients are prefilled with a constant to check that the fast backward accumulates.
+void fast_vs_reference(const Case& c, bool transposed) {
+  INFO(describe(c) << (transposed ? " transposed" : " conv"));
+  const index_t wi = transposed ? c.Ci : c.Co, wo = transposed ? c.Co : c.Ci;
+  Var<float> x = rand_fvar({c.N, c.Ci, c.D, c.H, c.W}, 7 + c.W), w = rand_fvar({wi, wo, c.k, c.k, c.k}, 8 + c.k);
+  Var<float> b = c.bias ? rand_fvar({c.Co}, 9) : Var<float>();
+  Var<float> y = transposed ? conv_transpose3d(x, w, b, {c.s, c.p, c.op}) : conv3d(x, w, b, {c.s, c.p});
+  Conv3dShape g;
+  g.N = c.N, g.Ci = c.Ci, g.Co = c.Co, g.D = c.D, g.H = c.H, g.W = c.W, g.k = c.k, g.s = c.s, g.p = c.p;
+  g.Do = y.dim(2), g.Ho = y.dim(3), g.Wo = y.dim(4);
+
+  Tensor<float> ref(y.shape());
+  const float* bd = c.bias ? b.value().data() : nullptr;
+  if (transposed) conv_transpose3d_forward_ref<float>(ref.data(), x.value().data(), w.value().data(), bd, g);
+  else conv3d_forward_ref<float>(ref.data(), x.value().data(), w.value().data(), bd, g);
+  CHECK(rel_max_diff(y.value(), ref) <= tol::kFastVsRefFloat);
+
+  Rng rng(77);
+  const Tensor<float> probe = Tensor<float>::uniform(y.shape(), rng, -1, 1);
+  const float prefill = 0.5f;
+  x.grad_buffer().fill(prefill);
+  w.grad_buffer().fill(prefill);
+  if (c.bias) b.grad_buffer().fill(prefill);
+  y.backward(probe);
+
+  Tensor<float> dx = Tensor<float>::full(x.shape(), prefill), dw = Tensor<float>::full(w.shape(), prefill);
+  Tensor<float> db = Tensor<float>::full({c.Co}, prefill);
+  if (transposed)
+    conv_transpose3d_backward_ref<float>(dx.data(), dw.data(), c.bias ? db.data() : nullptr, probe.data(),
+                                         x.value().data(), w.value().data(), g);
+  else
+    conv3d_backward_ref<float>(dx.data(), dw.data(), c.bias ? db.data() : nullptr, probe.data(), x.value().data(),
+                               w.value().data(), g);
+  CHECK(rel_max_diff(x.grad(), dx) <= tol::kFastVsRefFloat);
+  CHECK(rel_max_diff(w.grad(), dw) <= tol::kFastVsRefFloat);
+  if (c.bias) CHECK(rel_max_diff(b.grad(), db) <= tol::kFastVsRefFloat);
+}
+
+}  // namespace
+
+TEST_CASE("conv3d gradcheck (double, reference kernels)") {
+  // N=2, odd spatial 5x4x3, Ci/Co = 3/5.
+  for (bool bias : {true, false}) {
+    gradcheck_conv({2, 3, 5, 5, 4, 3, 1, 1, 0, bias}, false);
+    gradcheck_conv({2, 3, 5, 5, 4, 3, 2, 2, 0, bias}, false);
+    gradcheck_conv({2, 3, 5, 5, 4, 3, 3, 1, 1, bias}, false);
+    gradcheck_conv({2, 3, 5, 5, 4, 3, 3, 2, 1, bias}, false);
+  }
+  gradcheck_conv({2, 3, 5, 5, 4, 3, 5, 1, 2, true}, false);
+}
+
+TEST_CASE("conv_transpose3d gradcheck (double, reference kernels)") {
+  gradcheck_conv({2, 3, 5, 3, 2, 3, 2, 2, 0, true}, true);
+  gradcheck_conv({2, 3, 5, 3, 2, 3, 2, 2, 0, false}, true);
+  gradcheck_conv({2, 3, 4, 3, 2, 3, 3, 2, 1, true, 1}, true);
+}
+
+TEST_CASE("conv3d fast float kernels match the reference") {
+  const Case cases[] = {
+      {1, 3, 5, 7, 6, 17, 3, 1, 1, true},    // W not a multiple of the lanes
+      {2, 4, 8, 5, 9, 33, 3, 1, 1, false},   // W = 33: two full vectors and a 1-lane tail
+      {1, 1, 17, 6, 5, 16, 3, 1, 1, true},   // Ci = 1, Co = 17 (channel blocks with a tail)
+      {2, 17, 3, 4, 4, 4, 3, 1, 0, true},    // no padding
+      {1, 3, 4, 1, 1, 19, 3, 1, 1, true},    // 1-sized D and H
+      {1, 2, 3, 1, 1, 1, 3, 1, 1, false},    // a single voxel
+      {2, 3, 5, 9, 7, 13, 3, 2, 1, true},    // stride 2, odd sizes
+      {1, 5, 6, 8, 6, 34, 3, 2, 1, true},    // stride 2, W/2 = 17
+      {2, 3, 4, 7, 8, 17, 2, 2, 0, true},    // k2 s2 with odd sizes (last row unused)
+      {1, 16, 16, 8, 8, 32, 2, 2, 0, false}, // k2 s2 aligned
+      {1, 4, 6, 7, 5, 17, 5, 1, 2, true},    // the 5^3 first conv, small
+      {1, 3, 5, 6, 6, 21, 5, 2, 2, true},    // k5 s2
+      {2, 17, 9, 3, 5, 7, 1, 1, 0, true},    // k1
+      {1, 3, 4, 4, 5, 6, 1, 2, 0, true},     // k1 s2
+      {1, 6, 7, 5, 5, 18, 4, 2, 1, true},    // k4 (a W-tap group of 4)
+      {1, 2, 3, 4, 4, 9, 7, 1, 3, true},     // k7: two W-tap groups
+      {1, 3, 4, 5, 5, 11, 3, 1, 2, true},    // padding larger than (k-1)/2
+      {1, 2, 3, 7, 7, 10, 3, 3, 1, true},    // stride 3: reference fallback for the backward
+  };
+  for (const Case& c : cases) fast_vs_reference(c, false);
+}
+
+TEST_CASE("conv_transpose3d fast float kernels match the reference") {
+  const Case cases[] = {
+      {1, 3, 5, 3, 4, 5, 2, 2, 0, true},       // k2 s2
+      {2, 17, 4, 4, 3, 9, 2, 2, 0, false},     // odd channel counts, W out = 18
+      {1, 8, 16, 1, 2, 17, 2, 2, 0, true},     // W out = 34
+      {1, 4, 3, 3, 3, 5, 3, 2, 1, true, 1},    // k3 s2 p1 output_padding 1
+      {1, 4, 3, 3, 4, 8, 3, 2, 1, true, 0},    // k3 s2 p1
+      {1, 3, 2, 4, 3, 6, 4, 2, 1, true},       // k4 s2 p1 (PERF.md's upsample shape)
+      {1, 3, 4, 5, 4, 7, 3, 1, 1, true},       // stride 1
+      {2, 1, 1, 2, 2, 2, 2, 2, 0, true},       // 1 channel in and out
+      {1, 2, 3, 3, 3, 4, 3, 3, 0, true, 2},    // stride 3: reference fallback
+  };
+  for (const Case& c : cases) fast_vs_reference(c, true);
+}
+
+TEST_CASE("conv3d backward computes only the gradients that are needed") {
+  Var<float> x = rand_fvar({1, 3, 4, 4, 4}, 1), w = rand_fvar({2, 3, 3, 3, 3}, 2), b = rand_fvar({2}, 3);
+  x.set_requires_grad(false);
+  Var<float> y = conv3d(x, w, b, {1, 1});
+  y.backward(Tensor<float>::ones(y.shape()));
+  CHECK_FALSE(x.has_grad());
+  CHECK(w.has_grad());
+  CHECK(b.has_grad());
+}
+
+TEST_CASE("conv3d and conv_transpose3d shape errors name the op and the shapes") {
+  auto x = rand_var({2, 3, 5, 5, 5}, 1, false), w = rand_var({4, 3, 3, 3, 3}, 2, false);
+  auto w_bad_c = rand_var({4, 2, 3, 3, 3}, 3, false), w_rect = rand_var({4, 3, 3, 3, 1}, 4, false);
+  auto x4 = rand_var({3, 5, 5, 5}, 5, false), b_bad = rand_var({5}, 6, false);
+  std::string m = error_message([&] { conv3d(x, w_bad_c, Var<double>()); });
+  CHECK(m.find("conv3d") != std::string::npos);
+  CHECK(m.find("(2, 3, 5, 5, 5)") != std::string::npos);
+  CHECK(m.find("(4, 2, 3, 3, 3)") != std::string::npos);
+  m = error_message([&] { conv3d(x4, w, Var<double>()); });
+  CHECK(m.find("conv3d") != std::string::npos);
+  CHECK(m.find("(3, 5, 5, 5)") != std::string::npos);
+  CHECK(error_message([&] { conv3d(x, w_rect, Var<double>()); }).find("cubic") != std::string::npos);
+  m = error_message([&] { conv3d(x, w, b_bad); });
+  CHECK(m.find("bias") != std::string::npos);
+  CHECK(m.find("(5)") != std::string::npos);
+  auto big = rand_var({4, 3, 7, 7, 7}, 7, false);
+  m = error_message([&] { conv3d(x, big, Var<double>()); });
+  CHECK(m.find("output size") != std::string::npos);
+  CHECK(m.find("(4, 3, 7, 7, 7)") != std::string::npos);
+  CHECK(error_message([&] { conv3d(x, w, Var<double>(), {0, 1}); }).find("stride") != std::string::npos);
+  CHECK(error_message([&] { conv3d(x, w, Var<double>(), {1, -1}); }).find("padding") != std::string::npos);
+
+  auto wt = rand_var({3, 4, 2, 2, 2}, 8, false), wt_bad = rand_var({4, 3, 2, 2, 2}, 9, false);
+  m = error_message([&] { conv_transpose3d(x, wt_bad, Var<double>()); });
+  CHECK(m.find("conv_transpose3d") != std::string::npos);
+  CHECK(m.find("(4, 3, 2, 2, 2)") != std::string::npos);
+  m = error_message([&] { conv_transpose3d(x, wt, Var<double>(), {2, 0, 2}); });
+  CHECK(m.find("output_padding") != std::string::npos);
+  auto x1 = rand_var({1, 3, 1, 1, 1}, 10, false), wt3 = rand_var({3, 4, 3, 3, 3}, 11, false);
+  m = error_message([&] { conv_transpose3d(x1, wt3, Var<double>(), {1, 2, 0}); });
+  CHECK(m.find("output size") != std::string::npos);
+  // Valid calls produce PyTorch's output sizes.
+  CHECK(conv3d(x, w, Var<double>(), {2, 1}).shape() == Shape{2, 4, 3, 3, 3});
+  CHECK(conv_transpose3d(x, wt, Var<double>()).shape() == Shape{2, 4, 10, 10, 10});
+}
