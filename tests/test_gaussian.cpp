@@ -123,49 +123,65 @@ TEST_CASE("heatmap_readout: full Jacobian in double") {
   expect_full_jacobian([](const auto& in) { return heatmap_readout(in[0]).intensity; }, {m});
 }
 
-TEST_CASE("gaussian kernels: fast float vs reference float on odd g and K") {
+// The fast kernels have a generic path (any g, partial last vector) and unrolled paths for rows of 1, 2
+// or 4 whole vectors; the odd sizes take the first, g = 16, 32, 64 the others (on AVX-512 and AVX2).
+namespace {
+struct DiffCase {
+  index_t N, K, g;
+};
+std::vector<DiffCase> diff_cases() {
+  std::vector<DiffCase> v;
   for (index_t N : {1, 3})
     for (index_t K : {1, 3, 24})
-      for (index_t g : {5, 7, 17}) {
-        CAPTURE(N);
-        CAPTURE(K);
-        CAPTURE(g);
-        const ref::GaussianShape s{N * K, g};
-        const std::uint64_t seed = std::uint64_t(N * 1000 + K * 100 + g);
-        const float sigma = 0.15f;
-        Tensor<float> mu = rand_float({N, K, 3}, seed, -1.1, 1.1), alpha = rand_float({N, K}, seed + 1, 0.1, 1.5);
-        Tensor<float> out_r({N, K, g, g, g}), out_f({N, K, g, g, g});
-        ref::gaussian_render_forward<float>(out_r.data(), mu.data(), alpha.data(), sigma, s);
-        fast::gaussian_render_forward(out_f.data(), mu.data(), alpha.data(), sigma, s);
-        CHECK(rel_max_diff(out_f, out_r) <= tol::kFastVsRefFloat);
+      for (index_t g : {5, 7, 17}) v.push_back({N, K, g});
+  for (index_t g : {8, 16, 32, 64}) v.push_back({1, 3, g});
+  v.push_back({2, 24, 16});
+  return v;
+}
+}  // namespace
 
-        Tensor<float> dout = rand_float(out_r.shape(), seed + 2);
-        Tensor<float> dmu_r = Tensor<float>::full(mu.shape(), 0.5f), dmu_f = dmu_r.clone();
-        Tensor<float> dal_r = Tensor<float>::full(alpha.shape(), -0.5f), dal_f = dal_r.clone();
-        ref::gaussian_render_backward<float>(dmu_r.data(), dal_r.data(), dout.data(), mu.data(), alpha.data(), sigma, s);
-        fast::gaussian_render_backward(dmu_f.data(), dal_f.data(), dout.data(), mu.data(), alpha.data(), sigma, s);
-        CHECK(rel_max_diff(dmu_f, dmu_r) <= tol::kFastVsRefFloat);
-        CHECK(rel_max_diff(dal_f, dal_r) <= tol::kFastVsRefFloat);
+TEST_CASE("gaussian kernels: fast float vs reference float on odd g and K, and the unrolled sizes") {
+  for (const DiffCase& dc : diff_cases()) {
+    const index_t N = dc.N, K = dc.K, g = dc.g;
+    CAPTURE(N);
+    CAPTURE(K);
+    CAPTURE(g);
+    const ref::GaussianShape s{N * K, g};
+    const std::uint64_t seed = std::uint64_t(N * 1000 + K * 100 + g);
+    const float sigma = 0.15f;
+    Tensor<float> mu = rand_float({N, K, 3}, seed, -1.1, 1.1), alpha = rand_float({N, K}, seed + 1, 0.1, 1.5);
+    Tensor<float> out_r({N, K, g, g, g}), out_f({N, K, g, g, g});
+    ref::gaussian_render_forward<float>(out_r.data(), mu.data(), alpha.data(), sigma, s);
+    fast::gaussian_render_forward(out_f.data(), mu.data(), alpha.data(), sigma, s);
+    CHECK(rel_max_diff(out_f, out_r) <= tol::kFastVsRefFloat);
 
-        Tensor<float> m = rand_float(out_r.shape(), seed + 3, 0.0, 2.0);
-        Tensor<float> rmu_r({N, K, 3}), rmu_f({N, K, 3}), ri_r({N, K}), ri_f({N, K}), S_r({N, K}), S_f({N, K});
-        ref::heatmap_readout_forward<float>(rmu_r.data(), ri_r.data(), S_r.data(), m.data(), 1e-6f, s);
-        fast::heatmap_readout_forward(rmu_f.data(), ri_f.data(), S_f.data(), m.data(), 1e-6f, s);
-        CHECK(rel_max_diff(rmu_f, rmu_r) <= tol::kFastVsRefFloat);
-        CHECK(rel_max_diff(ri_f, ri_r) <= tol::kFastVsRefFloat);
-        CHECK(rel_max_diff(S_f, S_r) <= tol::kFastVsRefFloat);
+    Tensor<float> dout = rand_float(out_r.shape(), seed + 2);
+    Tensor<float> dmu_r = Tensor<float>::full(mu.shape(), 0.5f), dmu_f = dmu_r.clone();
+    Tensor<float> dal_r = Tensor<float>::full(alpha.shape(), -0.5f), dal_f = dal_r.clone();
+    ref::gaussian_render_backward<float>(dmu_r.data(), dal_r.data(), dout.data(), mu.data(), alpha.data(), sigma, s);
+    fast::gaussian_render_backward(dmu_f.data(), dal_f.data(), dout.data(), mu.data(), alpha.data(), sigma, s);
+    CHECK(rel_max_diff(dmu_f, dmu_r) <= tol::kFastVsRefFloat);
+    CHECK(rel_max_diff(dal_f, dal_r) <= tol::kFastVsRefFloat);
 
-        Tensor<float> gmu = rand_float({N, K, 3}, seed + 4), gi = rand_float({N, K}, seed + 5);
-        Tensor<float> dm_r = Tensor<float>::full(m.shape(), 0.25f), dm_f = dm_r.clone();
-        ref::heatmap_readout_backward<float>(dm_r.data(), gmu.data(), gi.data(), rmu_r.data(), S_r.data(), s);
-        fast::heatmap_readout_backward(dm_f.data(), gmu.data(), gi.data(), rmu_r.data(), S_r.data(), s);
-        CHECK(rel_max_diff(dm_f, dm_r) <= tol::kFastVsRefFloat);
-        // One output's gradient only (the other pointer null), as the two tape nodes call it.
-        Tensor<float> dm1_r = Tensor<float>::zeros(m.shape()), dm1_f = dm1_r.clone();
-        ref::heatmap_readout_backward<float>(dm1_r.data(), nullptr, gi.data(), rmu_r.data(), S_r.data(), s);
-        fast::heatmap_readout_backward(dm1_f.data(), nullptr, gi.data(), rmu_r.data(), S_r.data(), s);
-        CHECK(rel_max_diff(dm1_f, dm1_r) <= tol::kFastVsRefFloat);
-      }
+    Tensor<float> m = rand_float(out_r.shape(), seed + 3, 0.0, 2.0);
+    Tensor<float> rmu_r({N, K, 3}), rmu_f({N, K, 3}), ri_r({N, K}), ri_f({N, K}), S_r({N, K}), S_f({N, K});
+    ref::heatmap_readout_forward<float>(rmu_r.data(), ri_r.data(), S_r.data(), m.data(), 1e-6f, s);
+    fast::heatmap_readout_forward(rmu_f.data(), ri_f.data(), S_f.data(), m.data(), 1e-6f, s);
+    CHECK(rel_max_diff(rmu_f, rmu_r) <= tol::kFastVsRefFloat);
+    CHECK(rel_max_diff(ri_f, ri_r) <= tol::kFastVsRefFloat);
+    CHECK(rel_max_diff(S_f, S_r) <= tol::kFastVsRefFloat);
+
+    Tensor<float> gmu = rand_float({N, K, 3}, seed + 4), gi = rand_float({N, K}, seed + 5);
+    Tensor<float> dm_r = Tensor<float>::full(m.shape(), 0.25f), dm_f = dm_r.clone();
+    ref::heatmap_readout_backward<float>(dm_r.data(), gmu.data(), gi.data(), rmu_r.data(), S_r.data(), s);
+    fast::heatmap_readout_backward(dm_f.data(), gmu.data(), gi.data(), rmu_r.data(), S_r.data(), s);
+    CHECK(rel_max_diff(dm_f, dm_r) <= tol::kFastVsRefFloat);
+    // One output's gradient only (the other pointer null), as the two tape nodes call it.
+    Tensor<float> dm1_r = Tensor<float>::zeros(m.shape()), dm1_f = dm1_r.clone();
+    ref::heatmap_readout_backward<float>(dm1_r.data(), nullptr, gi.data(), rmu_r.data(), S_r.data(), s);
+    fast::heatmap_readout_backward(dm1_f.data(), nullptr, gi.data(), rmu_r.data(), S_r.data(), s);
+    CHECK(rel_max_diff(dm1_f, dm1_r) <= tol::kFastVsRefFloat);
+  }
 }
 
 TEST_CASE("gaussian kernels: results do not depend on the thread count") {

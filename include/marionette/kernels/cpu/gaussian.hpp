@@ -5,7 +5,7 @@
 // - render forward: 3g scalar exps per item, then each row out[i,j,:] = (alpha ex[i] ey[j]) * ez[:],
 //   one vector multiply and store per kLanes cells;
 // - render backward: one pass over dout that accumulates, per item,
-//     D_i[l] = sum_j ey[j] dout[i,j,l]   (a row vector, reset per i)
+//     D_i[l] = sum_j ey[j] dout[i,j,l]   (row vectors in registers, reset per i)
 //     C_j[l] = sum_i ex[i] dout[i,j,l]   (a g x g buffer in L1)
 //   and then contracts them with the factors: P0[i] = <D_i, ez>, P1[j] = <C_j, ez>, P2 = sum_j ey[j] C_j,
 //   dalpha = sum_i ex[i] P0[i], dmu_0 = alpha sum_i ex'[i] P0[i], dmu_1 = alpha sum_j ey'[j] P1[j],
@@ -13,10 +13,19 @@
 // - read-out forward: the same pass with plain sums gives the three marginals;
 // - read-out backward: dm[i,j,l] += h0[i] + h1[j] + h2[l], one vector add per kLanes cells.
 // Work is split over the (n, k) items with parallel_for; every item is written by exactly one chunk, so
-// results do not depend on the thread count. Scratch rows are padded to a whole number of vectors
-// (zeros in the padding), grid rows are not: their last vector is a partial load/store.
+// results do not depend on the thread count.
+//
+// Speed notes (PERF.md shapes: g = 16 and 64, i.e. 1 and 4 AVX-512 vectors per grid row):
+// - each per-item routine is a template on NV, the number of whole vectors per row, instantiated for
+//   NV = 1, 2, 4 (no tail; the row and the factors live in registers) plus NV = 0, the generic loop with
+//   a partial last vector, used for every other g;
+// - the D_i sums run over j: a single accumulator would make each row wait for the previous FMA
+//   (4 cycles), so rows are taken U at a time into U independent accumulators;
+// - lambdas capture sizes by value: captured by reference, the compiler must reload g after every store
+//   (it may alias), which cost 3x on the render's store loop.
 #pragma once
 #include <algorithm>
+#include <type_traits>
 #include <vector>
 
 #include "../../core/parallel.hpp"
@@ -28,41 +37,188 @@ namespace marionette::kernels::cpu {
 using reference::GaussianShape;
 
 namespace detail_gauss {
-inline index_t padded(index_t g) { return (g + simd::kLanes - 1) / simd::kLanes * simd::kLanes; }
+using simd::kLanes;
+using simd::VecF;
+
+inline index_t padded(index_t g) { return (g + kLanes - 1) / kLanes * kLanes; }
 // Items per chunk so that a chunk holds at least ~32k cells of work (the fork costs a few us).
 inline index_t grain(index_t g) { return std::max<index_t>(1, 32768 / std::max<index_t>(1, g * g * g)); }
 // <a, b> over n padded floats (n a multiple of kLanes).
 inline float dot_padded(const float* a, const float* b, index_t n) {
-  simd::VecF acc = simd::zero();
-  for (index_t l = 0; l < n; l += simd::kLanes) acc = simd::fma(simd::loadu(a + l), simd::loadu(b + l), acc);
+  VecF acc = simd::zero();
+  for (index_t l = 0; l < n; l += kLanes) acc = simd::fma(simd::loadu(a + l), simd::loadu(b + l), acc);
   return simd::hsum(acc);
+}
+// The grid coordinates, zero-padded to gp.
+inline std::vector<float> coords(index_t g, index_t gp) {
+  std::vector<float> c(std::size_t(gp), 0.f);
+  for (index_t i = 0; i < g; ++i) c[std::size_t(i)] = reference::grid_coord<float>(i, g);
+  return c;
+}
+// reference::gaussian_factors with the coordinates precomputed (the same float operations).
+inline void factors(float* f, float* df, const float* c, float m, float s, index_t g) {
+  const float inv2s2 = 1.f / (2.f * s * s), invs2 = 1.f / (s * s);
+  for (index_t i = 0; i < g; ++i) {
+    const float d = c[i] - m;
+    f[i] = std::exp(-d * d * inv2s2);
+    if (df) df[i] = f[i] * d * invs2;
+  }
+}
+// Calls f(std::integral_constant<int, NV>) with NV = g / kLanes when that is 1, 2 or 4 and
+// g % kLanes == 0, else NV = 0 (the generic path).
+template <class F>
+void dispatch_nv(index_t g, F&& f) {
+  const index_t nv = g % kLanes == 0 ? g / kLanes : 0;
+  if (kLanes > 1 && nv == 1) f(std::integral_constant<int, 1>{});
+  else if (kLanes > 1 && nv == 2) f(std::integral_constant<int, 2>{});
+  else if (kLanes > 1 && nv == 4) f(std::integral_constant<int, 4>{});
+  else f(std::integral_constant<int, 0>{});
+}
+
+// ---- render forward, one item ----
+template <int NV>
+void render_item(float* o, const float* fx, const float* fy, const float* fz, float a, index_t g) {
+  using namespace simd;
+  if constexpr (NV > 0) {
+    VecF ez[NV];
+    for (int v = 0; v < NV; ++v) ez[v] = loadu(fz + v * kLanes);
+    for (index_t i = 0; i < g; ++i) {
+      const float ai = a * fx[i];  // the reference's (alpha ex[i]) ey[j] ez[l], same rounding
+      for (index_t j = 0; j < g; ++j, o += NV * kLanes) {
+        const VecF c = set1(ai * fy[j]);
+        for (int v = 0; v < NV; ++v) storeu(o + v * kLanes, mul(c, ez[v]));
+      }
+    }
+  } else {
+    const int tail = int(g % kLanes);
+    const index_t full = g - tail;
+    for (index_t i = 0; i < g; ++i) {
+      const float ai = a * fx[i];
+      for (index_t j = 0; j < g; ++j, o += g) {
+        const VecF c = set1(ai * fy[j]);
+        for (index_t l = 0; l < full; l += kLanes) storeu(o + l, mul(c, loadu(fz + l)));
+        if (tail) store_partial(o + full, mul(c, loadu(fz + full)), tail);  // fz is zero-padded
+      }
+    }
+  }
+}
+
+// ---- one pass over a block x (g, g, g): D_i = sum_j wy[j] x[i,j,:] (then <D_i, ez> -> p0[i]) and
+// C_j += wx[i] x[i,j,:]. The render backward uses the factors as weights, the read-out ones (wx = wy = 1
+// and ez = 1 on [0, g) turn the same pass into the three marginal sums). C is g x gp, zeroed by the caller.
+template <int NV>
+void contract_item(float* p0, float* C, const float* x, const float* wx, const float* wy, const float* ez,
+                   index_t g, index_t gp) {
+  using namespace simd;
+  if constexpr (NV > 0) {
+    constexpr int U = NV >= 4 ? 1 : 4 / NV;  // independent accumulator sets: >= 4 FMA chains in flight
+    VecF ezv[NV];
+    for (int v = 0; v < NV; ++v) ezv[v] = loadu(ez + v * kLanes);
+    constexpr index_t row = NV * kLanes;
+    for (index_t i = 0; i < g; ++i) {
+      VecF D[U][NV];
+      for (int u = 0; u < U; ++u)
+        for (int v = 0; v < NV; ++v) D[u][v] = zero();
+      const VecF w = set1(wx[i]);
+      const float* xi = x + i * g * row;
+      index_t j = 0;
+      for (; j + U <= g; j += U)
+        for (int u = 0; u < U; ++u) {
+          const VecF wyj = set1(wy[j + u]);
+          float* Cj = C + (j + u) * gp;
+          for (int v = 0; v < NV; ++v) {
+            const VecF r = loadu(xi + (j + u) * row + v * kLanes);
+            D[u][v] = fma(wyj, r, D[u][v]);
+            storeu(Cj + v * kLanes, fma(w, r, loadu(Cj + v * kLanes)));
+          }
+        }
+      for (; j < g; ++j) {
+        const VecF wyj = set1(wy[j]);
+        float* Cj = C + j * gp;
+        for (int v = 0; v < NV; ++v) {
+          const VecF r = loadu(xi + j * row + v * kLanes);
+          D[0][v] = fma(wyj, r, D[0][v]);
+          storeu(Cj + v * kLanes, fma(w, r, loadu(Cj + v * kLanes)));
+        }
+      }
+      VecF acc = zero();
+      for (int v = 0; v < NV; ++v) {
+        VecF d = D[0][v];
+        for (int u = 1; u < U; ++u) d = add(d, D[u][v]);
+        acc = fma(d, ezv[v], acc);
+      }
+      p0[i] = hsum(acc);
+    }
+  } else {
+    std::vector<float> Dbuf(static_cast<std::size_t>(gp));
+    float* D = Dbuf.data();
+    const int tail = int(g % kLanes);
+    const index_t full = g - tail;
+    for (index_t i = 0; i < g; ++i) {
+      std::fill(D, D + gp, 0.f);
+      const VecF w = set1(wx[i]);
+      for (index_t j = 0; j < g; ++j) {
+        const VecF wyj = set1(wy[j]);
+        const float* r = x + (i * g + j) * g;
+        float* Cj = C + j * gp;
+        for (index_t l = 0; l < full; l += kLanes) {
+          const VecF v = loadu(r + l);
+          storeu(D + l, fma(wyj, v, loadu(D + l)));
+          storeu(Cj + l, fma(w, v, loadu(Cj + l)));
+        }
+        if (tail) {
+          const VecF v = load_partial(r + full, tail);  // lanes past the row read as 0
+          storeu(D + full, fma(wyj, v, loadu(D + full)));
+          storeu(Cj + full, fma(w, v, loadu(Cj + full)));
+        }
+      }
+      p0[i] = dot_padded(D, ez, gp);
+    }
+  }
+}
+
+// ---- read-out backward, one item: x[i,j,:] += h0[i] + h1[j] + h2[:] ----
+template <int NV>
+void add_separable_item(float* x, const float* h0, const float* h1, const float* h2, index_t g) {
+  using namespace simd;
+  if constexpr (NV > 0) {
+    VecF hv[NV];
+    for (int v = 0; v < NV; ++v) hv[v] = loadu(h2 + v * kLanes);
+    for (index_t i = 0; i < g; ++i)
+      for (index_t j = 0; j < g; ++j, x += NV * kLanes) {
+        const VecF base = set1(h0[i] + h1[j]);
+        for (int v = 0; v < NV; ++v) storeu(x + v * kLanes, add(loadu(x + v * kLanes), add(base, hv[v])));
+      }
+  } else {
+    const int tail = int(g % kLanes);
+    const index_t full = g - tail;
+    for (index_t i = 0; i < g; ++i)
+      for (index_t j = 0; j < g; ++j, x += g) {
+        const VecF base = set1(h0[i] + h1[j]);
+        for (index_t l = 0; l < full; l += kLanes) storeu(x + l, add(loadu(x + l), add(base, loadu(h2 + l))));
+        if (tail) store_partial(x + full, add(load_partial(x + full, tail), add(base, loadu(h2 + full))), tail);
+      }
+  }
 }
 }  // namespace detail_gauss
 
 inline void gaussian_render_forward(float* out, const float* mu, const float* alpha, float sigma,
                                     const GaussianShape& s) {
-  using namespace simd;
   const index_t g = s.g, cells = g * g * g, gp = detail_gauss::padded(g);
-  parallel_for(0, s.items, detail_gauss::grain(g), [&](index_t b, index_t e) {
-    std::vector<float> buf(std::size_t(3 * gp), 0.f);
-    float *fx = buf.data(), *fy = fx + gp, *fz = fy + gp;
-    for (index_t it = b; it < e; ++it) {
-      reference::gaussian_factors<float>(fx, nullptr, mu[3 * it + 0], sigma, g);
-      reference::gaussian_factors<float>(fy, nullptr, mu[3 * it + 1], sigma, g);
-      reference::gaussian_factors<float>(fz, nullptr, mu[3 * it + 2], sigma, g);
-      const float a = alpha[it];
-      float* o = out + it * cells;
-      for (index_t i = 0; i < g; ++i) {
-        const float ai = a * fx[i];  // the reference's (alpha ex[i]) ey[j] ez[l], same rounding
-        for (index_t j = 0; j < g; ++j) {
-          const VecF c = set1(ai * fy[j]);
-          float* row = o + (i * g + j) * g;
-          index_t l = 0;
-          for (; l + kLanes <= g; l += kLanes) storeu(row + l, mul(c, loadu(fz + l)));
-          if (l < g) store_partial(row + l, mul(c, loadu(fz + l)), int(g - l));
-        }
+  const std::vector<float> cvec = detail_gauss::coords(g, gp);
+  const float* c = cvec.data();
+  detail_gauss::dispatch_nv(g, [=](auto nv) {
+    constexpr int NV = decltype(nv)::value;
+    parallel_for(0, s.items, detail_gauss::grain(g), [=](index_t b, index_t e) {
+      std::vector<float> buf(std::size_t(3 * gp), 0.f);
+      float *fx = buf.data(), *fy = fx + gp, *fz = fy + gp;
+      for (index_t it = b; it < e; ++it) {
+        detail_gauss::factors(fx, nullptr, c, mu[3 * it + 0], sigma, g);
+        detail_gauss::factors(fy, nullptr, c, mu[3 * it + 1], sigma, g);
+        detail_gauss::factors(fz, nullptr, c, mu[3 * it + 2], sigma, g);
+        detail_gauss::render_item<NV>(out + it * cells, fx, fy, fz, alpha[it], g);
       }
-    }
+    });
   });
 }
 
@@ -70,55 +226,41 @@ inline void gaussian_render_backward(float* dmu, float* dalpha, const float* dou
                                      const float* alpha, float sigma, const GaussianShape& s) {
   using namespace simd;
   const index_t g = s.g, cells = g * g * g, gp = detail_gauss::padded(g);
-  parallel_for(0, s.items, detail_gauss::grain(g), [&](index_t b, index_t e) {
-    std::vector<float> buf(std::size_t(8 * gp + g * gp), 0.f);
-    float *ex = buf.data(), *ey = ex + gp, *ez = ey + gp, *dex = ez + gp, *dey = dex + gp, *dez = dey + gp;
-    float *D = dez + gp, *P2 = D + gp, *C = P2 + gp;
-    for (index_t it = b; it < e; ++it) {
-      reference::gaussian_factors<float>(ex, dex, mu[3 * it + 0], sigma, g);
-      reference::gaussian_factors<float>(ey, dey, mu[3 * it + 1], sigma, g);
-      reference::gaussian_factors<float>(ez, dez, mu[3 * it + 2], sigma, g);
-      std::fill(C, C + g * gp, 0.f);
-      const float* d = dout + it * cells;
-      float ga = 0, g0 = 0, g1 = 0, g2 = 0;
-      for (index_t i = 0; i < g; ++i) {
-        std::fill(D, D + gp, 0.f);
-        const VecF wx = set1(ex[i]);
-        for (index_t j = 0; j < g; ++j) {
-          const VecF wy = set1(ey[j]);
-          const float* row = d + (i * g + j) * g;
-          float* Cj = C + j * gp;
-          index_t l = 0;
-          for (; l + kLanes <= g; l += kLanes) {
-            const VecF r = loadu(row + l);
-            storeu(D + l, fma(wy, r, loadu(D + l)));
-            storeu(Cj + l, fma(wx, r, loadu(Cj + l)));
-          }
-          if (l < g) {
-            const VecF r = load_partial(row + l, int(g - l));  // padding lanes read as 0
-            storeu(D + l, fma(wy, r, loadu(D + l)));
-            storeu(Cj + l, fma(wx, r, loadu(Cj + l)));
-          }
+  const std::vector<float> cvec = detail_gauss::coords(g, gp);
+  const float* c = cvec.data();
+  detail_gauss::dispatch_nv(g, [=](auto nv) {
+    constexpr int NV = decltype(nv)::value;
+    parallel_for(0, s.items, detail_gauss::grain(g), [=](index_t b, index_t e) {
+      std::vector<float> buf(std::size_t(7 * gp + g * gp + g), 0.f);
+      float *ex = buf.data(), *ey = ex + gp, *ez = ey + gp, *dex = ez + gp, *dey = dex + gp, *dez = dey + gp;
+      float *P2 = dez + gp, *C = P2 + gp, *P0 = C + g * gp;
+      for (index_t it = b; it < e; ++it) {
+        detail_gauss::factors(ex, dex, c, mu[3 * it + 0], sigma, g);
+        detail_gauss::factors(ey, dey, c, mu[3 * it + 1], sigma, g);
+        detail_gauss::factors(ez, dez, c, mu[3 * it + 2], sigma, g);
+        std::fill(C, C + g * gp, 0.f);
+        detail_gauss::contract_item<NV>(P0, C, dout + it * cells, ex, ey, ez, g, gp);
+        float ga = 0, g0 = 0, g1 = 0;
+        for (index_t i = 0; i < g; ++i) {
+          ga += ex[i] * P0[i];
+          g0 += dex[i] * P0[i];
         }
-        const float p0 = detail_gauss::dot_padded(D, ez, gp);
-        ga += ex[i] * p0;
-        g0 += dex[i] * p0;
+        std::fill(P2, P2 + gp, 0.f);
+        for (index_t j = 0; j < g; ++j) {
+          const float* Cj = C + j * gp;
+          g1 += dey[j] * detail_gauss::dot_padded(Cj, ez, gp);
+          const VecF wy = set1(ey[j]);
+          for (index_t l = 0; l < gp; l += kLanes) storeu(P2 + l, fma(wy, loadu(Cj + l), loadu(P2 + l)));
+        }
+        const float g2 = detail_gauss::dot_padded(P2, dez, gp);
+        if (dalpha) dalpha[it] += ga;
+        if (dmu) {
+          dmu[3 * it + 0] += alpha[it] * g0;
+          dmu[3 * it + 1] += alpha[it] * g1;
+          dmu[3 * it + 2] += alpha[it] * g2;
+        }
       }
-      std::fill(P2, P2 + gp, 0.f);
-      for (index_t j = 0; j < g; ++j) {
-        const float* Cj = C + j * gp;
-        g1 += dey[j] * detail_gauss::dot_padded(Cj, ez, gp);
-        const VecF wy = set1(ey[j]);
-        for (index_t l = 0; l < gp; l += kLanes) storeu(P2 + l, fma(wy, loadu(Cj + l), loadu(P2 + l)));
-      }
-      g2 = detail_gauss::dot_padded(P2, dez, gp);
-      if (dalpha) dalpha[it] += ga;
-      if (dmu) {
-        dmu[3 * it + 0] += alpha[it] * g0;
-        dmu[3 * it + 1] += alpha[it] * g1;
-        dmu[3 * it + 2] += alpha[it] * g2;
-      }
-    }
+    });
   });
 }
 
@@ -126,93 +268,70 @@ inline void heatmap_readout_forward(float* mu, float* intensity, float* S, const
                                     const GaussianShape& s) {
   using namespace simd;
   const index_t g = s.g, cells = g * g * g, gp = detail_gauss::padded(g);
-  parallel_for(0, s.items, detail_gauss::grain(g), [&](index_t b, index_t e) {
-    std::vector<float> buf(std::size_t(2 * gp + g * gp + 2 * g), 0.f);
-    float *D = buf.data(), *M2 = D + gp, *C = M2 + gp, *M0 = C + g * gp, *M1 = M0 + g;
-    for (index_t it = b; it < e; ++it) {
-      std::fill(C, C + g * gp, 0.f);
-      const float* blk = m + it * cells;
-      for (index_t i = 0; i < g; ++i) {
-        std::fill(D, D + gp, 0.f);
+  const std::vector<float> cvec = detail_gauss::coords(g, gp);
+  const float* c = cvec.data();
+  detail_gauss::dispatch_nv(g, [=](auto nv) {
+    constexpr int NV = decltype(nv)::value;
+    parallel_for(0, s.items, detail_gauss::grain(g), [=](index_t b, index_t e) {
+      std::vector<float> buf(std::size_t(2 * gp + g * gp + 3 * g), 0.f);
+      float *ones = buf.data(), *M2 = ones + gp, *C = M2 + gp, *M0 = C + g * gp, *M1 = M0 + g, *w1 = M1 + g;
+      std::fill(ones, ones + g, 1.f);  // zero in the padding, so <D_i, ones> sums exactly the row
+      std::fill(w1, w1 + g, 1.f);
+      for (index_t it = b; it < e; ++it) {
+        std::fill(C, C + g * gp, 0.f);
+        detail_gauss::contract_item<NV>(M0, C, m + it * cells, w1, w1, ones, g, gp);
+        std::fill(M2, M2 + gp, 0.f);
         for (index_t j = 0; j < g; ++j) {
-          const float* row = blk + (i * g + j) * g;
-          float* Cj = C + j * gp;
-          index_t l = 0;
-          for (; l + kLanes <= g; l += kLanes) {
-            const VecF r = loadu(row + l);
-            storeu(D + l, add(r, loadu(D + l)));
-            storeu(Cj + l, add(r, loadu(Cj + l)));
+          const float* Cj = C + j * gp;
+          VecF acc = zero();
+          for (index_t l = 0; l < gp; l += kLanes) {
+            const VecF cj = loadu(Cj + l);
+            acc = add(acc, cj);
+            storeu(M2 + l, add(cj, loadu(M2 + l)));
           }
-          if (l < g) {
-            const VecF r = load_partial(row + l, int(g - l));
-            storeu(D + l, add(r, loadu(D + l)));
-            storeu(Cj + l, add(r, loadu(Cj + l)));
-          }
+          M1[j] = hsum(acc);
         }
-        VecF acc = zero();
-        for (index_t l = 0; l < gp; l += kLanes) acc = add(acc, loadu(D + l));
-        M0[i] = hsum(acc);
-      }
-      std::fill(M2, M2 + gp, 0.f);
-      for (index_t j = 0; j < g; ++j) {
-        const float* Cj = C + j * gp;
-        VecF acc = zero();
-        for (index_t l = 0; l < gp; l += kLanes) {
-          const VecF c = loadu(Cj + l);
-          acc = add(acc, c);
-          storeu(M2 + l, add(c, loadu(M2 + l)));
+        float total = 0;
+        for (index_t i = 0; i < g; ++i) total += M0[i];
+        const float sum_eps = total + eps * float(cells), cell_eps = eps * float(g * g);
+        float e0 = 0, e1 = 0, e2 = 0;
+        for (index_t i = 0; i < g; ++i) {
+          e0 += (M0[i] + cell_eps) * c[i];
+          e1 += (M1[i] + cell_eps) * c[i];
+          e2 += (M2[i] + cell_eps) * c[i];
         }
-        M1[j] = hsum(acc);
+        mu[3 * it + 0] = e0 / sum_eps;
+        mu[3 * it + 1] = e1 / sum_eps;
+        mu[3 * it + 2] = e2 / sum_eps;
+        intensity[it] = total / float(cells);
+        S[it] = sum_eps;
       }
-      float total = 0;
-      for (index_t i = 0; i < g; ++i) total += M0[i];
-      const float sum_eps = total + eps * float(cells), cell_eps = eps * float(g * g);
-      float e0 = 0, e1 = 0, e2 = 0;
-      for (index_t i = 0; i < g; ++i) {
-        const float c = reference::grid_coord<float>(i, g);
-        e0 += (M0[i] + cell_eps) * c;
-        e1 += (M1[i] + cell_eps) * c;
-        e2 += (M2[i] + cell_eps) * c;
-      }
-      mu[3 * it + 0] = e0 / sum_eps;
-      mu[3 * it + 1] = e1 / sum_eps;
-      mu[3 * it + 2] = e2 / sum_eps;
-      intensity[it] = total / float(cells);
-      S[it] = sum_eps;
-    }
+    });
   });
 }
 
 inline void heatmap_readout_backward(float* dm, const float* dmu, const float* dintensity, const float* mu,
                                      const float* S, const GaussianShape& s) {
-  using namespace simd;
   const index_t g = s.g, cells = g * g * g, gp = detail_gauss::padded(g);
-  parallel_for(0, s.items, detail_gauss::grain(g), [&](index_t b, index_t e) {
-    std::vector<float> buf(std::size_t(gp + 2 * g), 0.f);
-    float *h2 = buf.data(), *h0 = h2 + gp, *h1 = h0 + g;
-    for (index_t it = b; it < e; ++it) {
-      const float di = dintensity ? dintensity[it] / float(cells) : 0.f;
-      const float w0 = dmu ? dmu[3 * it + 0] / S[it] : 0.f, w1 = dmu ? dmu[3 * it + 1] / S[it] : 0.f,
-                  w2 = dmu ? dmu[3 * it + 2] / S[it] : 0.f;
-      for (index_t i = 0; i < g; ++i) {
-        const float c = reference::grid_coord<float>(i, g);
-        h0[i] = w0 * (c - mu[3 * it + 0]) + di;
-        h1[i] = w1 * (c - mu[3 * it + 1]);
-        h2[i] = w2 * (c - mu[3 * it + 2]);
-      }
-      float* d = dm + it * cells;
-      for (index_t i = 0; i < g; ++i)
-        for (index_t j = 0; j < g; ++j) {
-          const VecF base = set1(h0[i] + h1[j]);
-          float* row = d + (i * g + j) * g;
-          index_t l = 0;
-          for (; l + kLanes <= g; l += kLanes) storeu(row + l, add(loadu(row + l), add(base, loadu(h2 + l))));
-          if (l < g) {
-            const int n = int(g - l);
-            store_partial(row + l, add(load_partial(row + l, n), add(base, loadu(h2 + l))), n);
-          }
+  const std::vector<float> cvec = detail_gauss::coords(g, gp);
+  const float* c = cvec.data();
+  detail_gauss::dispatch_nv(g, [=](auto nv) {
+    constexpr int NV = decltype(nv)::value;
+    parallel_for(0, s.items, detail_gauss::grain(g), [=](index_t b, index_t e) {
+      std::vector<float> buf(std::size_t(gp + 2 * g), 0.f);
+      float *h2 = buf.data(), *h0 = h2 + gp, *h1 = h0 + g;
+      for (index_t it = b; it < e; ++it) {
+        const float di = dintensity ? dintensity[it] / float(cells) : 0.f;
+        const float w0 = dmu ? dmu[3 * it + 0] / S[it] : 0.f, w1 = dmu ? dmu[3 * it + 1] / S[it] : 0.f,
+                    w2 = dmu ? dmu[3 * it + 2] / S[it] : 0.f;
+        for (index_t i = 0; i < g; ++i) {
+          h0[i] = w0 * (c[i] - mu[3 * it + 0]) + di;
+          h1[i] = w1 * (c[i] - mu[3 * it + 1]);
+          h2[i] = w2 * (c[i] - mu[3 * it + 2]);
         }
-    }
+        detail_gauss::add_separable_item<NV>(dm + it * cells, h0, h1, h2, g);
+      }
+    });
   });
 }
 
