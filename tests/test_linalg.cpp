@@ -80,7 +80,9 @@ TEST_CASE("linear equals matmul with the transposed weight plus the bias") {
 TEST_CASE("fast float gemm matches the reference loops: odd sizes, transposes, strides, accumulate") {
   struct Case { index_t M, N, K; };
   const Case cases[] = {{1, 7, 13}, {33, 65, 17}, {1, 1, 1}, {17, 1, 40}, {5, 300, 3}, {64, 48, 100},
-                        {200, 9, 31}, {1, 1536, 224}, {32, 1536, 224}, {3, 2, 0}};
+                        {200, 9, 31}, {1, 1536, 224}, {32, 1536, 224}, {3, 2, 0},
+                        // threaded with narrow tiles, a threaded row split, a long dot product
+                        {12, 12, 2000}, {40, 7, 1000}, {1, 1, 300000}};
   std::uint64_t seed = 100;
   for (const Case& c : cases)
     for (int variant = 0; variant < 8; ++variant) {
@@ -131,7 +133,9 @@ TEST_CASE("fast float matmul matches the reference, including broadcast (shared)
   // Shapes (a, b): the folded path, the per-batch parallel path, and a and b both broadcast.
   const std::pair<Shape, Shape> cases[] = {{{3, 5, 7, 13}, {13, 9}},    {{8, 33, 65}, {8, 65, 17}},
                                            {{3, 20, 40}, {3, 40, 30}}, {{2, 1, 9, 11}, {3, 11, 6}},
-                                           {{1, 70, 50}, {5, 50, 60}}, {{40, 30}, {4, 30, 50}}};
+                                           {{1, 70, 50}, {5, 50, 60}}, {{40, 30}, {4, 30, 50}},
+                                           // a's one slice serves 3 large products: tile-parallel accumulation
+                                           {{1, 128, 256}, {3, 256, 64}}};
   std::uint64_t seed = 500;
   for (const auto& [sa, sb] : cases) {
     CAPTURE(sa); CAPTURE(sb);

@@ -28,11 +28,13 @@ using MatF = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajo
 using ConstMap = Eigen::Map<const MatF, 0, Eigen::OuterStride<>>;
 using Map = Eigen::Map<MatF, 0, Eigen::OuterStride<>>;
 
-// Below this many multiply-adds one thread does the whole product: a fork/join costs a few
-// microseconds, about what 50k MACs take. It must stay below Eigen's own threading threshold
-// (~100k MACs for 2 threads, Parallelizer.h), so that a product we run serially on the calling thread
-// is not threaded by Eigen behind our back.
-constexpr double kParallelMinMacs = 48.0 * 1024;
+// Below this many multiply-adds one thread does the whole product. A fork/join costs ~4-5 us here and
+// a batch-1 GEMV streams at ~25-45 GFLOP/s on one core, so splitting starts to pay at ~200k MACs
+// (1x224x1536: 14.9 us on one thread, 10.7 us on two; 1x224x512: 4.0 us vs 6.6 us).
+#ifndef MARIONETTE_GEMM_PARALLEL_MIN_MACS
+#define MARIONETTE_GEMM_PARALLEL_MIN_MACS (256.0 * 1024)
+#endif
+constexpr double kParallelMinMacs = MARIONETTE_GEMM_PARALLEL_MIN_MACS;
 // Tile granularity in output elements along the split axis (one AVX-512 register of floats).
 constexpr index_t kTile = 16;
 
@@ -52,7 +54,7 @@ inline bool all_distinct(const std::vector<index_t>& idx) {
 template <class F>
 void for_batches(index_t n, double macs_per_batch, bool distinct, const F& fn) {
   const int threads = in_parallel() ? 1 : num_threads();
-  const bool by_batch = distinct && n >= 2 && threads > 1 &&
+  const bool by_batch = distinct && n >= 2 && threads > 1 && double(n) * macs_per_batch >= kParallelMinMacs &&
                         (n % threads == 0 || n >= 4 * threads || macs_per_batch < kParallelMinMacs);
   if (by_batch) {
     parallel_for(0, n, 1, [&](index_t b, index_t e) {
@@ -64,11 +66,18 @@ void for_batches(index_t n, double macs_per_batch, bool distinct, const F& fn) {
 }
 }  // namespace gemm_detail
 
-// One product on the calling thread; see reference::gemm for the meaning of the arguments.
+// One product on the calling thread (never threaded by Eigen); see reference::gemm for the arguments.
 inline void gemm_serial(bool trans_a, bool trans_b, index_t M, index_t N, index_t K, const float* A, index_t lda,
                         const float* B, index_t ldb, bool accumulate, float* C, index_t ldc) {
   using namespace gemm_detail;
   if (M == 0 || N == 0) return;
+  // Eigen threads a large product by itself unless it runs inside a parallel region; outside one, it
+  // reads the calling thread's OpenMP thread count, so set that to 1 for the duration of the call.
+  struct OneThread {
+    int prev = in_parallel() ? 0 : num_threads();
+    OneThread() { if (prev > 1) set_num_threads(1); }
+    ~OneThread() { if (prev > 1) set_num_threads(prev); }
+  } one_thread;
   Map c(C, M, N, Eigen::OuterStride<>(ldc));
   if (K == 0) {
     if (!accumulate) c.setZero();
