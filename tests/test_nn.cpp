@@ -1,6 +1,11 @@
 // nn/: Module naming and traversal, PyTorch-default initializers, and the layer modules.
 #include <marionette/marionette.hpp>
+#include <marionette/nn/conv3d.hpp>
+#include <marionette/nn/conv_transpose3d.hpp>
+#include <marionette/nn/group_norm.hpp>
+#include <marionette/nn/gru_cell.hpp>
 #include <marionette/nn/init.hpp>
+#include <marionette/nn/linear.hpp>
 #include <marionette/nn/module.hpp>
 
 #include <cmath>
@@ -224,14 +229,6 @@ TEST_CASE_TEMPLATE("init: uniform, kaiming_uniform(a = sqrt 5), normal and const
   CHECK(max_abs_diff(a, b) == 0);
 }
 
-// TEMPORARY: until the ops land (linalg, conv3d, norm, gru are written concurrently).
-#if __has_include(<marionette/ops/linalg.hpp>) && __has_include(<marionette/ops/conv3d.hpp>) && \
-    __has_include(<marionette/ops/norm.hpp>) && __has_include(<marionette/ops/gru.hpp>)
-#include <marionette/nn/conv3d.hpp>
-#include <marionette/nn/conv_transpose3d.hpp>
-#include <marionette/nn/group_norm.hpp>
-#include <marionette/nn/gru_cell.hpp>
-#include <marionette/nn/linear.hpp>
 TEST_CASE_TEMPLATE("layers: parameter names, shapes and PyTorch-default init bounds", T, float, double) {
   Rng rng(2022);
   nn::Linear<T> fc(rng, 300, 200);
@@ -301,4 +298,3 @@ TEST_CASE("layers: forward shapes and gradients reach the parameters") {
   sum(up(gn(conv(v)))).backward();
   for (auto& p : conv.parameters()) CHECK(p.has_grad());
 }
-#endif

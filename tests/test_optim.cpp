@@ -1,5 +1,6 @@
 // optim/: Adam against PyTorch's formula, the step schedule, clip_grad_norm, and a tiny training run.
 #include <marionette/marionette.hpp>
+#include <marionette/nn/linear.hpp>
 #include <marionette/nn/module.hpp>
 #include <marionette/optim/adam.hpp>
 #include <marionette/optim/schedule.hpp>
@@ -182,10 +183,6 @@ TEST_CASE("clip_grad_norm: PyTorch semantics") {
   CHECK(error_message([&] { optim::clip_grad_norm<double>({a}, -1.0); }).find("max_norm") != std::string::npos);
 }
 
-// TEMPORARY guard until ops/linalg.hpp (written concurrently) lands.
-#if __has_include(<marionette/ops/linalg.hpp>)
-#include <marionette/nn/linear.hpp>
-
 namespace {
 struct Mlp : nn::Module<float> {
   nn::Linear<float> fc1, fc2;
@@ -221,4 +218,3 @@ TEST_CASE("training: Linear + tanh + Linear on a toy regression cuts the loss 10
   INFO("loss " << first << " -> " << last);
   CHECK(last * otol::kLossReduction <= first);
 }
-#endif
