@@ -1,0 +1,186 @@
+// marionette/model/losses.hpp: the stage-1 losses of Neural Marionette (spec 3.2 and 6.1).
+//
+//   L = w_recon L_recon + w_sparse L_sparse + w_sep L_sep + w_vol L_vol
+//     + w_local L_local + w_time L_time + w_complex L_complex + w_traj L_traj
+// with the code's definitions (spec 3.2, 9.6-9.7): squared distances, |.| in the time loss, the
+// squared Hadamard complex loss, the trajectory loss at 2 C(.) with separate temporal means, and no
+// intensity weighting (graph_loss_ver = 1). Keypoints are not detached: the graph losses move them.
+#pragma once
+#include <limits>
+#include <string>
+#include <vector>
+
+#include "../ops/elementwise.hpp"
+#include "../ops/loss.hpp"
+#include "../ops/reduce.hpp"
+#include "../ops/shape.hpp"
+#include "../ops/unary.hpp"
+
+namespace marionette::model {
+
+struct LossWeights {
+  double recon = 100, sparse = 5, sep = 0.1, vol = 10, local = 0.001, time = 1, complex = 0.01, traj = 1;
+};
+
+// Per-dataset presets of spec 6.1 (K, sigma_g and the weights that differ).
+struct Preset {
+  std::string name;
+  int keypoints;
+  double sigma_g;
+  LossWeights w;
+};
+inline std::vector<Preset> presets() {
+  auto p = [](std::string n, int K, double s, double vol, double local, double time, double traj) {
+    LossWeights w;
+    w.vol = vol;
+    w.local = local;
+    w.time = time;
+    w.traj = traj;
+    return Preset{std::move(n), K, s, w};
+  };
+  return {p("dfaust", 24, 1.5, 10, 0.001, 1, 1), p("aist", 24, 1.5, 10, 0.001, 1, 1),
+          p("animals", 24, 2.0, 10, 0.001, 1, 1e-6), p("panda", 12, 1.5, 10, 1.0, 1, 0.001),
+          p("hanco", 28, 1.0, 0.1, 1.0, 1, 1e-6)};
+}
+inline Preset preset(const std::string& name) {
+  std::string known;
+  for (const auto& p : presets()) {
+    if (p.name == name) return p;
+    known += (known.empty() ? "" : ", ") + p.name;
+  }
+  fail("unknown preset '", name, "' (known: ", known, ")");
+}
+
+// L_vol (spec 6.1): for every occupied voxel p of frame n, min_k |p - mu_{n,k}|^2, averaged over the
+// frame's voxels, then over frames. mu: (N, K, 3); points[n]: (M_n, 3) occupied voxel centres in the
+// linspace frame. Frames without points contribute 0 and are not counted. The gradient goes to the
+// nearest keypoint of each voxel. One fused op: the dense form would keep an (N, K, 3, G^3) temporary.
+template <class T>
+Var<T> volume_loss(const Var<T>& mu, const std::vector<Tensor<T>>& points) {
+  MARIONETTE_CHECK(mu.rank() == 3 && mu.dim(2) == 3 && index_t(points.size()) == mu.dim(0), "volume_loss: mu ",
+                   mu.shape(), " needs shape (N, K, 3) with N = ", points.size(), " point sets");
+  const index_t N = mu.dim(0), K = mu.dim(1);
+  const T* m = mu.value().data();
+  std::vector<std::vector<int>> nearest(static_cast<std::size_t>(N));
+  double total = 0;
+  index_t frames = 0;
+  for (index_t n = 0; n < N; ++n) {
+    const Tensor<T>& P = points[std::size_t(n)];
+    if (!P.defined() || P.numel() == 0) continue;
+    MARIONETTE_CHECK(P.rank() == 2 && P.dim(1) == 3, "volume_loss: point set ", n, " has shape ", P.shape(),
+                     ", expected (M, 3)");
+    const index_t M = P.dim(0);
+    ++frames;
+    nearest[std::size_t(n)].resize(std::size_t(M));
+    double s = 0;
+    for (index_t i = 0; i < M; ++i) {
+      T best = std::numeric_limits<T>::max();
+      int bk = 0;
+      for (index_t k = 0; k < K; ++k) {
+        const T* q = m + (n * K + k) * 3;
+        T dx = P[i * 3] - q[0], dy = P[i * 3 + 1] - q[1], dz = P[i * 3 + 2] - q[2];
+        T d = dx * dx + dy * dy + dz * dz;
+        if (d < best) {
+          best = d;
+          bk = int(k);
+        }
+      }
+      nearest[std::size_t(n)][std::size_t(i)] = bk;
+      s += double(best);
+    }
+    total += s / double(M);
+  }
+  const double denom = frames ? double(frames) : 1.0;
+  return make_result<T>(Tensor<T>::scalar(T(total / denom)), "volume_loss", {mu},
+                        [mu, points, nearest, N, K, denom](const Tensor<T>& dout) {
+                          Tensor<T>& g = mu.grad_buffer();
+                          const T* m = mu.value().data();
+                          for (index_t n = 0; n < N; ++n) {
+                            const auto& nn_ = nearest[std::size_t(n)];
+                            if (nn_.empty()) continue;
+                            const Tensor<T>& P = points[std::size_t(n)];
+                            const T c = T(2.0 / (double(nn_.size()) * denom)) * dout[0];
+                            for (std::size_t i = 0; i < nn_.size(); ++i) {
+                              const index_t k = nn_[i];
+                              for (int d = 0; d < 3; ++d)
+                                g[(n * K + k) * 3 + d] += c * (m[(n * K + k) * 3 + d] - P[index_t(i) * 3 + d]);
+                            }
+                          }
+                        });
+}
+
+// Pairwise squared distances l[b,t,k,k'] = |mu_k - mu_k'|^2 for mu (B, T, K, 3).
+template <class T>
+Var<T> pairwise_sq_dist(const Var<T>& mu) {
+  const index_t B = mu.dim(0), T_ = mu.dim(1), K = mu.dim(2);
+  Var<T> a = reshape(mu, {B, T_, K, 1, 3}), b = reshape(mu, {B, T_, 1, K, 3});
+  return sum(square(a - b), {4});
+}
+
+// Cosine similarity of every pair of keypoint vectors, v (B, T', K, 3) -> (B, T', K, K), as PyTorch
+// 1.13: x.y / sqrt(max(|x|^2 |y|^2, eps^2)), eps = 1e-6.
+template <class T>
+Var<T> pairwise_cosine(const Var<T>& v) {
+  const index_t B = v.dim(0), T_ = v.dim(1), K = v.dim(2);
+  Var<T> a = reshape(v, {B, T_, K, 1, 3}), b = reshape(v, {B, T_, 1, K, 3});
+  Var<T> dot = sum(a * b, {4});
+  Var<T> n2 = sum(square(v), {3});  // (B, T', K)
+  Var<T> prod = reshape(n2, {B, T_, K, 1}) * reshape(n2, {B, T_, 1, K});
+  const T eps2 = T(1e-12);
+  return dot / sqrt(clamp(prod, eps2, std::numeric_limits<T>::max()));
+}
+
+template <class T>
+struct Stage1Losses {
+  Var<T> total, recon, sparse, sep, vol, local, time, complex, traj;
+};
+
+// All stage-1 terms. mu (B, T, K, 3), raw_alpha (B, T, K), recon/target (B, T, 1, G, G, G) (recon may be
+// undefined, then L_recon is 0), A (K, K) combined and A_n (N, K, K) decomposed affinities, points the
+// occupied voxel centres per frame (B*T sets, linspace frame).
+template <class T>
+Stage1Losses<T> stage1_losses(const Var<T>& mu, const Var<T>& raw_alpha, const Var<T>& recon, const Var<T>& target,
+                              const Var<T>& A, const Var<T>& An, const std::vector<Tensor<T>>& points,
+                              const LossWeights& w) {
+  const index_t B = mu.dim(0), T_ = mu.dim(1), K = mu.dim(2);
+  MARIONETTE_CHECK(T_ >= 3, "stage1_losses: the trajectory loss needs at least 3 frames per clip, got ", T_);
+  Stage1Losses<T> L;
+  L.recon = recon.defined() ? bce(recon, target) : Var<T>(Tensor<T>::scalar(0));
+  L.sparse = mean(raw_alpha);
+
+  // L_sep (spec 6.1): s = mu - mean_t mu; D = mean_t |s_k - s_k'|^2; exp(-D / (2 0.02^2)) off-diagonal.
+  Var<T> s = mu - mean(mu, {1}, true);
+  Var<T> D = mean(pairwise_sq_dist(s), {1});  // (B, K, K)
+  Tensor<T> offdiag = Tensor<T>::ones({K, K});
+  for (index_t k = 0; k < K; ++k) offdiag[k * K + k] = 0;
+  const T inv_2s2 = T(1.0 / (2 * 0.02 * 0.02));
+  L.sep = scale(sum(exp(scale(D, -inv_2s2)) * Var<T>(offdiag)), T(1.0 / double(B * K * (K - 1))));
+
+  L.vol = volume_loss(reshape(mu, {B * T_, K, 3}), points);
+
+  // Graph losses (spec 3.2), A broadcast over (B, T).
+  Var<T> l = pairwise_sq_dist(mu);  // (B, T, K, K)
+  L.local = mean(A * l);
+  L.time = mean(A * abs(l - mean(l, {1}, true)));
+  const index_t N = An.dim(0);
+  Var<T> cplx(Tensor<T>::scalar(0));
+  for (index_t n = 0; n < N; ++n)
+    for (index_t m = 0; m < N; ++m)
+      if (n != m) {
+        Var<T> an = reshape(slice(An, 0, n, n + 1), {K, K}), am = reshape(slice(An, 0, m, m + 1), {K, K});
+        cplx = cplx + mean(square(an * am));
+      }
+  L.complex = cplx;
+  Var<T> v = slice(mu, 1, 1, T_) - slice(mu, 1, 0, T_ - 1);   // (B, T-1, K, 3)
+  Var<T> u = slice(v, 1, 1, T_ - 1) - slice(v, 1, 0, T_ - 2);  // (B, T-2, K, 3)
+  Var<T> cv = mean(affine(pairwise_cosine(v), T(-0.5), T(0.5)), {0, 1});  // mean_{b,t} (1 - cos)/2, (K, K)
+  Var<T> cu = mean(affine(pairwise_cosine(u), T(-0.5), T(0.5)), {0, 1});
+  L.traj = mean(A * (cv + cu));
+
+  L.total = scale(L.recon, T(w.recon)) + scale(L.sparse, T(w.sparse)) + scale(L.sep, T(w.sep)) +
+            scale(L.vol, T(w.vol)) + scale(L.local, T(w.local)) + scale(L.time, T(w.time)) +
+            scale(L.complex, T(w.complex)) + scale(L.traj, T(w.traj));
+  return L;
+}
+
+}  // namespace marionette::model

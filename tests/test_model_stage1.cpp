@@ -1,0 +1,193 @@
+// Stage-1 model pieces (spec 2, 3, 6): affinity parameterization, every loss against hand-computed
+// values or gradchecks, and the detector's shapes and initial "copy frame 1" behaviour.
+#include <marionette/model/affinity.hpp>
+#include <marionette/model/keypoint_detector.hpp>
+#include <marionette/model/losses.hpp>
+
+#include "testing.hpp"
+
+using namespace marionette;
+using namespace marionette::model;
+using namespace mt_test;
+
+namespace {
+constexpr double kLossExact = 1e-9;  // hand-computed loss values in double
+}
+
+TEST_CASE("affinity: ones init gives uniform rows over the other keypoints, zero diagonal") {
+  Affinity<double> aff(5);
+  Tensor<double> An = aff.decomposed().value();
+  CHECK(An.shape() == Shape({2, 5, 5}));
+  for (int n = 0; n < 2; ++n)
+    for (int i = 0; i < 5; ++i) {
+      double row = 0;
+      for (int j = 0; j < 5; ++j) {
+        double a = An.at({n, i, j});
+        if (i == j) CHECK(a == 0.0);
+        else CHECK(a == doctest::Approx(0.25).epsilon(kLossExact));
+        row += a;
+      }
+      CHECK(row == doctest::Approx(1.0).epsilon(kLossExact));
+    }
+  // The zero-diagonal insertion maps W[i, j] to A[i, j] for j < i and A[i, j + 1] for j >= i.
+  aff.logits.value().at({1, 2, 3}) = 5.0;  // row 2, 4th "other" = keypoint 4
+  Tensor<double> B = aff.decomposed().value();
+  CHECK(B.at({1, 2, 4}) > B.at({1, 2, 3}));
+  CHECK(aff.combined().shape() == Shape({5, 5}));
+  expect_gradcheck([&](const auto& in) {
+    aff.logits = in[0];
+    return aff.combined();
+  }, {rand_var({2, 5, 4}, 3)});
+}
+
+TEST_CASE("volume loss: hand-computed value and gradient check") {
+  // One frame, two keypoints at (0,0,0) and (1,0,0); points (0.1,0,0) -> k0 (0.01), (0.7,0,0) -> k1 (0.09).
+  Var<double> mu(Tensor<double>::from({1, 2, 3}, {0, 0, 0, 1, 0, 0}), true);
+  std::vector<Tensor<double>> pts = {Tensor<double>::from({2, 3}, {0.1, 0, 0, 0.7, 0, 0})};
+  CHECK(volume_loss(mu, pts).item() == doctest::Approx(0.05).epsilon(kLossExact));
+  // An empty frame is skipped, not counted.
+  Var<double> mu2(Tensor<double>::from({2, 2, 3}, {0, 0, 0, 1, 0, 0, 0, 0, 0, 1, 0, 0}), true);
+  std::vector<Tensor<double>> pts2 = {pts[0], Tensor<double>()};
+  CHECK(volume_loss(mu2, pts2).item() == doctest::Approx(0.05).epsilon(kLossExact));
+  Rng rng(4);
+  std::vector<Tensor<double>> rp = {Tensor<double>::uniform({7, 3}, rng), Tensor<double>::uniform({5, 3}, rng)};
+  expect_gradcheck([&](const auto& in) { return volume_loss(in[0], rp); }, {rand_var({2, 3, 3}, 9)});
+}
+
+TEST_CASE("graph losses: hand-computed on two keypoints") {
+  // B=1, T=3, K=2: keypoint 0 fixed at the origin, keypoint 1 at x = 1, 2, 3.
+  Tensor<double> m = Tensor<double>::zeros({1, 3, 2, 3});
+  for (int t = 0; t < 3; ++t) m.at({0, t, 1, 0}) = t + 1;
+  Var<double> mu(m, true);
+  Var<double> raw(Tensor<double>::full({1, 3, 2}, 0.5));
+  Tensor<double> a({2, 2}), an({2, 2, 2});
+  a.fill(0); a.at({0, 1}) = 1; a.at({1, 0}) = 1;
+  an.fill(0); an.at({0, 0, 1}) = 1; an.at({0, 1, 0}) = 1; an.at({1, 0, 1}) = 1; an.at({1, 1, 0}) = 1;
+  std::vector<Tensor<double>> pts(3);
+  auto L = stage1_losses(mu, Var<double>(raw), Var<double>(), Var<double>(), Var<double>(a), Var<double>(an), pts,
+                         LossWeights{});
+  // l_t = (t+1)^2 for the off-diagonal pairs: 1, 4, 9; L_local = mean over (t, k, k') of a l = 2*(14)/12.
+  CHECK(L.local.item() == doctest::Approx(28.0 / 12).epsilon(kLossExact));
+  // |l - mean_t l| = |1-14/3|, |4-14/3|, |9-14/3| = 11/3, 2/3, 13/3 -> sum 26/3, times 2 pairs over 12.
+  CHECK(L.time.item() == doctest::Approx(2 * 26.0 / 3 / 12).epsilon(kLossExact));
+  // Complex: A_1 = A_2 = a, (a*a)^2 = a -> mean 0.5, over both ordered pairs (n, n') -> 1.
+  CHECK(L.complex.item() == doctest::Approx(1.0).epsilon(kLossExact));
+  // Velocities: k0 = 0 (cos = 0 by the eps rule), so (1 - 0)/2 = 0.5 for v and for u (u = 0 too).
+  CHECK(L.traj.item() == doctest::Approx(0.5 * 2 * 2 / 4).epsilon(kLossExact));
+  CHECK(L.sparse.item() == doctest::Approx(0.5).epsilon(kLossExact));
+  // Separation: s_0 = 0, s_1 = (-1, 0, 1) on x; D = mean_t s_1^2 = 2/3; two off-diagonal terms.
+  CHECK(L.sep.item() == doctest::Approx(std::exp(-(2.0 / 3) * 1250) * 2 / 2).epsilon(kLossExact));
+}
+
+TEST_CASE("stage-1 losses: gradient check through every term") {
+  const int K = 3;
+  Affinity<double> aff(K);
+  Rng rng(12);
+  aff.logits.value() = Tensor<double>::normal({2, K, K - 1}, rng);
+  std::vector<Tensor<double>> pts = {Tensor<double>::uniform({6, 3}, rng), Tensor<double>::uniform({4, 3}, rng),
+                                     Tensor<double>::uniform({5, 3}, rng), Tensor<double>::uniform({3, 3}, rng)};
+  Var<double> target(Tensor<double>::uniform({1, 4, 1, 2, 2, 2}, rng, 0, 1).cast<double>());
+  for (auto& v : target.value()) v = v > 0.5 ? 1.0 : 0.0;
+  LossWeights w;
+  w.sep = 1e3;  // make the separation term visible at this scale
+  auto f = [&](const auto& in) {
+    aff.logits = in[2];
+    auto L = stage1_losses(in[0], in[1], in[3], target, aff.combined(), aff.decomposed(), pts, w);
+    return L.total;
+  };
+  GradcheckOptions opt;
+  opt.rtol = 1e-4;  // the sum of nine terms accumulates more rounding than one op
+  expect_gradcheck(f, {rand_var({1, 4, K, 3}, 5, true, -0.3, 0.3), rand_var({1, 4, K}, 6, true, 0.2, 0.9),
+                       Var<double>(aff.logits.value().clone(), true), rand_var({1, 4, 1, 2, 2, 2}, 7, true, 0.1, 0.9)},
+                   opt);
+}
+
+TEST_CASE("presets: spec 6.1 table") {
+  CHECK(preset("panda").keypoints == 12);
+  CHECK(preset("hanco").w.vol == 0.1);
+  CHECK(preset("animals").sigma_g == 2.0);
+  CHECK(error_message([] { preset("nope"); }).find("unknown preset 'nope'") != std::string::npos);
+}
+
+namespace {
+DetectorConfig tiny_config() {
+  DetectorConfig c = DetectorConfig::fast();
+  c.name = "tiny";
+  c.keypoints = 3;
+  c.width = 8;
+  c.context_width = 8;
+  c.hg_widths = {4, 4, 4};
+  c.dec_adjust = 4;
+  c.dec_mid = 4;
+  c.dec_out = 4;
+  return c;
+}
+template <class T>
+Tensor<T> blob_voxels(index_t B, index_t Tn, int G, std::uint64_t seed) {
+  Rng rng(seed);
+  Tensor<T> v = Tensor<T>::zeros({B, Tn, 1, G, G, G});
+  for (index_t b = 0; b < B; ++b)
+    for (index_t t = 0; t < Tn; ++t) {
+      int cx = 8 + int(rng.below(16)), cy = 8 + int(rng.below(16)), cz = 8 + int(rng.below(16));
+      for (int i = 0; i < G; ++i)
+        for (int j = 0; j < G; ++j)
+          for (int k = 0; k < G; ++k)
+            if ((i - cx) * (i - cx) + (j - cy) * (j - cy) + (k - cz) * (k - cz) < 25)
+              v[((((b * Tn + t) * G + i) * G + j) * G) + k] = 1;
+    }
+  return v;
+}
+}  // namespace
+
+TEST_CASE("keypoint detector: shapes, keypoints in range, decoder starts by copying frame 1") {
+  Rng rng(1);
+  DetectorConfig c = tiny_config();
+  KeypointDetector<float> det(rng, c);
+  Var<float> vox(blob_voxels<float>(2, 3, c.grid, 5));
+  auto o = det.forward(vox);
+  CHECK(o.keypoints.shape() == Shape({2, 3, 3, 4}));
+  CHECK(o.recon.shape() == Shape({2, 3, 1, 32, 32, 32}));
+  double amax = 0;
+  for (float v : o.keypoints.value()) CHECK(std::isfinite(v));
+  for (float a : o.alpha.value()) amax = std::max(amax, double(a));
+  CHECK(amax == doctest::Approx(1.0).epsilon(1e-4));  // normalized per frame
+  for (float m : o.mu.value()) CHECK(std::abs(m) <= 1.0f);
+  // Frame 0 of clip 0 is copied: ~0.9933 where v_1 = 1 and ~0.0067 elsewhere (spec 2.5), up to the
+  // small initial o.
+  const Tensor<float>& r = o.recon.value();
+  const Tensor<float>& v = vox.value();
+  const index_t G3 = 32 * 32 * 32;
+  double worst = 0;
+  for (index_t i = 0; i < G3; ++i) worst = std::max(worst, std::abs(double(r[i]) - (v[i] > 0 ? 0.9933 : 0.0067)));
+  CHECK(worst < 0.05);
+  CHECK(det.num_parameters() > 0);
+  CHECK(error_message([&] { det.forward(Var<float>(Tensor<float>::zeros({1, 2, 1, 16, 16, 16}))); })
+            .find("KeypointDetector") != std::string::npos);
+}
+
+TEST_CASE("keypoint detector: gradient check (double) through decoder, heads and encoder") {
+  Rng rng(2);
+  DetectorConfig c = tiny_config();
+  c.context_width = 4;
+  KeypointDetector<double> det(rng, c);
+  // Larger weights than the spec's 1e-3 init so that every path carries signal.
+  for (auto& p : det.parameters())
+    if (p.rank() > 1) nn::init::normal_(p, rng, 0.0, 0.3);
+  Var<double> vox(blob_voxels<double>(1, 2, c.grid, 8));
+  Var<double> target(blob_voxels<double>(1, 2, c.grid, 9));
+  auto named = det.named_parameters();
+  std::vector<Var<double>> probe;
+  for (auto& [n, p] : named)
+    if (n == "heat.weight" || n == "enc.b1.conv.weight" || n == "adjust.weight" || n == "fuse.weight" ||
+        n == "ctx_enc.r2.conv1.weight" || n == "enc.hg.u1.conv.weight")
+      probe.push_back(p);
+  REQUIRE(probe.size() == 6);
+  GradcheckOptions opt;
+  opt.max_checks = 4;
+  opt.eps = 1e-7;  // thousands of leaky-ReLU kinks: a smaller step is less likely to straddle one
+  opt.check_accumulate = false;  // parameters are leaves of the module; the contract is tested per op
+  expect_gradcheck([&](const auto&) {
+    auto o = det.forward(vox);
+    return add(bce(o.recon, target), mean(o.keypoints));
+  }, probe, opt);
+}
