@@ -4,6 +4,8 @@
 #include <marionette/marionette.hpp>
 #include <marionette/ops/gaussian.hpp>
 
+#include <limits>
+
 #include "testing.hpp"
 
 using namespace marionette;
@@ -19,6 +21,7 @@ constexpr double kReadoutRoundTrip = 5e-3;     // eps bias plus grid sampling of
 constexpr double kReadoutMeanDouble = 1e-12;   // intensity vs a direct mean, in double
 constexpr double kJacobianAtol = 1e-7;         // full Jacobians by central differences in double
 constexpr double kJacobianRtol = 1e-5;
+constexpr double kExpUlps = 4;                 // the fast kernels' exp vs exp in double, in float ulps
 
 // Full Jacobian check (flashlight's jacobianTestImpl): row o of every input's analytic Jacobian comes from
 // one backward seeded with the one-hot e_o; column j from central differences on element j.
@@ -182,6 +185,20 @@ TEST_CASE("gaussian kernels: fast float vs reference float on odd g and K, and t
     fast::heatmap_readout_backward(dm1_f.data(), nullptr, gi.data(), rmu_r.data(), S_r.data(), s);
     CHECK(rel_max_diff(dm1_f, dm1_r) <= tol::kFastVsRefFloat);
   }
+}
+
+TEST_CASE("gaussian kernels: the fast exp is within a few ulp of exp, 1 at 0, 0 far below") {
+  using fast::detail_gauss::exp_nonpos;
+  double worst = 0;
+  for (double x = -87.25; x <= 0; x += 1.3e-3) {
+    const float xf = float(x);
+    const double e = std::exp(double(xf));
+    worst = std::max(worst, std::abs(double(exp_nonpos(xf)) - e) / e);
+  }
+  CHECK(worst <= kExpUlps * std::numeric_limits<float>::epsilon() / 2);
+  CHECK(exp_nonpos(0.f) == 1.f);
+  CHECK(exp_nonpos(-0.f) == 1.f);
+  for (float x : {-87.4f, -104.f, -1e30f, -std::numeric_limits<float>::infinity()}) CHECK(exp_nonpos(x) == 0.f);
 }
 
 TEST_CASE("gaussian kernels: results do not depend on the thread count") {

@@ -2,13 +2,14 @@
 // heatmap read-out (spec 2.3). Same signatures and buffer shapes as kernels/reference/gaussian.hpp.
 //
 // Both ops are separable, so no kernel evaluates anything per cell beyond one or two FMAs:
-// - render forward: 3g scalar exps per item, then each row out[i,j,:] = (alpha ex[i] ey[j]) * ez[:],
+// - render forward: 3g exps per item (exp_nonpos, vectorized), then each row
+//   out[i,j,:] = (alpha ex[i] ey[j]) * ez[:],
 //   one vector multiply and store per kLanes cells;
 // - render backward: one pass over dout that accumulates, per item,
 //     D_i[l] = sum_j ey[j] dout[i,j,l]   (row vectors in registers, reset per i)
 //     C_j[l] = sum_i ex[i] dout[i,j,l]   (a g x g buffer in L1)
-//   and then contracts them with the factors: P0[i] = <D_i, ez>, P1[j] = <C_j, ez>, P2 = sum_j ey[j] C_j,
-//   dalpha = sum_i ex[i] P0[i], dmu_0 = alpha sum_i ex'[i] P0[i], dmu_1 = alpha sum_j ey'[j] P1[j],
+//   and then contracts them with the factors: P0[i] = <D_i, ez>, P2 = sum_j ey[j] C_j, Q = sum_j ey'[j] C_j,
+//   dalpha = sum_i ex[i] P0[i], dmu_0 = alpha sum_i ex'[i] P0[i], dmu_1 = alpha <Q, ez>,
 //   dmu_2 = alpha <P2, ez'>;
 // - read-out forward: the same pass with plain sums gives the three marginals;
 // - read-out backward: dm[i,j,l] += h0[i] + h1[j] + h2[l], one vector add per kLanes cells.
@@ -25,6 +26,9 @@
 //   (it may alias), which cost 3x on the render's store loop.
 #pragma once
 #include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
 #include <type_traits>
 #include <vector>
 
@@ -55,14 +59,51 @@ inline std::vector<float> coords(index_t g, index_t gp) {
   for (index_t i = 0; i < g; ++i) c[std::size_t(i)] = reference::grid_coord<float>(i, g);
   return c;
 }
-// reference::gaussian_factors with the coordinates precomputed (the same float operations).
+// exp(x) for x <= 0 in plain, branch-free float code that the compiler vectorizes (the SIMD vocabulary
+// has no exp; a libm call per factor was a third of the render's time at g = 16). Cody-Waite reduction
+// x = n ln2 + r, |r| <= ln2/2, and Cephes' degree-6 polynomial for e^r: within 2 ulp of expf for
+// x >= -87.3, exactly 1 at x = 0; results below FLT_MIN (x < -87.3) flush to 0 instead of denormals.
+// n = round(x / ln2) comes from t = x / ln2 + 1.5 2^23, whose ulp is 1: the addition rounds, t's low bits
+// hold n, and t - 1.5 2^23 is n exactly. (Under GCC's default -ftrapping-math neither std::floor nor an
+// int<->float conversion after the clamp's select vectorizes; -ffast-math would fold t - 1.5 2^23 back
+// to x / ln2, so that build uses std::floor, which it does vectorize.)
+inline float exp_nonpos(float x) {
+  const float xc = x > -87.3f ? x : -87.3f;
+#ifdef __FAST_MATH__
+  const float n = std::floor(xc * 1.44269504088896341f + 0.5f);
+  const std::int32_t ni = std::int32_t(n);
+#else
+  constexpr float kShift = 12582912.f;  // 1.5 * 2^23
+  std::int32_t shift_bits, tb;
+  std::memcpy(&shift_bits, &kShift, sizeof shift_bits);
+  const float t = xc * 1.44269504088896341f + kShift;
+  std::memcpy(&tb, &t, sizeof tb);
+  const std::int32_t ni = tb - shift_bits;  // in [-126, 0]
+  const float n = t - kShift;
+#endif
+  const float r = (xc - n * 0.693359375f) + n * 2.12194440e-4f;
+  float p = 1.9875691500e-4f;
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  const float er = p * r * r + r + 1.f;
+  // 2^n as bits, 0 below the range: an integer select, so the loop stays branch-free.
+  const std::int32_t bits = x < -87.3f ? 0 : (ni + 127) << 23;
+  float scale;
+  std::memcpy(&scale, &bits, sizeof scale);
+  return er * scale;
+}
+// reference::gaussian_factors with the coordinates precomputed and exp_nonpos for std::exp.
 inline void factors(float* f, float* df, const float* c, float m, float s, index_t g) {
   const float inv2s2 = 1.f / (2.f * s * s), invs2 = 1.f / (s * s);
   for (index_t i = 0; i < g; ++i) {
     const float d = c[i] - m;
-    f[i] = std::exp(-d * d * inv2s2);
-    if (df) df[i] = f[i] * d * invs2;
+    f[i] = exp_nonpos(-d * d * inv2s2);
   }
+  if (df)
+    for (index_t i = 0; i < g; ++i) df[i] = f[i] * (c[i] - m) * invs2;
 }
 // Calls f(std::integral_constant<int, NV>) with NV = g / kLanes when that is 1, 2 or 4 and
 // g % kLanes == 0, else NV = 0 (the generic path).
@@ -231,28 +272,35 @@ inline void gaussian_render_backward(float* dmu, float* dalpha, const float* dou
   detail_gauss::dispatch_nv(g, [=](auto nv) {
     constexpr int NV = decltype(nv)::value;
     parallel_for(0, s.items, detail_gauss::grain(g), [=](index_t b, index_t e) {
-      std::vector<float> buf(std::size_t(7 * gp + g * gp + g), 0.f);
+      std::vector<float> buf(std::size_t(6 * gp + g * gp + g), 0.f);
       float *ex = buf.data(), *ey = ex + gp, *ez = ey + gp, *dex = ez + gp, *dey = dex + gp, *dez = dey + gp;
-      float *P2 = dez + gp, *C = P2 + gp, *P0 = C + g * gp;
+      float *C = dez + gp, *P0 = C + g * gp;
       for (index_t it = b; it < e; ++it) {
         detail_gauss::factors(ex, dex, c, mu[3 * it + 0], sigma, g);
         detail_gauss::factors(ey, dey, c, mu[3 * it + 1], sigma, g);
         detail_gauss::factors(ez, dez, c, mu[3 * it + 2], sigma, g);
         std::fill(C, C + g * gp, 0.f);
         detail_gauss::contract_item<NV>(P0, C, dout + it * cells, ex, ey, ez, g, gp);
-        float ga = 0, g0 = 0, g1 = 0;
+        float ga = 0, g0 = 0;
         for (index_t i = 0; i < g; ++i) {
           ga += ex[i] * P0[i];
           g0 += dex[i] * P0[i];
         }
-        std::fill(P2, P2 + gp, 0.f);
-        for (index_t j = 0; j < g; ++j) {
-          const float* Cj = C + j * gp;
-          g1 += dey[j] * detail_gauss::dot_padded(Cj, ez, gp);
-          const VecF wy = set1(ey[j]);
-          for (index_t l = 0; l < gp; l += kLanes) storeu(P2 + l, fma(wy, loadu(Cj + l), loadu(P2 + l)));
+        // P2 = sum_j ey[j] C_j and Q = sum_j ey'[j] C_j, so that dmu_1 / alpha = <Q, ez> and
+        // dmu_2 / alpha = <P2, ez'>. The sums over j run in registers (l outer): accumulated in memory,
+        // every j would wait for the previous store to forward.
+        VecF a1 = zero(), a2 = zero();
+        for (index_t l = 0; l < gp; l += kLanes) {
+          VecF p2 = zero(), q = zero();
+          for (index_t j = 0; j < g; ++j) {
+            const VecF cj = loadu(C + j * gp + l);
+            p2 = fma(set1(ey[j]), cj, p2);
+            q = fma(set1(dey[j]), cj, q);
+          }
+          a1 = fma(q, loadu(ez + l), a1);
+          a2 = fma(p2, loadu(dez + l), a2);
         }
-        const float g2 = detail_gauss::dot_padded(P2, dez, gp);
+        const float g1 = hsum(a1), g2 = hsum(a2);
         if (dalpha) dalpha[it] += ga;
         if (dmu) {
           dmu[3 * it + 0] += alpha[it] * g0;
@@ -280,16 +328,16 @@ inline void heatmap_readout_forward(float* mu, float* intensity, float* S, const
       for (index_t it = b; it < e; ++it) {
         std::fill(C, C + g * gp, 0.f);
         detail_gauss::contract_item<NV>(M0, C, m + it * cells, w1, w1, ones, g, gp);
-        std::fill(M2, M2 + gp, 0.f);
-        for (index_t j = 0; j < g; ++j) {
+        for (index_t j = 0; j < g; ++j) {  // M1[j] = sum of row C_j (independent per j)
           const float* Cj = C + j * gp;
-          VecF acc = zero();
-          for (index_t l = 0; l < gp; l += kLanes) {
-            const VecF cj = loadu(Cj + l);
-            acc = add(acc, cj);
-            storeu(M2 + l, add(cj, loadu(M2 + l)));
-          }
+          VecF acc = loadu(Cj);
+          for (index_t l = kLanes; l < gp; l += kLanes) acc = add(acc, loadu(Cj + l));
           M1[j] = hsum(acc);
+        }
+        for (index_t l = 0; l < gp; l += kLanes) {  // M2 = sum_j C_j, in registers (l outer)
+          VecF acc = zero();
+          for (index_t j = 0; j < g; ++j) acc = add(acc, loadu(C + j * gp + l));
+          storeu(M2 + l, acc);
         }
         float total = 0;
         for (index_t i = 0; i < g; ++i) total += M0[i];
