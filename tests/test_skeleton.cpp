@@ -1,8 +1,12 @@
 // Skeleton extraction (spec §4) on hand-built affinities, the guards, random invariants, prune_dim,
 // affinity_from_logits.
+#include <marionette/io/skeleton_json.hpp>
 #include <marionette/model/skeleton.hpp>
 
+#include <filesystem>
+#include <fstream>
 #include <set>
+#include <unistd.h>
 
 #include "testing.hpp"
 
@@ -410,4 +414,117 @@ TEST_CASE("skeleton: parity with a transliteration of the authors' process_affin
     CHECK(rep.cycles_broken == g.cycles_broken);
     check_skeleton(s);
   }
+}
+
+// ------------------------------------------------------------------------------------------------------
+// io/skeleton_json.hpp
+
+namespace {
+
+SkeletonFile sample_file() {
+  Rng rng(42);
+  const int K = 9;
+  const Skeleton s = extract_skeleton(affinity_from_logits(Tensor<double>::normal(Shape{2, K, K - 1}, rng)));
+  std::vector<double> alpha(K);
+  for (double& a : alpha) a = rng.uniform();
+  alpha[s.root] = 0.9;
+  const PrunedSkeleton p = prune_dim(s, alpha);
+  SkeletonFile f;
+  f.skeleton = p.skeleton;
+  f.kept = p.kept;
+  for (int k : p.kept) f.mean_intensity.push_back(alpha[k]);
+  const Tensor<double> rest = Tensor<double>::normal(Shape{index_t(p.kept.size()), 3}, rng);
+  f.rest_offsets = rest_offsets_from_positions(f.skeleton, rest);
+  return f;
+}
+
+std::filesystem::path fresh_dir(const std::string& name) {
+  const auto d = std::filesystem::temp_directory_path() / ("marionette_" + name + "_" + std::to_string(::getpid()));
+  std::filesystem::remove_all(d);
+  std::filesystem::create_directories(d);
+  return d;
+}
+
+// The error message of parsing `text` after replacing the field `key` of a valid file by `value`
+// (a JSON literal, or "" to delete the field).
+std::string edited_error(const std::string& key, const std::string& value) {
+  nlohmann::json j = nlohmann::json::parse(skeleton_to_json_string(sample_file()));
+  if (value.empty())
+    j.erase(key);
+  else
+    j[key] = nlohmann::json::parse(value);
+  return error_message([&] { skeleton_from_json_string(j.dump(), "edited.json"); });
+}
+
+}  // namespace
+
+TEST_CASE("skeleton_json: write then read gives back every field exactly") {
+  const auto dir = fresh_dir("skeleton_json");
+  const std::string path = (dir / "skeleton.json").string();
+  const SkeletonFile f = sample_file();
+  write_skeleton_json(path, f);
+  const SkeletonFile g = read_skeleton_json(path);
+  CHECK(g.skeleton.root == f.skeleton.root);
+  CHECK(g.skeleton.parents == f.skeleton.parents);
+  CHECK(g.skeleton.order == f.skeleton.order);
+  CHECK(g.skeleton.names == f.skeleton.names);
+  CHECK(g.mean_intensity == f.mean_intensity);  // bit-exact doubles
+  CHECK(g.rest_offsets == f.rest_offsets);
+  CHECK(g.kept == f.kept);
+  // The root's rest offset is its own position; the others are relative to the parent.
+  CHECK(f.skeleton.parents[f.skeleton.root] == -1);
+  const nlohmann::json j = nlohmann::json::parse(skeleton_to_json_string(f));
+  CHECK(j["format"] == "marionette-skeleton");
+  CHECK(j["version"] == 1);
+  CHECK(j["parents"][f.skeleton.root] == -1);
+  const auto files = std::distance(std::filesystem::directory_iterator(dir), std::filesystem::directory_iterator());
+  CHECK(files == 1);  // no temp file left behind
+  std::filesystem::remove_all(dir);
+}
+
+TEST_CASE("skeleton_json: errors name the file and the field") {
+  CHECK(edited_error("parents", "").find("read_skeleton_json: edited.json: missing field 'parents'") !=
+        std::string::npos);
+  CHECK(edited_error("format", "\"bvh\"").find("field 'format': expected \"marionette-skeleton\"") !=
+        std::string::npos);
+  CHECK(edited_error("version", "2").find("field 'version': unsupported version 2") != std::string::npos);
+  CHECK(edited_error("version", "\"1\"").find("field 'version': expected an integer, got string") !=
+        std::string::npos);
+  CHECK(edited_error("names", "[\"a\"]").find("field 'names': expected") != std::string::npos);
+  CHECK(edited_error("names", "[\"a\"]").find("entries (one per joint), got 1") != std::string::npos);
+  CHECK(edited_error("mean_intensity", "3").find("field 'mean_intensity': expected an array, got number") !=
+        std::string::npos);
+  CHECK(edited_error("root", "99").find("field 'root': 99 out of range") != std::string::npos);
+  CHECK(edited_error("rest_offsets", "[[1, 2]]").find("field 'rest_offsets'") != std::string::npos);
+  {
+    nlohmann::json j = nlohmann::json::parse(skeleton_to_json_string(sample_file()));
+    j["kept"] = std::vector<int>(j["kept"].size(), 0);
+    CHECK(error_message([&] { skeleton_from_json_string(j.dump(), "kept.json"); })
+              .find("read_skeleton_json: kept.json: kept[1] = 0 is negative or repeated") != std::string::npos);
+  }
+  {
+    // A two-cycle in the parents (and an order that cannot put parents first).
+    nlohmann::json j = nlohmann::json::parse(skeleton_to_json_string(sample_file()));
+    const int root = j["root"];
+    std::vector<int> others;
+    for (int k = 0; k < int(j["parents"].size()); ++k)
+      if (k != root) others.push_back(k);
+    REQUIRE(others.size() >= 2);
+    const int a = others[0], b = others[1];
+    j["parents"][a] = b;
+    j["parents"][b] = a;
+    const std::string msg = error_message([&] { skeleton_from_json_string(j.dump(), "cycle.json"); });
+    CHECK(msg.find("read_skeleton_json: cycle.json") != std::string::npos);
+    CHECK(msg.find("cycle") != std::string::npos);
+  }
+  CHECK(error_message([] { skeleton_from_json_string("{\"format\": ", "broken.json"); })
+            .find("read_skeleton_json: broken.json: not valid JSON") != std::string::npos);
+  CHECK(error_message([] { skeleton_from_json_string("[1, 2]", "list.json"); })
+            .find("list.json: the top level must be an object") != std::string::npos);
+  CHECK(error_message([] { read_skeleton_json("/nonexistent/skeleton.json"); })
+            .find("read_skeleton_json: /nonexistent/skeleton.json: cannot open") != std::string::npos);
+  SkeletonFile bad = sample_file();
+  bad.kept.pop_back();
+  CHECK(error_message([&] { write_skeleton_json("/tmp/never_written.json", bad); })
+            .find("write_skeleton_json: kept has") != std::string::npos);
 }
