@@ -17,6 +17,7 @@
 #include <vector>
 
 #include "../../core/parallel.hpp"
+#include "../../core/tensor.hpp"
 #include "../reference/gru.hpp"
 
 namespace marionette::kernels::cpu {
@@ -30,6 +31,34 @@ using Map = Eigen::Map<RowMat>;
 using Stride = Eigen::OuterStride<>;
 using CStrided = Eigen::Map<const RowMat, 0, Stride>;
 using Strided = Eigen::Map<RowMat, 0, Stride>;
+
+// C (m x n) = A (m x k) B (k x n), or += if accumulate, cut into pieces whose packed panels (m x k and
+// k x n per Eigen call) stay within Eigen's 128 KiB stack allocation. Larger panels are malloc'ed per
+// call, and glibc hands such blocks back to the system on free, so every step would page-fault them in
+// again (~10 us per 4 KiB page here, PERF.md): that made batch 32 ten times slower than batch 16.
+template <class DC, class DA, class DB>
+void product(DC&& C, const DA& A, const DB& B, bool accumulate) {
+  constexpr index_t kPanel = 16384;  // floats per packed panel (64 KiB)
+  const index_t m = A.rows(), k = A.cols(), n = B.cols();
+  if (m == 1 || k == 0) {  // a row vector: Eigen's matrix-vector path packs nothing
+    if (accumulate) C.noalias() += A * B;
+    else C.noalias() = A * B;
+    return;
+  }
+  const index_t kb = std::min<index_t>(k, 128), mb = std::max<index_t>(1, kPanel / kb), nb = mb;
+  for (index_t i0 = 0; i0 < m; i0 += mb) {
+    const index_t mi = std::min(mb, m - i0);
+    for (index_t j0 = 0; j0 < n; j0 += nb) {
+      const index_t nj = std::min(nb, n - j0);
+      for (index_t p0 = 0; p0 < k; p0 += kb) {
+        const index_t kp = std::min(kb, k - p0);
+        auto c = C.block(i0, j0, mi, nj);
+        if (accumulate || p0 > 0) c.noalias() += A.block(i0, p0, mi, kp) * B.block(p0, j0, kp, nj);
+        else c.noalias() = A.block(i0, p0, mi, kp) * B.block(p0, j0, kp, nj);
+      }
+    }
+  }
+}
 
 // Hidden units per chunk: at least this many, so small problems stay on one thread.
 inline index_t hidden_grain(const GruShape& s) {
@@ -53,10 +82,13 @@ inline void gru_cell_forward(float* h_new, float* saved, const float* x, const f
   const CMap X(x, B, I), Hm(h, B, H), Wih(w_ih, 3 * H, I), Whh(w_hh, 3 * H, H);
   parallel_for(0, H, hidden_grain(s), [&](index_t j0, index_t j1) {
     const index_t nj = j1 - j0;
-    RowMat gi(B, 3 * nj), gh(B, 3 * nj);  // columns [g * nj, (g + 1) * nj): gate g of this chunk's units
+    // Scratch from the caching allocator (a malloc'ed block this size would be page-faulted in per step).
+    // Columns [g * nj, (g + 1) * nj) of gi, gh: gate g of this chunk's units.
+    Tensor<float> scratch(Shape{2, B, 3 * nj});
+    Map gi(scratch.data(), B, 3 * nj), gh(scratch.data() + B * 3 * nj, B, 3 * nj);
     for (index_t g = 0; g < 3; ++g) {
-      gi.middleCols(g * nj, nj).noalias() = X * Wih.middleRows(g * H + j0, nj).transpose();
-      gh.middleCols(g * nj, nj).noalias() = Hm * Whh.middleRows(g * H + j0, nj).transpose();
+      product(gi.middleCols(g * nj, nj), X, Wih.middleRows(g * H + j0, nj).transpose(), false);
+      product(gh.middleCols(g * nj, nj), Hm, Whh.middleRows(g * H + j0, nj).transpose(), false);
     }
     for (index_t b = 0; b < B; ++b) {
       const float* pi = gi.data() + b * 3 * nj;
@@ -100,10 +132,11 @@ inline void gru_cell_backward(float* dx, float* dh, float* dw_ih, float* dw_hh, 
   const index_t grain = hidden_grain(s);
   const int chunks = parallel_chunks(H, grain);
   // Per-chunk partial products for dx and dh, summed in chunk order below.
-  std::vector<float> part_dx(dx ? std::size_t(chunks * B * I) : 0), part_dh(dh ? std::size_t(chunks * B * H) : 0);
+  Tensor<float> part_dx(Shape{dx ? chunks : 0, B, I}), part_dh(Shape{dh ? chunks : 0, B, H});
   parallel_for_chunks(0, H, grain, [&](index_t j0, index_t j1, int chunk) {
     const index_t nj = j1 - j0;
-    RowMat dgi(B, 3 * nj), dgh(B, 3 * nj);
+    Tensor<float> scratch(Shape{2, B, 3 * nj});
+    Map dgi(scratch.data(), B, 3 * nj), dgh(scratch.data() + B * 3 * nj, B, 3 * nj);
     for (index_t b = 0; b < B; ++b) {
       float* gi = dgi.data() + b * 3 * nj;
       float* gh = dgh.data() + b * 3 * nj;
@@ -123,20 +156,18 @@ inline void gru_cell_backward(float* dx, float* dh, float* dw_ih, float* dw_hh, 
       const auto dgi_g = dgi.middleCols(g * nj, nj);
       const auto dgh_g = dgh.middleCols(g * nj, nj);
       const index_t row0 = g * H + j0;
-      if (dw_ih) Map(dw_ih + row0 * I, nj, I).noalias() += dgi_g.transpose() * X;
-      if (dw_hh) Map(dw_hh + row0 * H, nj, H).noalias() += dgh_g.transpose() * Hm;
+      if (dw_ih) product(Map(dw_ih + row0 * I, nj, I), dgi_g.transpose(), X, true);
+      if (dw_hh) product(Map(dw_hh + row0 * H, nj, H), dgh_g.transpose(), Hm, true);
       if (db_ih) Eigen::Map<Eigen::RowVectorXf>(db_ih + row0, nj) += dgi_g.colwise().sum();
       if (db_hh) Eigen::Map<Eigen::RowVectorXf>(db_hh + row0, nj) += dgh_g.colwise().sum();
     }
     if (dx) {
       Map pdx(part_dx.data() + std::size_t(chunk) * B * I, B, I);
-      pdx.noalias() = dgi.middleCols(0, nj) * Wih.middleRows(j0, nj);
-      for (index_t g = 1; g < 3; ++g) pdx.noalias() += dgi.middleCols(g * nj, nj) * Wih.middleRows(g * H + j0, nj);
+      for (index_t g = 0; g < 3; ++g) product(pdx, dgi.middleCols(g * nj, nj), Wih.middleRows(g * H + j0, nj), g > 0);
     }
     if (dh) {
       Map pdh(part_dh.data() + std::size_t(chunk) * B * H, B, H);
-      pdh.noalias() = dgh.middleCols(0, nj) * Whh.middleRows(j0, nj);
-      for (index_t g = 1; g < 3; ++g) pdh.noalias() += dgh.middleCols(g * nj, nj) * Whh.middleRows(g * H + j0, nj);
+      for (index_t g = 0; g < 3; ++g) product(pdh, dgh.middleCols(g * nj, nj), Whh.middleRows(g * H + j0, nj), g > 0);
       // The direct path h' = ... + z h, for this chunk's units (disjoint from other chunks' units).
       Strided pd(part_dh.data() + std::size_t(chunk) * B * H + j0, B, nj, Stride(H));
       pd += (CStrided(dh_new + j0, B, nj, Stride(H)).array() * CStrided(z + j0, B, nj, Stride(H)).array()).matrix();
