@@ -105,9 +105,7 @@ inline void gemm(bool trans_a, bool trans_b, index_t M, index_t N, index_t K, co
     gemm_serial(trans_a, trans_b, M, N, K, A, lda, B, ldb, accumulate, C, ldc);
     return;
   }
-  // Tiles of kTile along the longer side of C; narrower ones if that would leave a thread idle, so
-  // that every product of two or more rows or columns really runs inside our parallel region (Eigen
-  // then stays single-threaded).
+  // Tiles of kTile along the longer side of C; narrower ones if kTile would leave a thread idle.
   const bool by_cols = N >= M;
   const index_t len = by_cols ? N : M;
   index_t unit = kTile;
