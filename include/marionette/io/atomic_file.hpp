@@ -5,7 +5,9 @@
 // The bytes go to a temp file next to the target (same directory, hence the same filesystem), which is
 // then rename()d over the target in one step. On any failure the temp file is removed and a
 // marionette::Error names the caller (`who`), the path and the system error.
-// (io/npy.hpp has the same mechanism inside its detail namespace with write_npy's messages.)
+// The same mechanism also exists inside io/npy.hpp (detail::write_file_atomically, write_npy's messages),
+// io/sequence.hpp (io_detail::write_file_atomic) and io/checkpoint.hpp; this header is the standalone
+// one (no format readers pulled in), so that viz/ can use it, and those copies could include it instead.
 #pragma once
 #include <unistd.h>
 
