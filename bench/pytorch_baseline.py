@@ -2,15 +2,17 @@
 """PyTorch's times for the cases of bench/cases.json, measured at its best on this machine.
 
     LD_PRELOAD="/usr/lib/x86_64-linux-gnu/libjemalloc.so.2 /usr/lib/x86_64-linux-gnu/openblas-openmp/libblas.so.3" \\
-        /usr/bin/python3 bench/pytorch_baseline.py --threads 2 --out torch.json
+    MALLOC_CONF=dirty_decay_ms:-1,muzzy_decay_ms:-1 /usr/bin/python3 bench/pytorch_baseline.py --threads 2 --out torch.json
 
 (bench/run.sh does exactly this.) Writes {case name: {"fwd_ms": ..., "fwdbwd_ms": ...}} to --out, which
 marionette_bench --torch reads to print speed ratios beside its own numbers.
 
 What "at its best" means here (shared/PERF.md section 2): torch.set_num_threads(N) (Debian's default is
 one thread), OpenBLAS rather than the reference BLAS (GRU and linear are 20-30x slower on netlib), jemalloc
-preloaded (glibc malloc makes big tensors 8-60x slower through page faults), NCDHW layout. The script
-sets the threads itself and prints which BLAS and allocator it actually got.
+preloaded (glibc malloc makes big tensors 8-60x slower through page faults) and told to keep freed memory
+(MALLOC_CONF=dirty_decay_ms:-1,muzzy_decay_ms:-1: by default Debian's jemalloc purges every free of 8 MiB or
+more at once, which costs the same page faults), NCDHW layout. The script sets the threads itself and
+prints which BLAS and allocator (with MALLOC_CONF) it actually got.
 
 Timing (the same rule as bench_common.hpp's time_ms): 2 warm-up calls, then at least 5 timed calls and
 more until ~0.3 s has been spent (at most 200), median. "fwd" is the forward with autograd recording
@@ -57,10 +59,17 @@ def describe_blas():
 
 
 def describe_allocator():
+    """(description, at_its_best). Debian's jemalloc 5.3 by default purges freed extents of 8 MiB and
+    more at once (its oversize arena has no decay), so every large tensor pays its page faults again;
+    MALLOC_CONF=dirty_decay_ms:-1,muzzy_decay_ms:-1 (bench/run.sh sets it) keeps them, which makes a
+    64 MiB elementwise op ~30x faster here. glibc malloc has the same problem above its 32 MiB mmap cap."""
     jemalloc = [p for p in mapped_libraries() if "jemalloc" in os.path.basename(p)]
-    if jemalloc:
-        return f"jemalloc ({jemalloc[0]})", True
-    return "glibc malloc (NOT jemalloc: big tensors pay page faults; launch through bench/run.sh)", False
+    conf = os.environ.get("MALLOC_CONF", "")
+    if not jemalloc:
+        return "glibc malloc (NOT jemalloc: big tensors pay page faults; launch through bench/run.sh)", False
+    keeps = "dirty_decay_ms:-1" in conf
+    note = "" if keeps else "; large frees are purged at once: set MALLOC_CONF=dirty_decay_ms:-1,muzzy_decay_ms:-1"
+    return f"jemalloc ({jemalloc[0]}, MALLOC_CONF='{conf}'{note})", keeps
 
 
 # ---- timing --------------------------------------------------------------------------------------
@@ -158,9 +167,12 @@ def build_gaussian_render(c):
 
     def forward():
         e = torch.exp(-(xs.view(1, 1, 1, g) - mu.unsqueeze(-1)) ** 2 * inv)  # (N, K, 3, g)
-        gx, gy, gz = e[:, :, 0], e[:, :, 1], e[:, :, 2]
-        return (alpha[:, :, None, None, None] * gx[:, :, :, None, None] * gy[:, :, None, :, None]
-                * gz[:, :, None, None, :])
+        # (alpha gx) (N,K,g) times the outer product gy gz (N,K,g,g): of the orders tried this is the
+        # fastest here, forward and backward (the reductions of the broadcast backward run over
+        # contiguous g*g planes instead of 16-float rows).
+        ax = alpha.unsqueeze(-1) * e[:, :, 0]
+        yz = e[:, :, 1].unsqueeze(-1) * e[:, :, 2].unsqueeze(-2)
+        return ax[:, :, :, None, None] * yz[:, :, None, :, :]
 
     return forward, [mu, alpha], [], 0.0
 

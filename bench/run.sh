@@ -8,7 +8,8 @@ usage() {
 usage: bench/run.sh [options]
 
 Builds marionette_bench (Release, -march=native), runs bench/pytorch_baseline.py on the cases of
-bench/cases.json with PyTorch at its best (torch.set_num_threads, jemalloc and OpenBLAS preloaded),
+bench/cases.json with PyTorch at its best (torch.set_num_threads, jemalloc and OpenBLAS preloaded,
+jemalloc told to keep freed memory),
 then runs marionette_bench on the same cases and prints one table with the speed ratios
 (xTorch > 1 means marionette is faster). Both run in the same invocation, back to back, because
 this machine is shared and noisy: compare ratios from one run, not numbers across runs.
@@ -25,7 +26,8 @@ options:
   --jobs N          build parallelism (default: 1; the machine is shared)
   -h, --help        this text
 
-environment: PYTHON (default /usr/bin/python3, the interpreter that has Debian's python3-torch)
+environment: PYTHON (default /usr/bin/python3, the interpreter that has Debian's python3-torch);
+             MALLOC_CONF for PyTorch's jemalloc (default dirty_decay_ms:-1,muzzy_decay_ms:-1)
 EOF
 }
 
@@ -93,8 +95,11 @@ if [[ $run_torch -eq 1 ]]; then
       echo "run.sh: warning: $jemalloc missing (apt-get install libjemalloc2): PyTorch will pay page faults" >&2; fi
     if [[ -f "$openblas" ]]; then preload+=("$openblas"); else
       echo "run.sh: warning: $openblas missing (apt-get install libopenblas0-openmp): GRU will be slow" >&2; fi
-    echo "== PyTorch baseline ($python, $threads threads, LD_PRELOAD=${preload[*]:-none})"
-    LD_PRELOAD="${preload[*]:-}" "$python" "$root/bench/pytorch_baseline.py" --threads "$threads" \
+    # Debian's jemalloc purges frees of >= 8 MiB at once (page faults again on the next allocation);
+    # never decaying keeps them, as PyTorch's own caching would. A MALLOC_CONF from the caller wins.
+    malloc_conf="${MALLOC_CONF:-dirty_decay_ms:-1,muzzy_decay_ms:-1}"
+    echo "== PyTorch baseline ($python, $threads threads, LD_PRELOAD=${preload[*]:-none}, MALLOC_CONF=$malloc_conf)"
+    MALLOC_CONF="$malloc_conf" LD_PRELOAD="${preload[*]:-}" "$python" "$root/bench/pytorch_baseline.py" --threads "$threads" \
       --out "$torch_json" "${only_args[@]}"
     torch_args=(--torch "$torch_json")
   else

@@ -9,31 +9,14 @@
 // MESSAGE), so a run shows how close each tensor is, not only whether it passed.
 #include <cmath>
 #include <functional>
-#include <map>
 #include <sstream>
 #include <marionette/io/npy.hpp>
-#include <marionette/ops/norm.hpp>
-// Ops still being written elsewhere: their cases compile in once their header lands.
-#if __has_include(<marionette/ops/conv3d.hpp>)
 #include <marionette/ops/conv3d.hpp>
-#define PARITY_HAVE_CONV3D 1
-#endif
-#if __has_include(<marionette/ops/gru.hpp>)
 #include <marionette/ops/gru.hpp>
-#define PARITY_HAVE_GRU 1
-#endif
-#if __has_include(<marionette/ops/linalg.hpp>)
 #include <marionette/ops/linalg.hpp>
-#define PARITY_HAVE_LINALG 1
-#endif
-#if __has_include(<marionette/ops/loss.hpp>)
 #include <marionette/ops/loss.hpp>
-#define PARITY_HAVE_LOSS 1
-#endif
-#if __has_include(<marionette/ops/upsample.hpp>)
+#include <marionette/ops/norm.hpp>
 #include <marionette/ops/upsample.hpp>
-#define PARITY_HAVE_UPSAMPLE 1
-#endif
 #include <string>
 #include <vector>
 
@@ -49,13 +32,13 @@ struct Tol {
   double dbl, flt;
 };
 namespace tol {
-constexpr Tol kConv3d{1e-12, 2e-5};
-constexpr Tol kConvTranspose3d{1e-12, 2e-5};
-constexpr Tol kGroupNorm{1e-12, 2e-5};
-constexpr Tol kUpsample{1e-13, 2e-6};
-constexpr Tol kGru{1e-13, 5e-6};
-constexpr Tol kLinear{1e-13, 2e-6};
-constexpr Tol kBce{1e-12, 1e-5};
+constexpr Tol kConv3d{1e-12, 1e-5};
+constexpr Tol kConvTranspose3d{1e-12, 1e-5};
+constexpr Tol kGroupNorm{1e-12, 5e-6};
+constexpr Tol kUpsample{1e-13, 1e-6};
+constexpr Tol kGru{1e-13, 2e-6};
+constexpr Tol kLinear{1e-13, 1e-6};
+constexpr Tol kBce{1e-13, 1e-6};
 // BCE's gradient at a confident miss (p = 0, t = 1 or p = 1, t = 0) is (p - t) / 1e-12 / numel, relative
 // to its own size. PyTorch's 1e-12 floor is a float constant (9.9999998e-13), so a double 1e-12 differs
 // from it by 4e-9 relative.
@@ -132,7 +115,6 @@ void run_case(const Golden& g, const std::vector<std::string>& names,
 
 }  // namespace
 
-#ifdef PARITY_HAVE_CONV3D
 TEST_CASE_TEMPLATE("parity: conv3d against torch.nn.functional.conv3d", T, double, float) {
   for (const char* name : {"conv3d_k3_p1_s1", "conv3d_k2_p0_s2", "conv3d_k5_p2_s1", "conv3d_k3_p1_s2",
                            "conv3d_k3_p0_s1_nobias"}) {
@@ -152,9 +134,7 @@ TEST_CASE_TEMPLATE("parity: conv3d against torch.nn.functional.conv3d", T, doubl
     }
   }
 }
-#endif
 
-#ifdef PARITY_HAVE_CONV3D
 TEST_CASE_TEMPLATE("parity: conv_transpose3d against torch.nn.functional.conv_transpose3d", T, double, float) {
   for (const char* name : {"conv_transpose3d_k2_s2", "conv_transpose3d_k3_s2_p1_op1"}) {
     SUBCASE(name) {
@@ -170,7 +150,6 @@ TEST_CASE_TEMPLATE("parity: conv_transpose3d against torch.nn.functional.conv_tr
     }
   }
 }
-#endif
 
 TEST_CASE_TEMPLATE("parity: group_norm against torch.nn.functional.group_norm", T, double, float) {
   for (const char* name : {"group_norm_g2", "group_norm_gC"}) {
@@ -184,7 +163,6 @@ TEST_CASE_TEMPLATE("parity: group_norm against torch.nn.functional.group_norm", 
   }
 }
 
-#ifdef PARITY_HAVE_UPSAMPLE
 TEST_CASE_TEMPLATE("parity: upsample_trilinear2x against F.interpolate(trilinear, align_corners=False)", T, double,
                    float) {
   for (const char* name : {"upsample_trilinear2x", "upsample_trilinear2x_thin"}) {
@@ -194,23 +172,17 @@ TEST_CASE_TEMPLATE("parity: upsample_trilinear2x against F.interpolate(trilinear
     }
   }
 }
-#endif
 
-#ifdef PARITY_HAVE_GRU
 TEST_CASE_TEMPLATE("parity: gru_cell against torch.nn.GRUCell", T, double, float) {
   run_case<T>(Golden{"gru_cell"}, {"x", "h", "w_ih", "w_hh", "b_ih", "b_hh"},
               [](const std::vector<Var<T>>& v) { return gru_cell(v[0], v[1], v[2], v[3], v[4], v[5]); }, tol::kGru);
 }
-#endif
 
-#ifdef PARITY_HAVE_LINALG
 TEST_CASE_TEMPLATE("parity: linear against torch.nn.functional.linear", T, double, float) {
   run_case<T>(Golden{"linear"}, {"x", "w", "b"},
               [](const std::vector<Var<T>>& v) { return linear(v[0], v[1], v[2]); }, tol::kLinear);
 }
-#endif
 
-#ifdef PARITY_HAVE_LOSS
 TEST_CASE_TEMPLATE("parity: bce against torch.nn.functional.binary_cross_entropy", T, double, float) {
   SUBCASE("bce: soft and 0/1 targets; gradients of pred (and of target, if marionette computes it)") {
     const Golden g{"bce"};
@@ -248,5 +220,4 @@ TEST_CASE_TEMPLATE("parity: bce against torch.nn.functional.binary_cross_entropy
     compare(g, "dpred", pred.grad(), tol::kBce, &ordinary);
   }
 }
-#endif
 
