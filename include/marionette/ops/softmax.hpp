@@ -10,8 +10,7 @@
 #include <vector>
 
 #include "../autograd/tape.hpp"
-#include "../core/parallel.hpp"
-#include "shape.hpp"
+#include "shape.hpp"  // outer_n_inner, op_axis, for_rows
 
 namespace marionette {
 
@@ -57,8 +56,7 @@ Var<T> softmax(const Var<T>& x, int axis) {
   {
     const T* xd = x.value().data();
     T* yd = out.data();
-    const index_t grain = std::max<index_t>(1, 16384 / std::max<index_t>(1, n * inner));
-    parallel_for(0, outer, grain, [&](index_t b, index_t e) {
+    detail::for_rows(outer, n * inner, [&](index_t b, index_t e) {
       std::vector<T> tmp(std::size_t(2 * inner));
       for (index_t o = b; o < e; ++o) detail::softmax_rows(yd + o * n * inner, xd + o * n * inner, n, inner, tmp.data());
     });
@@ -67,8 +65,7 @@ Var<T> softmax(const Var<T>& x, int axis) {
   return make_result<T>(std::move(out), "softmax", {x}, [x, y, outer, n, inner](const Tensor<T>& dy) {
     T* dx = x.grad_buffer().data();
     const T *dyd = dy.data(), *yd = y.data();
-    const index_t grain = std::max<index_t>(1, 16384 / std::max<index_t>(1, n * inner));
-    parallel_for(0, outer, grain, [&](index_t b, index_t e) {
+    detail::for_rows(outer, n * inner, [&](index_t b, index_t e) {
       std::vector<T> tmp(static_cast<std::size_t>(inner));
       for (index_t o = b; o < e; ++o)
         detail::softmax_rows_backward(dx + o * n * inner, dyd + o * n * inner, yd + o * n * inner, n, inner, tmp.data());
