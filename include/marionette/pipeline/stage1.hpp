@@ -1,0 +1,378 @@
+// marionette/pipeline/stage1.hpp: training the skeleton module (stage 1, spec 6) and running it.
+//
+//   pipeline::Stage1Options opt;                         // CPU-fast detector, "panda" preset, T = 10
+//   pipeline::train_stage1({seq}, opt, "runs/arm");      // checkpoints runs/arm/checkpoint.ckpt
+//   auto m = pipeline::load_skeleton_model("runs/arm");
+//   Tensor<float> kp = pipeline::detect_keypoints(*m, seq);   // (L, K, 4) in the input's coordinates
+//
+// What the loop does per step (B clips of T frames): draw each clip as a random temporal crop
+// (spec 1.3, padding fixed), normalize it per clip (spec 1.4), voxelize (spec 1.5), run the detector
+// and decoder, add every stage-1 loss with the preset's weights (spec 6.1), backward, Adam.
+// Departures from the authors' code (spec 9.14), all switchable:
+//   * Adam is kept across epochs (reset_optimizer_each_epoch = true restores the code's behaviour);
+//   * gradient clipping, when asked for, really clips (the code's call had no effect);
+//   * the LR steps at fractions of the run (first_decay, second_decay) instead of epoch numbers.
+// Determinism and resume: the clips of sample i (= step * B + b) come from an Rng seeded by (seed, i),
+// and sequence order per epoch from (seed, epoch), so a run resumed from a checkpoint draws exactly the
+// clips the uninterrupted run would have drawn; the checkpoint holds the weights, Adam's moments and
+// the step. A NaN or Inf loss stops the run with a message; the last good checkpoint is left as it was.
+#pragma once
+#include <sys/stat.h>
+
+#include <cmath>
+#include <filesystem>
+#include <memory>
+#include <nlohmann/json.hpp>
+#include <string>
+#include <vector>
+
+#include "../core/progress.hpp"
+#include "../data/normalize.hpp"
+#include "../data/voxelize.hpp"
+#include "../io/checkpoint.hpp"
+#include "../io/sequence.hpp"
+#include "../model/affinity.hpp"
+#include "../model/keypoint_detector.hpp"
+#include "../model/losses.hpp"
+#include "../model/skeleton.hpp"
+#include "../optim/adam.hpp"
+#include "../optim/schedule.hpp"
+
+namespace marionette::pipeline {
+
+using json = nlohmann::json;
+
+// The trained state of stage 1: the detector and the global affinity parameter.
+template <class T>
+class SkeletonModel : public nn::Module<T> {
+ public:
+  model::DetectorConfig cfg;
+  model::KeypointDetector<T> detector;
+  model::Affinity<T> affinity;
+  SkeletonModel(Rng& rng, const model::DetectorConfig& c)
+      : nn::Module<T>("SkeletonModel"), cfg(c), detector(rng, c), affinity(c.keypoints) {
+    this->register_module("detector", detector);
+    this->register_module("affinity", affinity);
+  }
+};
+
+inline json detector_to_json(const model::DetectorConfig& c) {
+  return {{"name", c.name},
+          {"grid", c.grid},
+          {"keypoints", c.keypoints},
+          {"width", c.width},
+          {"context_width", c.context_width},
+          {"hg_widths", {c.hg_widths[0], c.hg_widths[1], c.hg_widths[2]}},
+          {"dec_adjust", c.dec_adjust},
+          {"dec_mid", c.dec_mid},
+          {"dec_out", c.dec_out},
+          {"sigma_g", c.sigma_g},
+          {"encoder", c.encoder}};
+}
+inline model::DetectorConfig detector_from_json(const json& j, const std::string& who) {
+  try {
+    model::DetectorConfig c;
+    c.name = j.at("name");
+    c.grid = j.at("grid");
+    c.keypoints = j.at("keypoints");
+    c.width = j.at("width");
+    c.context_width = j.at("context_width");
+    for (int i = 0; i < 3; ++i) c.hg_widths[i] = j.at("hg_widths").at(i);
+    c.dec_adjust = j.at("dec_adjust");
+    c.dec_mid = j.at("dec_mid");
+    c.dec_out = j.at("dec_out");
+    c.sigma_g = j.at("sigma_g");
+    c.encoder = j.at("encoder");
+    c.validate();
+    return c;
+  } catch (const json::exception& e) {
+    fail(who, ": bad detector config: ", e.what());
+  }
+}
+
+struct Stage1Options {
+  model::DetectorConfig detector = model::DetectorConfig::fast();
+  std::string preset = "panda";   // K, sigma_g and loss weights of spec 6.1 (applied by resolve())
+  model::LossWeights weights;     // filled from the preset by resolve()
+  int clip_len = 10;              // T of stage 1
+  int sample_rate = 1;
+  int batch = 1;                  // clips per step
+  long long steps = 1500;
+  double lr = 4e-4;
+  double first_decay = 0.3, second_decay = 0.7;  // LR/4 and LR/10 from these fractions of the run
+  bool reset_optimizer_each_epoch = false;
+  double clip_grad_norm = 0;      // 0 = off
+  long long checkpoint_every = 250;
+  long long stop_after = 0;       // > 0: stop (with a checkpoint) at this step, as if the run were killed
+  std::uint64_t seed = 0;
+  bool quiet = false;
+
+  // Applies the preset's K, sigma_g and weights to the detector config and the weights.
+  void resolve() {
+    model::Preset p = model::preset(preset);
+    detector.keypoints = p.keypoints;
+    detector.sigma_g = p.sigma_g;
+    weights = p.w;
+  }
+  json to_json() const {
+    return {{"stage", 1},
+            {"detector", detector_to_json(detector)},
+            {"preset", preset},
+            {"weights",
+             {weights.recon, weights.sparse, weights.sep, weights.vol, weights.local, weights.time, weights.complex,
+              weights.traj}},
+            {"clip_len", clip_len},
+            {"sample_rate", sample_rate},
+            {"batch", batch},
+            {"steps", steps},
+            {"lr", lr},
+            {"first_decay", first_decay},
+            {"second_decay", second_decay},
+            {"reset_optimizer_each_epoch", reset_optimizer_each_epoch},
+            {"clip_grad_norm", clip_grad_norm},
+            {"seed", seed}};
+  }
+};
+
+// One prepared clip: voxels (T, 1, G, G, G), the occupied voxel centres per frame in the linspace
+// frame (for L_vol), and the normalization that maps network coordinates back to the input's.
+struct PreparedClip {
+  Tensor<float> vox;
+  std::vector<Tensor<float>> points;
+  ClipNormalization norm;
+  std::vector<int> frames;
+};
+
+inline PreparedClip prepare_clip(const Sequence& seq, const std::vector<int>& frames, int G) {
+  PreparedClip c;
+  c.frames = frames;
+  Sequence clip = select_frames(seq, frames);
+  c.norm = ClipNormalization::fit(clip);
+  Sequence x = c.norm.to_normalized(clip);
+  c.vox = voxelize(x, G);
+  for (const VoxelCoords& occ : occupied_voxels(x, G)) {
+    Points p = voxel_centers(occ, G);
+    Tensor<float> t({index_t(p.rows()), 3});
+    std::copy(p.data(), p.data() + p.size(), t.data());
+    c.points.push_back(t);
+  }
+  return c;
+}
+
+// Network coordinates (the linspace frame of the G-grid, spec 1.5) -> the clip's normalized frame:
+// linspace value c is voxel index i = (c + 1)(G - 1)/2, whose bin centre is -1 + (i + 1/2)(2/G + 1e-5).
+inline double linspace_to_normalized(double c, int G) {
+  const double i = (c + 1.0) * (G - 1) / 2.0;
+  return -1.0 + (i + 0.5) * (2.0 / G + kVoxelBinEps);
+}
+inline double normalized_to_linspace(double p, int G) {
+  const double i = (p + 1.0) / (2.0 / G + kVoxelBinEps) - 0.5;
+  return -1.0 + 2.0 * i / (G - 1);
+}
+
+namespace detail {
+inline std::uint64_t mix(std::uint64_t a, std::uint64_t b) {
+  std::uint64_t z = a * 0x9e3779b97f4a7c15ull + b + 0x632be59bd9b4e019ull;
+  z = (z ^ (z >> 30)) * 0xbf58476d1ce4e5b9ull;
+  z = (z ^ (z >> 27)) * 0x94d049bb133111ebull;
+  return z ^ (z >> 31);
+}
+// Sequence index of global sample i: epochs are permutations of the sequences, seeded by (seed, epoch).
+inline int sequence_of_sample(long long i, int nseq, std::uint64_t seed) {
+  const long long epoch = i / nseq;
+  std::vector<int> perm(static_cast<std::size_t>(nseq));
+  for (int k = 0; k < nseq; ++k) perm[std::size_t(k)] = k;
+  Rng r(mix(seed, std::uint64_t(epoch) * 2 + 1));
+  for (int k = nseq - 1; k > 0; --k) std::swap(perm[std::size_t(k)], perm[std::size_t(r.below(std::uint64_t(k) + 1))]);
+  return perm[std::size_t(i % nseq)];
+}
+inline std::string checkpoint_path(const std::string& run_dir) { return run_dir + "/checkpoint.ckpt"; }
+}  // namespace detail
+
+struct Stage1Result {
+  long long steps_done = 0;
+  long long resumed_from = 0;   // 0 = fresh run
+  double last_loss = 0;
+  json last_terms;
+  double seconds = 0;
+  std::string checkpoint;
+};
+
+// The config text stored in a run's checkpoint and compared on resume: only what fixes the model's
+// shapes and the data stream (changing `steps` to extend a run is allowed).
+inline std::string stage1_identity(const Stage1Options& o) {
+  json j = o.to_json();
+  j.erase("steps");
+  return j.dump();
+}
+
+inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Options opt, const std::string& run_dir) {
+  MARIONETTE_CHECK(!data.empty(), "train_stage1: no training sequences");
+  opt.resolve();
+  for (const Sequence& s : data) validate_sequence(s, 2);
+  MARIONETTE_CHECK(opt.clip_len >= 3, "train_stage1: clip_len ", opt.clip_len, " must be >= 3 (the trajectory loss)");
+  MARIONETTE_CHECK(opt.batch >= 1 && opt.steps >= 1, "train_stage1: batch and steps must be >= 1");
+  std::filesystem::create_directories(run_dir);
+  const std::string ckpt = detail::checkpoint_path(run_dir);
+  const std::string identity = stage1_identity(opt);
+
+  Rng init_rng(detail::mix(opt.seed, 0));
+  SkeletonModel<float> model(init_rng, opt.detector);
+  optim::Adam<float> adam(model.parameters(), optim::AdamOptions{opt.lr});
+  io::CheckpointExtras extras;
+  long long step = 0;
+  Stage1Result res;
+  if (std::filesystem::exists(ckpt)) {
+    io::LoadOptions lo;
+    lo.check_config = [&](const std::string& file_cfg) -> std::string {
+      json f = json::parse(file_cfg, nullptr, false);
+      if (f.is_discarded() || !f.contains("identity")) return "not a stage-1 run checkpoint";
+      if (f["identity"].get<std::string>() != identity)
+        return "it was trained with different options (" + f["identity"].get<std::string>() + "); use another --out";
+      return "";
+    };
+    io::load_checkpoint(ckpt, model, &adam, &extras, lo);
+    step = extras.get_pod<long long>("step");
+    res.resumed_from = step;
+  }
+  auto save = [&](long long s) {
+    extras.set_pod("step", s);
+    json cfg = {{"identity", identity}, {"options", opt.to_json()}, {"step", s}};
+    io::save_checkpoint(ckpt, model, cfg.dump(), &adam, &extras);
+  };
+
+  const int G = opt.detector.grid, T = opt.clip_len, B = opt.batch;
+  const int nseq = int(data.size());
+  const long long samples_per_epoch = nseq;
+  optim::StepSchedule sched{opt.lr, std::int64_t(opt.first_decay * double(opt.steps)),
+                            std::int64_t(opt.second_decay * double(opt.steps))};
+  Progress progress("train-skeleton", opt.steps, step, opt.quiet);
+  const auto t0 = std::chrono::steady_clock::now();
+  long long last_epoch = (step * B) / samples_per_epoch;
+  const long long stop = opt.stop_after > 0 ? std::min(opt.stop_after, opt.steps) : opt.steps;
+  while (step < stop) {
+    // ---- the batch of this step, fully determined by (seed, step) ----
+    Tensor<float> vox({B, T, 1, G, G, G});
+    std::vector<Tensor<float>> points;
+    for (int b = 0; b < B; ++b) {
+      const long long i = step * B + b;
+      const Sequence& s = data[std::size_t(detail::sequence_of_sample(i, nseq, opt.seed))];
+      Rng crop_rng(detail::mix(opt.seed, std::uint64_t(i) * 2 + 2));
+      PreparedClip c = prepare_clip(s, crop_indices(int(s.frames.size()), T, opt.sample_rate, crop_rng), G);
+      std::copy(c.vox.begin(), c.vox.end(), vox.data() + index_t(b) * c.vox.numel());
+      points.insert(points.end(), c.points.begin(), c.points.end());
+    }
+    const long long epoch = (step * B) / samples_per_epoch;
+    if (opt.reset_optimizer_each_epoch && epoch != last_epoch) adam.reset();
+    last_epoch = epoch;
+    adam.set_lr(sched.lr_at(step));  // the schedule counts steps here
+
+    // ---- forward, losses, backward, update ----
+    Var<float> v(vox);
+    auto out = model.detector.forward(v);
+    auto stop_nonfinite = [&](const std::string& what) {
+      fail("train-skeleton: ", what, " at step ", step + 1, "; stopped. ",
+           std::filesystem::exists(ckpt) ? "The last good checkpoint " + ckpt + " is kept."
+                                         : std::string("No checkpoint had been written yet."));
+    };
+    auto all_finite = [](const Tensor<float>& t) {
+      for (float x : t)
+        if (!std::isfinite(x)) return false;
+      return true;
+    };
+    if (!all_finite(out.keypoints.value()) || !all_finite(out.recon.value()))
+      stop_nonfinite("the network output is not finite (NaN or Inf), so the loss is NaN,");
+    auto L = model::stage1_losses(out.mu, out.raw_alpha, out.recon, v, model.affinity.combined(),
+                                  model.affinity.decomposed(), points, opt.weights);
+    const double total = L.total.item();
+    json terms = {{"recon", L.recon.item()}, {"sparse", L.sparse.item()}, {"sep", L.sep.item()},
+                  {"vol", L.vol.item()},     {"local", L.local.item()},   {"time", L.time.item()},
+                  {"complex", L.complex.item()}, {"traj", L.traj.item()}};
+    if (!std::isfinite(total)) stop_nonfinite("the loss is " + std::to_string(total) + " (terms " + terms.dump() + ")");
+    model.zero_grad();
+    L.total.backward();
+    if (opt.clip_grad_norm > 0) optim::clip_grad_norm(model.parameters(), opt.clip_grad_norm);
+    adam.step();
+    ++step;
+    res.last_loss = total;
+    res.last_terms = terms;
+    char text[160];
+    std::snprintf(text, sizeof text, "loss %.4f recon %.4f vol %.4f sep %.3g traj %.3f", total, L.recon.item(),
+                  L.vol.item(), L.sep.item(), L.traj.item());
+    progress.update(step, text);
+    if (step % opt.checkpoint_every == 0 || step == stop) save(step);
+  }
+  res.steps_done = step;
+  res.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  res.checkpoint = ckpt;
+  if (res.resumed_from == step && step > 0 && !std::filesystem::exists(ckpt)) save(step);
+  return res;
+}
+
+// Loads a trained stage-1 run (its checkpoint.ckpt) with the architecture it was trained with.
+inline std::unique_ptr<SkeletonModel<float>> load_skeleton_model(const std::string& run_or_ckpt) {
+  std::string ckpt = run_or_ckpt;
+  if (std::filesystem::is_directory(run_or_ckpt)) ckpt = detail::checkpoint_path(run_or_ckpt);
+  MARIONETTE_CHECK(std::filesystem::exists(ckpt), "load_skeleton_model: ", ckpt, ": no such checkpoint");
+  io::CheckpointInfo info = io::read_checkpoint_info(ckpt);
+  json cfg = json::parse(info.config, nullptr, false);
+  MARIONETTE_CHECK(!cfg.is_discarded() && cfg.contains("options") && cfg["options"].value("stage", 0) == 1,
+                   "load_skeleton_model: ", ckpt, ": not a stage-1 (skeleton) checkpoint");
+  model::DetectorConfig dc = detector_from_json(cfg["options"]["detector"], ckpt);
+  Rng rng(0);
+  auto m = std::make_unique<SkeletonModel<float>>(rng, dc);
+  io::load_checkpoint(ckpt, *m, nullptr, nullptr, io::LoadOptions{});
+  return m;
+}
+
+// Keypoints of a whole sequence, (L, K, 4): x, y, z in the input's coordinates and intensity. The
+// sequence is cut into windows of clip_len frames (the last one aligned to the end, overlapping the
+// one before; a shorter sequence is padded with its last frame); each window is normalized on its
+// own, as in training, and its keypoints are mapped back through that window's normalization.
+inline Tensor<float> detect_keypoints(const SkeletonModel<float>& m, const Sequence& seq, int clip_len = 10,
+                                      std::vector<PreparedClip>* clips = nullptr, Tensor<float>* recon = nullptr) {
+  validate_sequence(seq, 1);
+  const int L = int(seq.frames.size()), K = m.cfg.keypoints, G = m.cfg.grid;
+  Tensor<float> kp({L, K, 4});
+  if (recon) *recon = Tensor<float>({L, 1, G, G, G});
+  std::vector<int> starts;
+  for (int s = 0; s + clip_len <= L; s += clip_len) starts.push_back(s);
+  if (starts.empty() || starts.back() + clip_len < L) starts.push_back(std::max(0, L - clip_len));
+  NoGrad ng;
+  for (int s : starts) {
+    std::vector<int> frames;
+    for (int i = 0; i < clip_len; ++i) frames.push_back(std::min(s + i, L - 1));
+    PreparedClip c = prepare_clip(seq, frames, G);
+    Var<float> v(c.vox.reshape(std::vector<index_t>{1, clip_len, 1, G, G, G}));
+    auto out = m.detector.forward(v, recon != nullptr);
+    const Tensor<float>& k4 = out.keypoints.value();  // (1, T, K, 4)
+    for (int i = 0; i < clip_len; ++i) {
+      const int f = frames[std::size_t(i)];
+      if (i > 0 && frames[std::size_t(i)] == frames[std::size_t(i - 1)]) continue;  // padding
+      for (int k = 0; k < K; ++k) {
+        const float* src = k4.data() + (index_t(i) * K + k) * 4;
+        Eigen::Vector3d q(linspace_to_normalized(src[0], G), linspace_to_normalized(src[1], G),
+                          linspace_to_normalized(src[2], G));
+        Eigen::Vector3d p = c.norm.from_normalized(q);
+        float* dst = kp.data() + (index_t(f) * K + k) * 4;
+        for (int d = 0; d < 3; ++d) dst[d] = float(p[d]);
+        dst[3] = src[3];
+      }
+      if (recon) {
+        const index_t G3 = index_t(G) * G * G;
+        std::copy(out.recon.value().data() + i * G3, out.recon.value().data() + (i + 1) * G3, recon->data() + f * G3);
+      }
+    }
+    if (clips) clips->push_back(std::move(c));
+  }
+  return kp;
+}
+
+// The tree skeleton of a trained model (spec 4), from its decomposed affinities.
+inline Skeleton skeleton_of(const SkeletonModel<float>& m, SkeletonReport* report = nullptr) {
+  NoGrad ng;
+  Tensor<double> An = m.affinity.decomposed().value().cast<double>();
+  return extract_skeleton(An, SkeletonOptions{}, report);
+}
+
+}  // namespace marionette::pipeline

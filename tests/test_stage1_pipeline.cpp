@@ -1,0 +1,147 @@
+// Stage-1 pipeline: coordinate round trips, resume == uninterrupted run, NaN guard, keypoints in the
+// input's coordinates.
+#include <marionette/pipeline/stage1.hpp>
+
+#include "testing.hpp"
+
+using namespace marionette;
+using namespace mt_test;
+
+namespace {
+constexpr double kCoordRoundTrip = 1e-9;
+
+// A two-part body: a static block and a bar swinging about its end, in metres, offset from the origin.
+Sequence swinging_bar(int frames, std::uint64_t seed) {
+  Rng rng(seed);
+  Sequence s;
+  s.source = "swinging_bar";
+  for (int t = 0; t < frames; ++t) {
+    Points p(600, 3);
+    const double a = 0.6 * std::sin(0.5 * t);
+    for (int i = 0; i < 600; ++i) {
+      if (i < 300) {
+        p.row(i) << float(10 + rng.uniform(0, 0.4)), float(2 + rng.uniform(0, 0.4)), float(-3 + rng.uniform(0, 0.4));
+      } else {
+        double r = rng.uniform(0, 0.8), w = rng.uniform(-0.05, 0.05);
+        p.row(i) << float(10.4 + r * std::cos(a)), float(2.2 + r * std::sin(a) + w), float(-2.8 + w);
+      }
+    }
+    s.frames.push_back(p);
+  }
+  return s;
+}
+
+pipeline::Stage1Options tiny_options() {
+  pipeline::Stage1Options o;
+  o.preset = "panda";
+  o.detector.width = 8;
+  o.detector.context_width = 8;
+  o.detector.hg_widths = {4, 4, 4};
+  o.detector.dec_adjust = 4;
+  o.detector.dec_mid = 4;
+  o.detector.dec_out = 4;
+  o.clip_len = 4;
+  o.steps = 4;
+  o.checkpoint_every = 2;
+  o.quiet = true;
+  o.seed = 3;
+  return o;
+}
+std::string temp_dir(const std::string& name) {
+  std::string d = std::filesystem::temp_directory_path().string() + "/marionette_test_" + name + "_" +
+                  std::to_string(::getpid());
+  std::filesystem::remove_all(d);
+  return d;
+}
+}  // namespace
+
+TEST_CASE("linspace <-> normalized coordinates invert each other") {
+  for (double c : {-1.0, -0.3, 0.0, 0.77, 1.0})
+    CHECK(pipeline::normalized_to_linspace(pipeline::linspace_to_normalized(c, 64), 64) ==
+          doctest::Approx(c).epsilon(kCoordRoundTrip));
+  // Voxel 0's linspace coordinate (-1) maps to the centre of bin 0.
+  CHECK(pipeline::linspace_to_normalized(-1, 32) == doctest::Approx(-1 + 0.5 * (2.0 / 32 + 1e-5)));
+}
+
+TEST_CASE("train_stage1: a resumed run equals the uninterrupted one; checkpoints are complete") {
+  std::vector<Sequence> data = {swinging_bar(12, 1)};
+  auto o = tiny_options();
+  const std::string a = temp_dir("full"), b = temp_dir("resumed");
+  auto ra = pipeline::train_stage1(data, o, a);
+  CHECK(ra.steps_done == 4);
+  auto o2 = o;
+  o2.stop_after = 2;  // as if killed after step 2
+  pipeline::train_stage1(data, o2, b);
+  auto rb = pipeline::train_stage1(data, o, b);  // resumes at 2
+  CHECK(rb.resumed_from == 2);
+  CHECK(rb.steps_done == 4);
+  auto ma = pipeline::load_skeleton_model(a), mb = pipeline::load_skeleton_model(b);
+  auto pa = ma->named_parameters(), pb = mb->named_parameters();
+  REQUIRE(pa.size() == pb.size());
+  double worst = 0;
+  for (std::size_t i = 0; i < pa.size(); ++i) worst = std::max(worst, max_abs_diff(pa[i].second.value(), pb[i].second.value()));
+  CHECK(worst == 0.0);
+  CHECK(ra.last_loss == rb.last_loss);
+  // Options that change the model or the data stream are refused on resume.
+  auto o3 = o;
+  o3.seed = 4;
+  CHECK(error_message([&] { pipeline::train_stage1(data, o3, a); }).find("different options") != std::string::npos);
+  std::filesystem::remove_all(a);
+  std::filesystem::remove_all(b);
+}
+
+TEST_CASE("train_stage1: a NaN loss stops the run and keeps the last good checkpoint") {
+  std::vector<Sequence> data = {swinging_bar(12, 2)};
+  auto o = tiny_options();
+  o.stop_after = 2;
+  const std::string d = temp_dir("nan");
+  pipeline::train_stage1(data, o, d);
+  // Poison one weight in the checkpoint (weights, Adam state and step kept), then resume: the first
+  // step's loss is NaN and the run must stop without overwriting the checkpoint.
+  {
+    Rng rng(0);
+    auto q = o;
+    q.resolve();
+    pipeline::SkeletonModel<float> m(rng, q.detector);
+    optim::Adam<float> adam(m.parameters(), optim::AdamOptions{q.lr});
+    io::CheckpointExtras ex;
+    io::CheckpointInfo info = io::read_checkpoint_info(d + "/checkpoint.ckpt");
+    io::load_checkpoint(d + "/checkpoint.ckpt", m, &adam, &ex, io::LoadOptions{});
+    m.named_parameters()[0].second.value()[0] = std::numeric_limits<float>::quiet_NaN();
+    io::save_checkpoint(d + "/checkpoint.ckpt", m, info.config, &adam, &ex);
+  }
+  o.stop_after = 0;
+  const auto poisoned = std::filesystem::file_size(d + "/checkpoint.ckpt");
+  std::string msg = error_message([&] { pipeline::train_stage1(data, o, d); });
+  INFO(msg);
+  CHECK(msg.find("loss is") != std::string::npos);
+  CHECK(msg.find("step 3") != std::string::npos);
+  CHECK(msg.find("kept") != std::string::npos);
+  CHECK(std::filesystem::file_size(d + "/checkpoint.ckpt") == poisoned);  // not overwritten
+  std::filesystem::remove_all(d);
+}
+
+TEST_CASE("detect_keypoints: keypoints come back in the input's coordinates") {
+  std::vector<Sequence> data = {swinging_bar(9, 3)};
+  auto o = tiny_options();
+  const std::string d = temp_dir("detect");
+  pipeline::train_stage1(data, o, d);
+  auto m = pipeline::load_skeleton_model(d);
+  Tensor<float> kp = pipeline::detect_keypoints(*m, data[0], o.clip_len);
+  CHECK(kp.shape() == Shape({9, 12, 4}));
+  // The body lives in x in [10, 11.2], y in [1.6, 3], z in [-3, -2.6]: keypoints are expectations over
+  // the clip's box, so they must lie inside the clip's bounding box (in input units).
+  for (index_t f = 0; f < 9; ++f)
+    for (index_t k = 0; k < 12; ++k) {
+      const float* p = kp.data() + (f * 12 + k) * 4;
+      CHECK(p[0] > 9.9f);
+      CHECK(p[0] < 11.3f);
+      CHECK(p[2] > -3.1f);
+      CHECK(p[2] < -1.7f);
+      CHECK(p[3] >= 0.0f);
+      CHECK(p[3] <= 1.0f);
+    }
+  Skeleton s = pipeline::skeleton_of(*m);
+  CHECK(s.size() == 12);
+  std::filesystem::remove_all(d);
+}
