@@ -58,7 +58,12 @@ Var<T> bce(const Var<T>& pred, const Var<T>& target) {
     for (index_t i = b; i < e; ++i) {
       const T p = pd[i], t = td[i];
       if (!(p >= T(0) && p <= T(1)) && bad < 0) bad = i;
-      s += double((t - T(1)) * detail::bce_log1m(p) - t * detail::bce_log(p));
+      // (t - 1) · log1m(p) - t · log(p), skipping the term whose weight is exactly 0: both logs are
+      // clamped finite, so the value is the same, and 0/1 occupancy targets need one log, not two.
+      T l = T(0);
+      if (t != T(1)) l += (t - T(1)) * detail::bce_log1m(p);
+      if (t != T(0)) l -= t * detail::bce_log(p);
+      s += double(l);
     }
     partial[std::size_t(c)] = s;
     first_bad[std::size_t(c)] = bad;
