@@ -1,0 +1,311 @@
+// marionette/data/synth/humanoid.hpp: a capsule humanoid on a 21-joint CMU-like skeleton.
+//
+// Joints (CMU names; the CMU rig's zero-length helper joints LHipJoint, LowerBack, Neck and the finger
+// joints are left out, so no two GT joints coincide):
+//   Hips; Left/Right UpLeg, Leg, Foot, ToeBase; Spine, Spine1, Neck, Head;
+//   Left/Right Shoulder (the clavicle's midpoint), Arm, ForeArm, Hand.
+// Rest pose: standing, arms hanging, 1.69 m from sole to the top of the head, facing +z, left = +x.
+// Surface: capsules for pelvis, two spine segments, chest, neck, head, clavicles, upper/lower arms,
+// hands, thighs, shins, feet, heels and toes.
+//
+// Motions:
+//   "walk"         a gait cycle of 1.1 s at 1.2 m/s along a slowly turning path
+//   "dance"        arms raised and swinging, hip sway, knee bounce, a kick, the body spinning
+//   "jump"         every 1.6 s: crouch, jump forward with arms swinging up and a 35-degree turn, land
+//   "mocap_01_01"  CMU subject 1 trial 1 (forward jumps, turn around), from the cgspeed BVH conversion
+//   "mocap_01_03"  CMU subject 1 trial 3 (playground climbing)
+//   "mocap_boxing" assimp's Boxing_Toes.bvh (a different rig, mapped onto the same 21 joints)
+// The mocap motions read the BVH files of Debian's assimp-testmodels from /usr/share/assimp/models/BVH/
+// (or from the folder in the MARIONETTE_BVH_DIR environment variable), take every k-th frame for about
+// 30 fps, start at a seeded frame, and build the same capsule body on the file's own proportions, so
+// the ground truth is the mocap skeleton itself.
+#pragma once
+#include <cstdlib>
+#include <filesystem>
+#include <memory>
+
+#include "../../io/bvh.hpp"
+#include "body.hpp"
+
+namespace marionette {
+namespace synth {
+
+inline std::vector<std::string> humanoid_motions() {
+  return {"walk", "dance", "jump", "mocap_01_01", "mocap_01_03", "mocap_boxing"};
+}
+
+namespace humanoid_detail {
+
+enum Joint : int {
+  Hips, LeftUpLeg, LeftLeg, LeftFoot, LeftToeBase, RightUpLeg, RightLeg, RightFoot, RightToeBase, Spine, Spine1, Neck,
+  Head, LeftShoulder, LeftArm, LeftForeArm, LeftHand, RightShoulder, RightArm, RightForeArm, RightHand, kJoints
+};
+inline const std::vector<std::string>& names() {
+  static const std::vector<std::string> n = {
+      "Hips", "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase", "RightUpLeg", "RightLeg", "RightFoot",
+      "RightToeBase", "Spine", "Spine1", "Neck", "Head", "LeftShoulder", "LeftArm", "LeftForeArm", "LeftHand",
+      "RightShoulder", "RightArm", "RightForeArm", "RightHand"};
+  return n;
+}
+inline const std::vector<int>& parents() {
+  static const std::vector<int> p = {-1, 0, 1, 2, 3, 0, 5, 6, 7, 0, 9, 10, 11, 10, 13, 14, 15, 10, 17, 18, 19};
+  return p;
+}
+
+inline Tree procedural_tree() {
+  Tree t;
+  const std::vector<int>& par = parents();
+  using V = Eigen::Vector3d;
+  const V off[kJoints] = {
+      V(0, 0, 0),                                                                           // Hips (root)
+      V(0.09, -0.07, 0), V(0, -0.42, 0.01), V(0, -0.39, -0.02), V(0, -0.035, 0.13),        // left leg
+      V(-0.09, -0.07, 0), V(0, -0.42, 0.01), V(0, -0.39, -0.02), V(0, -0.035, 0.13),       // right leg
+      V(0, 0.12, -0.01), V(0, 0.16, 0), V(0, 0.17, 0), V(0, 0.09, 0.02),                   // spine, neck, head
+      V(0.05, 0.13, 0), V(0.14, 0, 0), V(0, -0.28, 0), V(0, -0.25, 0),                     // left arm
+      V(-0.05, 0.13, 0), V(-0.14, 0, 0), V(0, -0.28, 0), V(0, -0.25, 0)};                  // right arm
+  for (int j = 0; j < kJoints; ++j) t.add(names()[std::size_t(j)], par[std::size_t(j)], off[j]);
+  return t;
+}
+
+// The capsule body on a skeleton with the given rest positions (so that the mocap rigs' own proportions
+// can be used); local offsets are in the joints' rest frames, which are world-aligned.
+inline std::vector<CapsuleDef> capsules(const std::vector<Eigen::Vector3d>& rest) {
+  const std::vector<int>& par = parents();
+  using V = Eigen::Vector3d;
+  const double chest_up = 0.4 * (rest[Neck] - rest[Spine1]).norm();
+  std::vector<CapsuleDef> c = {
+      bone(LeftUpLeg, RightUpLeg, 0.10),                                       // pelvis
+      bone(Hips, Spine, 0.11),
+      bone(Spine, Spine1, 0.11),
+      CapsuleDef{Spine1, V(-0.06, chest_up, 0), Spine1, V(0.06, chest_up, 0), 0.105},  // chest
+      bone(Spine1, Neck, 0.065),
+      bone(Neck, Head, 0.05),
+      extend(rest, par, Head, 0.05, 0.11, 0.09, V(0, 0, 0.015)),               // skull
+      bone(LeftShoulder, RightShoulder, 0.06),
+  };
+  for (int side = 0; side < 2; ++side) {
+    const int o = side == 0 ? 0 : RightShoulder - LeftShoulder, l = side == 0 ? 0 : RightUpLeg - LeftUpLeg;
+    c.push_back(bone(LeftShoulder + o, LeftArm + o, 0.055));
+    c.push_back(bone(LeftArm + o, LeftForeArm + o, 0.047));
+    c.push_back(bone(LeftForeArm + o, LeftHand + o, 0.038));
+    c.push_back(extend(rest, par, LeftHand + o, 0.0, 0.09, 0.036));          // hand
+    c.push_back(bone(LeftUpLeg + l, LeftLeg + l, 0.075));
+    c.push_back(bone(LeftLeg + l, LeftFoot + l, 0.052));
+    c.push_back(bone(LeftFoot + l, LeftToeBase + l, 0.042));
+    c.push_back(CapsuleDef{LeftFoot + l, V(0, 0, 0), LeftFoot + l, V(0, -0.02, -0.045), 0.042});  // heel
+    c.push_back(extend(rest, par, LeftToeBase + l, 0.0, 0.05, 0.032));       // toes
+  }
+  return c;
+}
+
+struct Local {
+  std::vector<Eigen::Matrix3d> L = std::vector<Eigen::Matrix3d>(kJoints, Eigen::Matrix3d::Identity());
+  Eigen::Vector3d root = Eigen::Vector3d::Zero();
+};
+
+// Conventions for the local rotations (rest: limbs hanging, facing +z): Rx(-a) swings a limb forward,
+// Rx(+k) bends a knee, Rx(-e) bends an elbow, Rx(+b) bends the spine forward, Rz(+a) raises the left arm
+// sideways (Rz(-a) the right one), Ry turns about the vertical.
+inline Local walk(double t, const MotionJitter& j) {
+  Local p;
+  const double P = 1.1, phi = 2 * kPi * t / P, A = j.amp;
+  for (int side = 0; side < 2; ++side) {
+    const double s = side == 0 ? 1 : -1, psi = phi + (side == 0 ? 0 : kPi);
+    const int l = side == 0 ? 0 : RightUpLeg - LeftUpLeg, o = side == 0 ? 0 : RightShoulder - LeftShoulder;
+    const double hip = A * 0.45 * std::sin(psi);
+    const double knee = A * (0.08 + 0.65 * std::pow(0.5 + 0.5 * std::cos(psi), 2));
+    p.L[LeftUpLeg + l] = rx(-hip) * rz(s * 0.03);
+    p.L[LeftLeg + l] = rx(knee);
+    p.L[LeftFoot + l] = rx(-A * 0.25 * std::sin(psi - 0.6));
+    p.L[LeftToeBase + l] = rx(0.2 * (0.5 - 0.5 * std::cos(psi)));
+    p.L[LeftArm + o] = rz(s * 0.12) * rx(A * 0.35 * std::sin(psi));  // opposite to the same-side leg
+    p.L[LeftForeArm + o] = rx(-A * (0.3 + 0.2 * (0.5 - 0.5 * std::sin(psi))));
+  }
+  p.L[Spine] = ry(0.08 * A * std::sin(phi)) * rx(0.05);
+  p.L[Spine1] = ry(0.08 * A * std::sin(phi));
+  p.L[Neck] = ry(-0.1 * std::sin(phi));
+  p.L[Head] = rx(0.05 * std::sin(2 * phi));
+  // A constant turn rate w along heading h(t): position = (v/w) (cos h0 - cos h, 0, sin h - sin h0).
+  const double v = 1.2 * A, w = 0.25, h = j.heading + w * t;
+  p.root = j.start + (v / w) * Eigen::Vector3d(std::cos(j.heading) - std::cos(h), 0, std::sin(h) - std::sin(j.heading));
+  p.root.y() = 0.93 + 0.025 * std::cos(2 * phi);
+  p.L[Hips] = ry(h) * ry(-0.1 * A * std::sin(phi)) * rz(0.04 * std::sin(phi));
+  return p;
+}
+
+inline Local dance(double t, const MotionJitter& j) {
+  Local p;
+  const double P = 1.6, phi = 2 * kPi * t / P, A = j.amp;
+  const double bounce = 0.5 - 0.5 * std::cos(2 * phi), kick = bump(frac(t / (2 * P)), 0.5, 0.75);
+  for (int side = 0; side < 2; ++side) {
+    const double s = side == 0 ? 1 : -1, psi = phi + (side == 0 ? 0 : kPi);
+    const int l = side == 0 ? 0 : RightUpLeg - LeftUpLeg, o = side == 0 ? 0 : RightShoulder - LeftShoulder;
+    const double k = side == 0 ? kick : 0;
+    const double hip = A * 0.35 * bounce + 1.0 * k, knee = std::max(0.0, A * 0.7 * bounce - 0.5 * k);
+    p.L[LeftUpLeg + l] = rz(s * 0.15 * (0.5 + 0.5 * std::sin(phi))) * rx(-hip);
+    p.L[LeftLeg + l] = rx(knee);
+    p.L[LeftFoot + l] = rx(-(knee - hip) * 0.8);
+    p.L[LeftShoulder + o] = rz(s * 0.1 * std::sin(2 * phi));
+    p.L[LeftArm + o] = rz(s * A * (1.2 + 0.5 * std::sin(psi))) * rx(-0.5 * std::sin(2 * phi));
+    p.L[LeftForeArm + o] = rx(-A * (0.7 + 0.6 * std::sin(2 * phi + s)));
+  }
+  p.L[Spine] = rz(0.2 * A * std::sin(phi)) * ry(0.25 * std::sin(phi));
+  p.L[Spine1] = rx(0.1 * std::sin(2 * phi));
+  p.L[Neck] = ry(0.3 * std::sin(0.5 * phi));
+  p.L[Head] = rx(0.15 * std::sin(2 * phi));
+  const double h = j.heading + 0.9 * t;
+  p.root = j.start + Eigen::Vector3d(0.12 * std::sin(phi), 0, 0.12 * std::sin(0.5 * phi));
+  p.root.y() = 0.93 - 0.06 * bounce;
+  p.L[Hips] = ry(h) * rz(0.12 * A * std::sin(phi));
+  return p;
+}
+
+inline Local jump(double t, const MotionJitter& j) {
+  Local p;
+  const double P = 1.6, s = frac(t / P), k = std::floor(t / P), A = j.amp;
+  const double crouch = bump(s, 0.0, 0.4) + 0.8 * bump(s, 0.66, 1.0), tuck = bump(s, 0.34, 0.7);
+  const double height = A * 0.35 * bump(s, 0.3, 0.72);  // smooth lift-off and landing, not ballistic
+  const double hip = 1.1 * crouch + 0.9 * tuck, knee = 2.0 * crouch + 1.2 * tuck;
+  for (int side = 0; side < 2; ++side) {
+    const double sd = side == 0 ? 1 : -1;
+    const int l = side == 0 ? 0 : RightUpLeg - LeftUpLeg, o = side == 0 ? 0 : RightShoulder - LeftShoulder;
+    p.L[LeftUpLeg + l] = rx(-hip) * rz(sd * 0.05);
+    p.L[LeftLeg + l] = rx(knee);
+    p.L[LeftFoot + l] = rx(-(knee - hip));  // feet flat while on the ground
+    p.L[LeftArm + o] = rz(sd * 0.15) * rx(-A * (-0.6 * bump(s, 0.0, 0.4) + 1.9 * bump(s, 0.2, 0.85)));
+    p.L[LeftForeArm + o] = rx(-(0.3 + 0.4 * tuck));
+  }
+  p.L[Spine] = rx(0.45 * crouch);
+  p.L[Spine1] = rx(0.15 * crouch);
+  p.L[Head] = rx(-0.3 * crouch);
+  const double travel = 0.7 * A * (k + smoothstep((s - 0.3) / 0.45));
+  p.root = j.start + travel * Eigen::Vector3d(std::sin(j.heading), 0, std::cos(j.heading));
+  p.root.y() = 0.93 - 0.28 * crouch + height;
+  p.L[Hips] = ry(j.heading + 0.6 * (k + smoothstep((s - 0.35) / 0.35)));
+  return p;
+}
+
+// One of our joints on a BVH rig: the rig's joint, or a point part-way to one of its children.
+struct RigJoint {
+  const char* joint;
+  const char* toward = nullptr;
+  double fraction = 0;
+};
+struct MocapSpec {
+  const char* motion;
+  const char* file;
+  double meters_per_unit;
+  RigJoint map[kJoints];
+};
+inline const std::vector<MocapSpec>& mocap_specs() {
+  static const std::vector<MocapSpec> s = {
+      // CMU ASF lengths are in units of 1/0.45 inch.
+      {"mocap_01_01", "01_01.bvh", 0.0254 / 0.45,
+       {{"Hips"}, {"LeftUpLeg"}, {"LeftLeg"}, {"LeftFoot"}, {"LeftToeBase"}, {"RightUpLeg"}, {"RightLeg"},
+        {"RightFoot"}, {"RightToeBase"}, {"Spine"}, {"Spine1"}, {"Neck1"}, {"Head"}, {"LeftShoulder", "LeftArm", 0.5},
+        {"LeftArm"}, {"LeftForeArm"}, {"LeftHand"}, {"RightShoulder", "RightArm", 0.5}, {"RightArm"},
+        {"RightForeArm"}, {"RightHand"}}},
+      {"mocap_01_03", "01_03.bvh", 0.0254 / 0.45,
+       {{"Hips"}, {"LeftUpLeg"}, {"LeftLeg"}, {"LeftFoot"}, {"LeftToeBase"}, {"RightUpLeg"}, {"RightLeg"},
+        {"RightFoot"}, {"RightToeBase"}, {"Spine"}, {"Spine1"}, {"Neck1"}, {"Head"}, {"LeftShoulder", "LeftArm", 0.5},
+        {"LeftArm"}, {"LeftForeArm"}, {"LeftHand"}, {"RightShoulder", "RightArm", 0.5}, {"RightArm"},
+        {"RightForeArm"}, {"RightHand"}}},
+      {"mocap_boxing", "Boxing_Toes.bvh", 0.01,  // centimetres
+       {{"Hips"}, {"LeftHip"}, {"LeftKnee"}, {"LeftAnkle"}, {"LeftToes"}, {"RightHip"}, {"RightKnee"},
+        {"RightAnkle"}, {"RightToes"}, {"Ab"}, {"Chest"}, {"Neck"}, {"Head"}, {"LeftCollar", "LeftShoulder", 0.5},
+        {"LeftShoulder"}, {"LeftElbow"}, {"LeftWrist"}, {"RightCollar", "RightShoulder", 0.5}, {"RightShoulder"},
+        {"RightElbow"}, {"RightWrist"}}},
+  };
+  return s;
+}
+
+inline std::string bvh_dir() {
+  const char* env = std::getenv("MARIONETTE_BVH_DIR");
+  return env && *env ? std::string(env) : std::string("/usr/share/assimp/models/BVH");
+}
+
+inline int rig_index(const BvhMotion& m, const std::string& name, const std::string& path) {
+  for (std::size_t j = 0; j < m.joints.size(); ++j)
+    if (m.joints[j].name == name) return int(j);
+  fail("synthesize: ", path, " has no joint '", name, "' (not the expected rig)");
+}
+
+// Our 21 joints' world frames from a BVH frame's transforms.
+inline Pose rig_pose(const std::vector<Eigen::Isometry3d>& G, const std::vector<int>& joint,
+                     const std::vector<Eigen::Vector3d>& local) {
+  Pose p;
+  for (int j = 0; j < kJoints; ++j) {
+    const Eigen::Isometry3d& g = G[std::size_t(joint[std::size_t(j)])];
+    p.R.push_back(g.linear());
+    p.p.push_back(g * local[std::size_t(j)]);
+  }
+  return p;
+}
+
+inline BodyInstance make_mocap(const MocapSpec& spec, int frames, Rng& rng) {
+  const std::string path = (std::filesystem::path(bvh_dir()) / spec.file).string();
+  MARIONETTE_CHECK(std::filesystem::exists(path), "synthesize: humanoid motion '", spec.motion, "' needs ", path,
+                   ", which is missing: install Debian's assimp-testmodels package (apt-get install assimp-testmodels)"
+                   " or point MARIONETTE_BVH_DIR at a folder holding ", spec.file);
+  auto m = std::make_shared<BvhMotion>(read_bvh(path));
+  bvh_scale(*m, spec.meters_per_unit);
+  std::vector<int> joint(kJoints);
+  std::vector<Eigen::Vector3d> local(kJoints, Eigen::Vector3d::Zero());
+  for (int j = 0; j < kJoints; ++j) {
+    const RigJoint& r = spec.map[j];
+    joint[std::size_t(j)] = rig_index(*m, r.joint, path);
+    if (r.toward) local[std::size_t(j)] = r.fraction * m->joints[std::size_t(rig_index(*m, r.toward, path))].offset;
+  }
+  // About 30 fps: every step-th frame; a seeded start.
+  const int step = std::max(1, int(std::lround((1.0 / 30.0) / m->frame_time)));
+  const long long span = (long long)(frames - 1) * step;
+  MARIONETTE_CHECK(span < m->frames.rows(), "synthesize: humanoid motion '", spec.motion, "' has ",
+                   (m->frames.rows() - 1) / step + 1, " frames at ", 1.0 / (step * m->frame_time), " fps; ", frames,
+                   " were asked for");
+  const int start = int(rng.below(std::uint64_t(m->frames.rows() - span)));
+  // Rest pose: the same rig with every channel zero.
+  BvhMotion rest = *m;
+  rest.frames = Eigen::MatrixXd::Zero(1, m->frames.cols());
+  const Pose rest_pose = rig_pose(bvh_global_transforms(rest, 0), joint, local);
+  const std::vector<CapsuleDef> defs = capsules(rest_pose.p);
+
+  BodyInstance b;
+  b.names = names();
+  b.parents = parents();
+  b.frame_time = step * m->frame_time;
+  b.frame = [m, joint, local, defs, start, step](int frame, std::vector<Capsule>& caps, std::vector<Eigen::Vector3d>& joints) {
+    const Pose pose = rig_pose(bvh_global_transforms(*m, start + frame * step), joint, local);
+    place(defs, pose, caps);
+    joints = pose.p;
+  };
+  return b;
+}
+
+}  // namespace humanoid_detail
+
+inline BodyInstance make_humanoid(const std::string& motion, int frames, Rng& rng) {
+  using namespace humanoid_detail;
+  for (const MocapSpec& s : mocap_specs())
+    if (motion == s.motion) return make_mocap(s, frames, rng);
+  Local (*fn)(double, const MotionJitter&) = motion == "walk" ? walk : motion == "dance" ? dance : motion == "jump" ? jump : nullptr;
+  MARIONETTE_CHECK(fn != nullptr, "synthesize: humanoid has no motion '", motion,
+                   "' (humanoid motions: walk, dance, jump, mocap_01_01, mocap_01_03, mocap_boxing)");
+  const double period = motion == "walk" ? 1.1 : motion == "dance" ? 3.2 : 1.6;
+  const MotionJitter jit(rng, period);
+  const Tree tree = procedural_tree();
+  const std::vector<CapsuleDef> defs = capsules(rest_positions(tree));
+  BodyInstance b;
+  b.names = names();
+  b.parents = parents();
+  const double dt = b.frame_time;
+  b.frame = [tree, defs, jit, fn, dt](int frame, std::vector<Capsule>& caps, std::vector<Eigen::Vector3d>& joints) {
+    const Local l = fn(jit.t0 + frame * dt, jit);
+    const Pose pose = forward(tree, l.root, l.L);
+    place(defs, pose, caps);
+    joints = pose.p;
+  };
+  return b;
+}
+
+}  // namespace synth
+}  // namespace marionette

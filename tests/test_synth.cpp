@@ -1,0 +1,215 @@
+// Built-in synthetic bodies (data/synth.hpp): every body and motion gives a tree skeleton whose joints lie
+// inside/near the sampled surface, parts that move relative to each other, smooth motion, seeded
+// determinism; the capsule-union sampler puts points on the outer surface only.
+#include <marionette/data/normalize.hpp>
+#include <marionette/data/synth.hpp>
+#include <marionette/data/voxelize.hpp>
+
+#include <cstdlib>
+#include <filesystem>
+#include <set>
+
+#include "testing.hpp"
+
+using namespace marionette;
+using namespace mt_test;
+namespace fs = std::filesystem;
+
+namespace {
+
+constexpr int kFrames = 30, kPoints = 1500;
+constexpr double kJointNearSurface = 0.1;  // per-joint median distance to the nearest point, / body size
+constexpr double kMinRelativeMotion = 0.05; // some joint pair's distance changes by this much (/ size)
+constexpr double kMaxAcceleration = 0.08;  // |x(t+1) - 2 x(t) + x(t-1)| per joint, / size: no jumps
+constexpr double kSurfaceTol = 1e-5;       // sampled point vs the capsule surface, meters
+constexpr double kAreaFractionTol = 0.02;
+
+bool mocap_available(const std::string& motion) {
+  if (motion.rfind("mocap", 0) != 0) return true;
+  const char* file = motion == "mocap_boxing" ? "Boxing_Toes.bvh" : motion == "mocap_01_03" ? "01_03.bvh" : "01_01.bvh";
+  if (fs::exists(synth::humanoid_detail::bvh_dir() + "/" + file)) return true;
+  MESSAGE("skipped humanoid/", motion, ": ", file, " not installed (Debian's assimp-testmodels)");
+  return false;
+}
+
+Eigen::Vector3d joint(const GroundTruth& g, index_t t, index_t j) {
+  return Eigen::Vector3d(g.joints.at({t, j, 0}), g.joints.at({t, j, 1}), g.joints.at({t, j, 2}));
+}
+
+// The largest bounding-box extent of the points over the clip (the height, for a standing humanoid).
+double body_size(const Sequence& s) {
+  double m = 0;
+  for (const Points& f : s.frames) m = std::max(m, double((f.colwise().maxCoeff() - f.colwise().minCoeff()).maxCoeff()));
+  return m;
+}
+
+}  // namespace
+
+TEST_CASE("every body and motion: sizes, a tree skeleton, joints inside the body, relative and smooth motion") {
+  const std::vector<std::pair<Body, int>> joints{{Body::Robot, 11}, {Body::Humanoid, 21}, {Body::Hand, 21}, {Body::Quadruped, 25}};
+  for (const auto& [body, J] : joints) {
+    for (const std::string& motion : body_motions(body)) {
+      if (!mocap_available(motion)) continue;
+      const std::string what = std::string(body_name(body)) + "/" + motion;
+      CAPTURE(what);
+      const SynthClip c = synthesize(body, motion, kFrames, kPoints, 3);
+      validate_sequence(c.seq, 2);
+      REQUIRE(c.seq.frames.size() == std::size_t(kFrames));
+      for (const Points& f : c.seq.frames) CHECK(f.rows() == kPoints);
+      REQUIRE(c.gt.joints.shape() == Shape({kFrames, J, 3}));
+      REQUIRE(c.gt.parents.size() == std::size_t(J));
+      REQUIRE(c.gt.names.size() == std::size_t(J));
+      CHECK(c.seq.frame_time > 0.02);
+      CHECK(c.seq.frame_time < 0.04);
+
+      // A tree: one root (joint 0), parents before children, unique non-empty names.
+      CHECK(c.gt.parents[0] == -1);
+      for (int j = 1; j < J; ++j) {
+        CHECK(c.gt.parents[std::size_t(j)] >= 0);
+        CHECK(c.gt.parents[std::size_t(j)] < j);
+      }
+      CHECK(std::set<std::string>(c.gt.names.begin(), c.gt.names.end()).size() == std::size_t(J));
+      for (const std::string& n : c.gt.names) CHECK(!n.empty());
+
+      const double H = body_size(c.seq);
+      CHECK(H > 0.1);
+      CHECK(H < 3.0);
+      // Joints inside or near the surface: per joint, the median over frames of the distance to the
+      // nearest sampled point.
+      for (int j = 0; j < J; ++j) {
+        std::vector<double> d;
+        for (int t = 0; t < kFrames; ++t) {
+          const Eigen::RowVector3f q = joint(c.gt, t, j).cast<float>().transpose();
+          d.push_back(double((c.seq.frames[std::size_t(t)].rowwise() - q).rowwise().norm().minCoeff()));
+        }
+        std::nth_element(d.begin(), d.begin() + kFrames / 2, d.end());
+        CAPTURE(c.gt.names[std::size_t(j)]);
+        CHECK(d[kFrames / 2] < kJointNearSurface * H);
+      }
+      // Articulation: some pair of joints changes its distance (a rigid body would not), and the motion
+      // is smooth (bounded second differences).
+      double rel = 0, acc = 0;
+      for (int a = 0; a < J; ++a) {
+        for (int b = a + 1; b < J; ++b) {
+          double lo = 1e30, hi = 0;
+          for (int t = 0; t < kFrames; ++t) {
+            const double dist = (joint(c.gt, t, a) - joint(c.gt, t, b)).norm();
+            lo = std::min(lo, dist);
+            hi = std::max(hi, dist);
+          }
+          rel = std::max(rel, hi - lo);
+        }
+        for (int t = 1; t + 1 < kFrames; ++t)
+          acc = std::max(acc, (joint(c.gt, t + 1, a) - 2 * joint(c.gt, t, a) + joint(c.gt, t - 1, a)).norm());
+      }
+      CHECK(rel > kMinRelativeMotion * H);
+      CHECK(acc < kMaxAcceleration * H);
+      MESSAGE(what, ": J ", J, ", size ", H, " m, relative motion ", rel / H, ", max acceleration ", acc / H);
+
+      // The clip goes through the data pipeline: normalized GT stays inside the normalized volume.
+      const ClipNormalization n = ClipNormalization::fit(c.seq);
+      const GroundTruth gn = n.to_normalized(c.gt);
+      for (index_t i = 0; i < gn.joints.numel(); ++i) {
+        CHECK(gn.joints[i] >= -1.0f);
+        CHECK(gn.joints[i] <= 1.0f);
+      }
+      const std::vector<VoxelCoords> occ = occupied_voxels(n.to_normalized(c.seq), 64);
+      CHECK(occ[0].rows() > 100);
+    }
+  }
+}
+
+TEST_CASE("synthesize is deterministic: same seed identical, other seed different, frames independent of length") {
+  for (Body body : all_bodies()) {
+    const std::string motion = body_motions(body)[0];
+    const std::string what = body_name(body);
+    CAPTURE(what);
+    const SynthClip a = synthesize(body, motion, 6, 500, 42), b = synthesize(body, motion, 6, 500, 42);
+    for (std::size_t t = 0; t < 6; ++t) CHECK(a.seq.frames[t] == b.seq.frames[t]);
+    CHECK(max_abs_diff(a.gt.joints, b.gt.joints) == 0);
+    CHECK(a.seq.source == b.seq.source);
+    const SynthClip c = synthesize(body, motion, 6, 500, 43);
+    CHECK(a.seq.frames[0] != c.seq.frames[0]);
+    CHECK(max_abs_diff(a.gt.joints, c.gt.joints) > 0);
+    const SynthClip d = synthesize(body, motion, 3, 500, 42);  // a prefix of the 6-frame clip
+    for (std::size_t t = 0; t < 3; ++t) CHECK(d.seq.frames[t] == a.seq.frames[t]);
+  }
+  if (mocap_available("mocap_01_01")) {
+    const SynthClip a = synthesize(Body::Humanoid, "mocap_01_01", 4, 300, 9), b = synthesize(Body::Humanoid, "mocap_01_01", 4, 300, 9);
+    CHECK(a.seq.frames[3] == b.seq.frames[3]);
+    CHECK(max_abs_diff(a.gt.joints, b.gt.joints) == 0);
+  }
+}
+
+TEST_CASE("synthesize: bad arguments and missing mocap files give clear errors") {
+  CHECK(error_message([] { synthesize(Body::Robot, "moonwalk", 4, 100, 0); }).find("robot motions: wave, reach, grip") != std::string::npos);
+  CHECK(error_message([] { synthesize(Body::Hand, "walk", 4, 100, 0); }).find("hand motions") != std::string::npos);
+  CHECK(error_message([] { synthesize(Body::Humanoid, "fly", 4, 100, 0); }).find("mocap_01_01") != std::string::npos);
+  CHECK(error_message([] { synthesize(Body::Quadruped, "walk", 0, 100, 0); }).find("frames") != std::string::npos);
+  CHECK(error_message([] { synthesize(Body::Quadruped, "walk", 3, 0, 0); }).find("points_per_frame") != std::string::npos);
+  CHECK(parse_body("hand") == Body::Hand);
+  CHECK(error_message([] { parse_body("octopus"); }).find("robot, humanoid, hand, quadruped") != std::string::npos);
+
+  if (mocap_available("mocap_01_01")) {
+    const std::string msg = error_message([] { synthesize(Body::Humanoid, "mocap_01_01", 100000, 100, 0); });
+    CHECK(msg.find("were asked for") != std::string::npos);
+  }
+  // A missing BVH folder: the message names the file and the package.
+  const fs::path empty = fs::temp_directory_path() / ("marionette_test_synth_nobvh_" + std::to_string(::getpid()));
+  fs::create_directories(empty);
+  const char* old = std::getenv("MARIONETTE_BVH_DIR");
+  const std::string saved = old ? old : "";
+  ::setenv("MARIONETTE_BVH_DIR", empty.c_str(), 1);
+  const std::string msg = error_message([] { synthesize(Body::Humanoid, "mocap_01_01", 4, 100, 0); });
+  if (old) ::setenv("MARIONETTE_BVH_DIR", saved.c_str(), 1);
+  else ::unsetenv("MARIONETTE_BVH_DIR");
+  fs::remove_all(empty);
+  CHECK(msg.find("01_01.bvh") != std::string::npos);
+  CHECK(msg.find("assimp-testmodels") != std::string::npos);
+}
+
+TEST_CASE("sample_capsule_union: points on the outer surface only, uniform over the area") {
+  using synth::Capsule;
+  const std::vector<Capsule> caps = {{Eigen::Vector3d(0, 0, 0), Eigen::Vector3d(1, 0, 0), 0.2},
+                                     {Eigen::Vector3d(0.5, -0.5, 0), Eigen::Vector3d(0.5, 0.5, 0), 0.1},
+                                     {Eigen::Vector3d(2, 0, 0), Eigen::Vector3d(2, 0, 0), 0.3}};  // a sphere
+  Rng rng(1);
+  const int n = 20000;
+  const Points p = synth::sample_capsule_union(caps, n, rng);
+  int on_sphere = 0;
+  for (int i = 0; i < n; ++i) {
+    const Eigen::Vector3d q = p.row(i).cast<double>().transpose();
+    double nearest = 1e30;
+    for (const Capsule& c : caps) {
+      const double d = synth::point_segment_distance(q, c.a, c.b) - c.r;
+      CHECK(d > -kSurfaceTol);  // never inside a capsule
+      nearest = std::min(nearest, std::abs(d));
+    }
+    CHECK(nearest < kSurfaceTol);  // on some capsule's surface
+    if ((q - caps[2].a).norm() < 0.31) ++on_sphere;
+  }
+  // The sphere does not overlap the others: its share is its area over the union's area. The first two
+  // capsules overlap, so their visible area is estimated from their own samples' acceptance instead:
+  // here only check that the sphere's share lies between its share of the total and of the visible area.
+  const double sphere = 4 * synth::kPi * 0.09, cap0 = 2 * synth::kPi * 0.2 * 1 + 4 * synth::kPi * 0.04,
+               cap1 = 2 * synth::kPi * 0.1 * 1 + 4 * synth::kPi * 0.01;
+  const double share = double(on_sphere) / n;
+  CHECK(share > sphere / (sphere + cap0 + cap1) - kAreaFractionTol);
+  CHECK(share < sphere / (sphere + cap0) + kAreaFractionTol);
+
+  // One capsule alone: the cylinder's share of the samples is its share of the area.
+  const std::vector<Capsule> one = {{Eigen::Vector3d(0, 0, 0), Eigen::Vector3d(0, 2, 0), 0.25}};
+  const Points s = synth::sample_capsule_union(one, n, rng);
+  int cyl = 0;
+  for (int i = 0; i < n; ++i) cyl += (s(i, 1) > 0 && s(i, 1) < 2) ? 1 : 0;
+  const double want = (2 * synth::kPi * 0.25 * 2) / (2 * synth::kPi * 0.25 * 2 + 4 * synth::kPi * 0.0625);
+  CHECK(double(cyl) / n == doctest::Approx(want).epsilon(kAreaFractionTol));
+
+  // A capsule hidden inside another contributes nothing, and sampling still ends.
+  const std::vector<Capsule> hidden = {{Eigen::Vector3d(0, 0, 0), Eigen::Vector3d(1, 0, 0), 0.5},
+                                       {Eigen::Vector3d(0.4, 0, 0), Eigen::Vector3d(0.6, 0, 0), 0.1}};
+  const Points h = synth::sample_capsule_union(hidden, 1000, rng);
+  for (int i = 0; i < 1000; ++i)
+    CHECK(synth::point_segment_distance(h.row(i).cast<double>().transpose(), hidden[0].a, hidden[0].b) ==
+          doctest::Approx(0.5).epsilon(1e-5));
+}
