@@ -89,7 +89,7 @@ inline void write_anime(const std::string& path, const AnimeMesh& m) {
   for (std::size_t k = 1; k < m.frames.size(); ++k)
     for (Eigen::Index i = 0; i < nv; ++i)
       for (int c = 0; c < 3; ++c) put_f(m.frames[k](i, c) - m.frames[0](i, c));
-  io_detail::write_file_atomic(path, s, "write_anime");
+  write_file_atomic(path, s, "write_anime");
 }
 
 inline Sequence load_anime_sequence(const std::string& path, const LoadOptions& opt) {

@@ -430,7 +430,7 @@ inline void write_bvh(const std::string& path, const BvhMotion& m) {
     }
     s += "\n";
   }
-  io_detail::write_file_atomic(path, s, "write_bvh");
+  write_file_atomic(path, s, "write_bvh");
 }
 
 }  // namespace marionette

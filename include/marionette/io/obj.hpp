@@ -93,7 +93,7 @@ inline void write_obj(const std::string& path, const Mesh& m) {
     s += "f " + std::to_string(m.faces(i, 0) + 1) + ' ' + std::to_string(m.faces(i, 1) + 1) + ' ' +
          std::to_string(m.faces(i, 2) + 1) + '\n';
   }
-  io_detail::write_file_atomic(path, s, "write_obj");
+  write_file_atomic(path, s, "write_obj");
 }
 inline void write_obj(const std::string& path, const Points& points) { write_obj(path, Mesh{points, Faces()}); }
 

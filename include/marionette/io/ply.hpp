@@ -338,7 +338,7 @@ inline void write_ply(const std::string& path, const Points& vertices, const Ply
       s += std::to_string(opt.edges(i, 0)) + ' ' + std::to_string(opt.edges(i, 1)) + '\n';
     }
   }
-  io_detail::write_file_atomic(path, s, "write_ply");
+  write_file_atomic(path, s, "write_ply");
 }
 
 }  // namespace marionette

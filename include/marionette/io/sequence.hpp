@@ -18,14 +18,14 @@
 // Every malformed input throws marionette::Error naming the file and the problem. validate_sequence
 // checks what a consumer needs (at least min_frames frames, none empty, every coordinate finite).
 //
-// This header also holds the small file and text helpers the format readers share (io_detail).
+// This header also holds the small file and text helpers the format readers share (io_detail); the
+// writers use io/atomic_file.hpp.
 // The readers include it for the shared types; it includes them at its end for load_sequence, and
 // declares the four entry points it needs first, so that any include order works.
 #pragma once
 #include <Eigen/Core>
 #include <Eigen/Geometry>
 #include <algorithm>
-#include <atomic>
 #include <cctype>
 #include <cerrno>
 #include <charconv>
@@ -41,11 +41,10 @@
 #include <system_error>
 #include <vector>
 
-#include <unistd.h>
-
 #include "../core/error.hpp"
 #include "../core/rng.hpp"
 #include "../core/tensor.hpp"
+#include "atomic_file.hpp"
 #include "npy.hpp"
 
 namespace marionette {
@@ -90,28 +89,6 @@ inline std::string read_file(const std::string& path, const char* who) {
   std::string s((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
   MARIONETTE_CHECK(!f.bad(), who, ": ", path, ": read error");
   return s;
-}
-
-// Writes `data` to a temp file next to `path` and renames it into place, so a reader never sees a
-// half-written file and a failed write leaves the old file alone.
-inline void write_file_atomic(const std::string& path, const std::string& data, const char* who) {
-  static std::atomic<unsigned> counter{0};
-  const std::string tmp = path + ".tmp." + std::to_string(::getpid()) + "." + std::to_string(counter++);
-  std::FILE* f = std::fopen(tmp.c_str(), "wb");
-  MARIONETTE_CHECK(f != nullptr, who, ": ", path, ": cannot create temp file ", tmp, " (", std::strerror(errno), ")");
-  bool ok = std::fwrite(data.data(), 1, data.size(), f) == data.size();
-  ok = (std::fflush(f) == 0) && ok;
-  const int saved_errno = errno;
-  ok = (std::fclose(f) == 0) && ok;
-  if (!ok) {
-    std::remove(tmp.c_str());
-    fail(who, ": ", path, ": write failed (", std::strerror(saved_errno), ")");
-  }
-  if (std::rename(tmp.c_str(), path.c_str()) != 0) {
-    const int e = errno;
-    std::remove(tmp.c_str());
-    fail(who, ": ", path, ": cannot rename the temp file into place (", std::strerror(e), ")");
-  }
 }
 
 // Appends a value as little-endian bytes.

@@ -46,7 +46,7 @@ inline void write_xyz(const std::string& path, const Points& points) {
     }
     s += '\n';
   }
-  io_detail::write_file_atomic(path, s, "write_xyz");
+  write_file_atomic(path, s, "write_xyz");
 }
 
 }  // namespace marionette
