@@ -8,8 +8,7 @@
 // j0..j1 of each gate block, so it computes its gates, the elementwise math and its rows of dW_ih, dW_hh,
 // db_ih, db_hh without touching another chunk's memory. Only dx and dh (a sum over all 3H rows) need a
 // reduction: each chunk writes a partial (B, I) / (B, H) product that is summed in chunk order afterwards.
-// The products are Eigen (single-threaded inside a chunk: Eigen does not nest inside a parallel region);
-// with one chunk, Eigen may use its own threads for a large batch.
+// The products are Eigen, always single-threaded (see product()).
 #pragma once
 #include <Eigen/Core>
 #include <algorithm>
@@ -36,9 +35,17 @@ using Strided = Eigen::Map<RowMat, 0, Stride>;
 // k x n per Eigen call) stay within Eigen's 128 KiB stack allocation. Larger panels are malloc'ed per
 // call, and glibc hands such blocks back to the system on free, so every step would page-fault them in
 // again (~10 us per 4 KiB page here, PERF.md): that made batch 32 ten times slower than batch 16.
+// Eigen itself stays single-threaded: inside our parallel region it does not nest, and outside one (a
+// problem too small for two chunks) it would read the thread count and fork for a tiny product, which
+// on this shared machine can stall for a scheduler slice.
 template <class DC, class DA, class DB>
 void product(DC&& C, const DA& A, const DB& B, bool accumulate) {
   constexpr index_t kPanel = 16384;  // floats per packed panel (64 KiB)
+  struct OneThread {
+    int prev = in_parallel() ? 0 : num_threads();
+    OneThread() { if (prev > 1) set_num_threads(1); }
+    ~OneThread() { if (prev > 1) set_num_threads(prev); }
+  } one_thread;
   const index_t m = A.rows(), k = A.cols(), n = B.cols();
   if (m == 1 || k == 0) {  // a row vector: Eigen's matrix-vector path packs nothing
     if (accumulate) C.noalias() += A * B;
