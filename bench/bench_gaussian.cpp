@@ -30,6 +30,9 @@ MARIONETTE_BENCH_OP(gaussian_render) {
   r.flop_fwd = cells;
   r.flop_fwdbwd = cells * 5;
   r.bytes_fwd = cells * sizeof(float);
+  // Var::backward(seed) zero-fills the output's grad buffer and adds the seed into it: three passes over
+  // an output-sized buffer before the render's own backward runs (DRAM-bound at 64^3).
+  r.note = "f+b includes the tape's seed copy";
   return r;
 }
 
