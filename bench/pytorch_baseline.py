@@ -239,6 +239,13 @@ def main():
           f"{'under no_grad' if args.fwd_no_grad else 'with autograd recording'}")
     print(f"  BLAS:      {blas}")
     print(f"  allocator: {alloc}")
+    try:
+        with open("/proc/loadavg") as f:
+            load = float(f.read().split()[0])
+        busy = load > 0.5 * (os.cpu_count() or 1)
+        print(f"  load:      {load:.2f} on {os.cpu_count()} CPUs" + (" (busy: timings will be noisy)" if busy else ""))
+    except OSError:
+        pass
     if not (blas_ok and alloc_ok):
         print("  warning: not PyTorch at its best (see shared/PERF.md section 2); use bench/run.sh", file=sys.stderr)
 

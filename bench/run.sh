@@ -77,6 +77,15 @@ bench_bin="$build/bench/marionette_bench"
 [[ -x "$bench_bin" ]] || { echo "run.sh: $bench_bin not found (drop --no-build?)" >&2; exit 1; }
 
 export OMP_NUM_THREADS="$threads"
+# The machine is shared: with other jobs running, OpenMP threads wait for a core and 2-thread numbers
+# can be several times too slow (worst in reductions, e.g. conv weight gradients). Say so up front.
+if [[ -r /proc/loadavg ]]; then
+  load="$(cut -d' ' -f1 /proc/loadavg)"
+  cpus="$(nproc 2>/dev/null || echo 1)"
+  if awk -v l="$load" -v c="$cpus" 'BEGIN { exit !(l > 0.5 * c) }'; then
+    echo "== warning: load average $load on $cpus CPUs: other jobs are running, timings will be noisy (see bench/README.md)"
+  fi
+fi
 only_args=()
 [[ -n "$only" ]] && only_args=(--only "$only")
 
