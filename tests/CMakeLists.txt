@@ -13,3 +13,4 @@ foreach(src ${_tests})
   add_test(NAME ${name} COMMAND ${name})
   set_tests_properties(${name} PROPERTIES LABELS unit ENVIRONMENT "OMP_NUM_THREADS=2")
 endforeach()
+

@@ -1,0 +1,16 @@
+# The marionette command (a thin shell over include/marionette/pipeline). CLI11 (Debian libcli11-dev)
+# parses the arguments: subcommands with --help, typed options and clear errors, header-only.
+find_package(CLI11 REQUIRED)
+find_package(nlohmann_json REQUIRED)
+add_executable(marionette_cli marionette.cpp)
+set_target_properties(marionette_cli PROPERTIES OUTPUT_NAME marionette)
+target_link_libraries(marionette_cli PRIVATE marionette_build_flags CLI11::CLI11 nlohmann_json::nlohmann_json)
+install(TARGETS marionette_cli RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
+
+# The marionette command end to end on a tiny run: synth -> train-skeleton -> skeleton -> eval, plus the
+# bad-input paths (each must fail with a message naming the file, and leave no output folder).
+if(MARIONETTE_BUILD_TESTS)
+  add_test(NAME cli_smoke COMMAND ${CMAKE_COMMAND} -DCLI=$<TARGET_FILE:marionette_cli>
+           -DWORK=${CMAKE_BINARY_DIR}/tests/cli_smoke -P ${PROJECT_SOURCE_DIR}/tests/cli_smoke.cmake)
+  set_tests_properties(cli_smoke PROPERTIES LABELS cli ENVIRONMENT "OMP_NUM_THREADS=2" TIMEOUT 600)
+endif()

@@ -1,0 +1,277 @@
+// tools/marionette.cpp: the marionette command. Argument parsing and printing only; the work is done
+// by include/marionette/pipeline (what an application embedding marionette calls too).
+//
+//   marionette synth --body robot --motion wave --frames 60 --out data/arm
+//   marionette train-skeleton --data data/arm --preset panda --out runs/arm
+//   marionette skeleton --model runs/arm --input data/arm/points.npy --out out/arm
+//   marionette eval --pred out/arm --gt data/arm
+//   marionette demo
+#include <CLI/CLI.hpp>
+#include <marionette/data/synth.hpp>
+#include <marionette/pipeline/evaluate.hpp>
+#include <marionette/pipeline/export.hpp>
+#include <marionette/pipeline/stage1.hpp>
+
+#include <chrono>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <iostream>
+
+using namespace marionette;
+namespace fs = std::filesystem;
+
+namespace {
+
+// ---- synth ------------------------------------------------------------------------------------------
+struct SynthArgs {
+  std::string body = "robot", motion, out, format = "npy";
+  int frames = 60, points = 4000;
+  std::uint64_t seed = 0;
+};
+
+void write_text_atomic(const std::string& path, const std::string& text) {
+  const std::string tmp = path + ".tmp." + std::to_string(::getpid());
+  {
+    std::ofstream f(tmp, std::ios::binary);
+    MARIONETTE_CHECK(f.good(), path, ": cannot create file");
+    f << text;
+    MARIONETTE_CHECK(f.good(), path, ": write failed");
+  }
+  fs::rename(tmp, path);
+}
+
+std::string default_motion(Body b) {
+  switch (b) {
+    case Body::Robot: return "wave";
+    case Body::Humanoid: return "walk";
+    case Body::Hand: return "grasp";
+    case Body::Quadruped: return "walk";
+  }
+  return "";
+}
+
+void run_synth(const SynthArgs& a) {
+  const Body body = parse_body(a.body);
+  const std::string motion = a.motion.empty() ? default_motion(body) : a.motion;
+  SynthClip c = synthesize(body, motion, a.frames, a.points, a.seed);
+  pipeline::detail::write_folder_atomically(a.out, [&](const std::string& dir) {
+    if (a.format == "npy") {
+      const index_t T = index_t(c.seq.frames.size()), N = c.seq.frames[0].rows();
+      Tensor<float> pts({T, N, 3});
+      for (index_t t = 0; t < T; ++t)
+        std::copy(c.seq.frames[std::size_t(t)].data(), c.seq.frames[std::size_t(t)].data() + N * 3, pts.data() + t * N * 3);
+      write_npy(dir + "/points.npy", pts);
+    } else {
+      fs::create_directories(dir + "/frames");
+      for (std::size_t t = 0; t < c.seq.frames.size(); ++t) {
+        char name[64];
+        std::snprintf(name, sizeof name, "/frames/frame_%04zu.ply", t);
+        write_ply(dir + name, c.seq.frames[t]);
+      }
+    }
+    write_npy(dir + "/gt_joints.npy", c.gt.joints);
+    nlohmann::json j = {{"parents", c.gt.parents}, {"names", c.gt.names}, {"body", a.body}, {"motion", motion},
+                        {"frame_time", c.seq.frame_time}, {"seed", a.seed}};
+    write_text_atomic(dir + "/gt_parents.json", j.dump(1));
+  });
+  std::printf("synth: %s/%s, %d frames x %d points, %lld ground-truth joints -> %s\n", a.body.c_str(), motion.c_str(),
+              a.frames, a.points, (long long)c.gt.joints.dim(1), a.out.c_str());
+}
+
+// A data path: a file (.npy, .anime, ...), a folder of per-frame files, or a synth folder (points.npy or frames/).
+Sequence load_data(const std::string& path) {
+  if (fs::is_directory(path)) {
+    if (fs::exists(path + "/points.npy")) return load_sequence(path + "/points.npy");
+    if (fs::is_directory(path + "/frames")) return load_sequence(path + "/frames");
+  }
+  return load_sequence(path);
+}
+double frame_time_of(const std::string& path, double fallback) {
+  const std::string meta = (fs::is_directory(path) ? path : fs::path(path).parent_path().string()) + "/gt_parents.json";
+  if (!fs::exists(meta)) return fallback;
+  std::ifstream f(meta);
+  nlohmann::json j = nlohmann::json::parse(f, nullptr, false);
+  return j.is_discarded() ? fallback : j.value("frame_time", fallback);
+}
+
+// ---- train-skeleton ---------------------------------------------------------------------------------
+struct TrainArgs {
+  std::vector<std::string> data;
+  std::string preset = "panda", config = "fast", out;
+  pipeline::Stage1Options opt;
+};
+
+pipeline::Stage1Result run_train(TrainArgs a) {
+  a.opt.detector = a.config == "paper" ? model::DetectorConfig::paper() : model::DetectorConfig::fast();
+  a.opt.preset = a.preset;
+  std::vector<Sequence> seqs;
+  for (const auto& p : a.data) seqs.push_back(load_data(p));
+  std::fprintf(stderr, "train-skeleton: %zu sequence(s), config %s, preset %s, %lld steps of %d x %d frames -> %s\n",
+               seqs.size(), a.config.c_str(), a.preset.c_str(), a.opt.steps, a.opt.batch, a.opt.clip_len, a.out.c_str());
+  auto r = pipeline::train_stage1(seqs, a.opt, a.out);
+  std::fprintf(stderr, "train-skeleton: %lld steps%s in %.1f s, final loss %.4f, checkpoint %s\n", r.steps_done,
+               r.resumed_from ? (" (resumed at " + std::to_string(r.resumed_from) + ")").c_str() : "", r.seconds,
+               r.last_loss, r.checkpoint.c_str());
+  return r;
+}
+
+// ---- skeleton ---------------------------------------------------------------------------------------
+struct SkeletonArgs {
+  std::string model, input, out;
+  pipeline::ExportOptions exp;
+  bool volumes = true;
+};
+
+Tensor<float> u1_volume_npy(const std::string& path, const Tensor<float>& v) {
+  NpyArray a;
+  a.dtype = "|u1";
+  a.shape = {v.dim(0), v.dim(2), v.dim(3), v.dim(4)};  // (T, G, G, G)
+  a.bytes.resize(std::size_t(v.numel()));
+  for (index_t i = 0; i < v.numel(); ++i) a.bytes[std::size_t(i)] = v[i] > 0.5f ? 1 : 0;
+  write_npy(path, a);
+  return v;
+}
+
+void run_skeleton(const SkeletonArgs& a) {
+  auto m = pipeline::load_skeleton_model(a.model);
+  Sequence seq = load_data(a.input);
+  validate_sequence(seq, 1);
+  seq.frame_time = frame_time_of(a.input, seq.frame_time);
+  std::vector<pipeline::PreparedClip> clips;
+  Tensor<float> recon;
+  Tensor<float> kp = pipeline::detect_keypoints(*m, seq, 10, &clips, a.volumes ? &recon : nullptr);
+  SkeletonReport rep;
+  Skeleton s = pipeline::skeleton_of(*m, &rep);
+  pipeline::ExportOptions eo = a.exp;
+  eo.frame_time = seq.frame_time;
+  auto sum = pipeline::export_skeleton(a.out, seq, kp, s, eo, [&](const std::string& dir) {
+    if (!a.volumes) return;
+    // The input voxels of each frame in its window's normalization, beside the reconstruction.
+    const int G = m->cfg.grid;
+    Tensor<float> vox({kp.dim(0), 1, G, G, G});
+    const index_t G3 = index_t(G) * G * G;
+    for (const auto& c : clips)
+      for (std::size_t i = 0; i < c.frames.size(); ++i)
+        std::copy(c.vox.data() + index_t(i) * G3, c.vox.data() + index_t(i + 1) * G3, vox.data() + c.frames[i] * G3);
+    u1_volume_npy(dir + "/voxels.npy", vox);
+    u1_volume_npy(dir + "/recon.npy", recon);
+  });
+  std::printf("skeleton: %d keypoints, %d joints exported (root %d), %lld frames -> %s\n", s.size(),
+              sum.pruned.skeleton.size(), sum.pruned.kept[std::size_t(sum.pruned.skeleton.root)],
+              (long long)kp.dim(0), a.out.c_str());
+}
+
+// ---- eval ---------------------------------------------------------------------------------------------
+pipeline::EvalReport run_eval(const std::string& pred, const std::string& gt, const std::string& json_out) {
+  auto r = pipeline::evaluate_dirs(pred, gt);
+  std::printf("eval: SC-score %.3f over %lld frames; mean joint-to-keypoint distance %.4f (%.1f%% of body size %.3f)",
+              r.sc.score, (long long)r.frames, r.sc.mean_distance, 100 * r.sc.mean_distance_fraction, r.body_size);
+  if (r.chamfer_x1e4 >= 0) std::printf("; Chamfer x1e4 %.3f", r.chamfer_x1e4);
+  std::printf("\n");
+  if (!json_out.empty()) write_text_atomic(json_out, r.to_json().dump(1));
+  return r;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  CLI::App app{"marionette: discover the skeleton of an articulated body from a point-cloud video "
+               "(Neural Marionette, Bae et al. AAAI 2022), on the CPU."};
+  app.require_subcommand(1);
+  int threads = 0;
+  app.add_option("--threads", threads, "OpenMP threads (default: OMP_NUM_THREADS or all cores)");
+
+  SynthArgs sa;
+  auto* synth = app.add_subcommand("synth", "Write a built-in body's motion (points + ground-truth joints)");
+  synth->add_option("--body", sa.body, "robot | humanoid | hand | quadruped")->capture_default_str();
+  synth->add_option("--motion", sa.motion, "motion name (default: the body's first)");
+  synth->add_option("--frames", sa.frames, "frames")->capture_default_str()->check(CLI::PositiveNumber);
+  synth->add_option("--points", sa.points, "surface points per frame")->capture_default_str()->check(CLI::PositiveNumber);
+  synth->add_option("--seed", sa.seed, "random seed")->capture_default_str();
+  synth->add_option("--format", sa.format, "npy (points.npy) or ply (frames/*.ply)")->capture_default_str()
+      ->check(CLI::IsMember({"npy", "ply"}));
+  synth->add_option("--out", sa.out, "output folder")->required();
+
+  TrainArgs ta;
+  auto* train = app.add_subcommand("train-skeleton", "Train stage 1 (keypoint detector + affinity) on sequences");
+  train->add_option("--data", ta.data, "sequences: .npy (T,N,>=3), .anime, folders of .ply/.obj/.xyz, synth folders")
+      ->required()->expected(1, -1);
+  train->add_option("--preset", ta.preset, "dfaust | aist | animals | panda | hanco (K, sigma, loss weights)")
+      ->capture_default_str();
+  train->add_option("--config", ta.config, "fast (CPU) or paper (spec 2 exactly)")->capture_default_str()
+      ->check(CLI::IsMember({"fast", "paper"}));
+  train->add_option("--steps", ta.opt.steps, "training steps")->capture_default_str()->check(CLI::PositiveNumber);
+  train->add_option("--batch", ta.opt.batch, "clips per step")->capture_default_str()->check(CLI::PositiveNumber);
+  train->add_option("--clip-len", ta.opt.clip_len, "frames per clip (T)")->capture_default_str()->check(CLI::Range(3, 1000));
+  train->add_option("--sample-rate", ta.opt.sample_rate, "take every n-th frame")->capture_default_str()->check(CLI::PositiveNumber);
+  train->add_option("--lr", ta.opt.lr, "Adam learning rate")->capture_default_str();
+  train->add_option("--keypoints", ta.opt.detector.keypoints, "override the preset's K");
+  train->add_option("--checkpoint-every", ta.opt.checkpoint_every, "steps between checkpoints")->capture_default_str();
+  train->add_option("--seed", ta.opt.seed, "random seed (init and data order)")->capture_default_str();
+  train->add_flag("--reset-optimizer-each-epoch", ta.opt.reset_optimizer_each_epoch,
+                  "re-create Adam every epoch, as the authors' code does");
+  train->add_option("--clip-grad-norm", ta.opt.clip_grad_norm, "max gradient norm (0 = off)")->capture_default_str();
+  train->add_flag("--quiet", ta.opt.quiet, "no progress lines");
+  train->add_option("--out", ta.out, "run folder (resumed if it holds a checkpoint)")->required();
+
+  SkeletonArgs ka;
+  auto* skel = app.add_subcommand("skeleton", "Detect keypoints and the skeleton of a sequence with a trained run");
+  skel->add_option("--model", ka.model, "run folder or checkpoint of train-skeleton")->required();
+  skel->add_option("--input", ka.input, "sequence (as --data of train-skeleton)")->required();
+  skel->add_option("--out", ka.out, "output folder")->required();
+  skel->add_option("--rest-frame", ka.exp.rest_frame, "frame used as the BVH rest pose")->capture_default_str();
+  skel->add_option("--threshold", ka.exp.intensity_threshold, "drop keypoints with mean intensity below this")
+      ->capture_default_str();
+  skel->add_flag("!--no-volumes", ka.volumes, "do not write voxels.npy / recon.npy");
+
+  std::string ep, eg, ej;
+  auto* ev = app.add_subcommand("eval", "SC-score, joint distance and Chamfer of a skeleton output vs ground truth");
+  ev->add_option("--pred", ep, "output folder of `marionette skeleton`")->required();
+  ev->add_option("--gt", eg, "folder with gt_joints.npy (T, J, 3), as written by synth")->required();
+  ev->add_option("--json", ej, "also write the report as JSON");
+
+  std::string dout = "out/demo", dbody = "robot";
+  long long dsteps = 0;
+  auto* demo = app.add_subcommand("demo", "synth -> train-skeleton (fast) -> skeleton -> eval on a built-in body");
+  demo->add_option("--out", dout, "output folder")->capture_default_str();
+  demo->add_option("--body", dbody, "robot | humanoid | hand | quadruped")->capture_default_str();
+  demo->add_option("--steps", dsteps, "training steps (default: per body)");
+
+  CLI11_PARSE(app, argc, argv);
+  if (threads > 0) set_num_threads(threads);
+  try {
+    if (*synth) run_synth(sa);
+    if (*train) run_train(ta);
+    if (*skel) run_skeleton(ka);
+    if (*ev) run_eval(ep, eg, ej);
+    if (*demo) {
+      const Body body = parse_body(dbody);
+      const auto t0 = std::chrono::steady_clock::now();
+      SynthArgs s;
+      s.body = dbody;
+      s.frames = 80;
+      s.points = 3000;
+      s.out = dout + "/data";
+      run_synth(s);
+      TrainArgs t;
+      t.data = {s.out};
+      t.preset = body == Body::Robot ? "panda" : body == Body::Hand ? "hanco" : body == Body::Quadruped ? "animals" : "aist";
+      t.opt.steps = dsteps > 0 ? dsteps : 1500;
+      t.out = dout + "/run";
+      run_train(t);
+      SkeletonArgs k;
+      k.model = t.out;
+      k.input = s.out;
+      k.out = dout + "/skeleton";
+      run_skeleton(k);
+      run_eval(k.out, s.out, dout + "/eval.json");
+      std::printf("demo: done in %.0f s; outputs in %s (skeleton.json, skeleton.bvh, keypoints.npy, preview.png, eval.json)\n",
+                  std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count(), dout.c_str());
+    }
+  } catch (const std::exception& e) {
+    std::fprintf(stderr, "marionette: error: %s\n", e.what());
+    return 1;
+  }
+  return 0;
+}
