@@ -282,6 +282,28 @@ TEST_CASE("read_bvh / write_bvh: malformed input throws naming the file and the 
   for (int i = 0; i < 200000; ++i) deep += "JOINT j\n{\nOFFSET 0 0 0\n";
   bad("deep.bvh", deep, {"truncated"});
 
+  // Random byte edits and truncations: read or throw an Error naming the file, never crash or hang.
+  Rng rng(5);
+  const char junk[] = {'\0', '\n', ' ', '{', '}', '-', '9', 'x', '\xff'};
+  int thrown = 0;
+  for (int trial = 0; trial < 300; ++trial) {
+    std::string b = good;
+    for (int e = 0; e < 1 + int(rng.below(3)); ++e) {
+      const std::size_t at = std::size_t(rng.below(b.size()));
+      if (rng.below(4) == 0) b.resize(at);
+      else b[at] = rng.below(2) ? junk[rng.below(sizeof(junk))] : char(rng.below(256));
+      if (b.empty()) break;
+    }
+    write_text(dir.file("fuzz.bvh"), b);
+    try {
+      read_bvh(dir.file("fuzz.bvh"));
+    } catch (const Error& err) {
+      ++thrown;
+      CHECK(std::string(err.what()).find(dir.file("fuzz.bvh")) != std::string::npos);
+    }
+  }
+  CHECK(thrown > 0);
+
   write_text(dir.file("g.bvh"), good);
   BvhMotion m = read_bvh(dir.file("g.bvh"));
   m.frames.resize(1, 5);

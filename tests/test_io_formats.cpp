@@ -313,6 +313,59 @@ TEST_CASE("sample_surface: on the surface, area-weighted, seeded") {
   expect_error([&] { sample_surface(v, degenerate, 5, rng); }, {"zero area"});
 }
 
+TEST_CASE("corrupted files (random byte edits and truncations) read or throw marionette::Error, never crash") {
+  TempDir dir("fuzz");
+  const Points p = random_points(40, 21);
+  PlyWriteOptions o;
+  o.faces.resize(2, 3);
+  o.faces << 0, 1, 2, 2, 3, 4;
+  o.edges.resize(1, 2);
+  o.edges << 5, 6;
+  write_ply(dir.file("b.ply"), p, o);
+  o.binary = false;
+  write_ply(dir.file("a.ply"), p, o);
+  write_obj(dir.file("m.obj"), Mesh{p, o.faces});
+  write_xyz(dir.file("p.xyz"), p);
+  AnimeMesh a{{p, p}, o.faces};
+  write_anime(dir.file("m.anime"), a);
+  Rng rng(99);
+  const char* names[] = {"b.ply", "a.ply", "m.obj", "p.xyz", "m.anime"};
+  const char junk[] = {'\0', '\n', ' ', '-', '9', 'e', 'x', '\xff', '/'};
+  int thrown = 0, read = 0;
+  for (const char* name : names) {
+    std::string bytes;
+    {
+      std::ifstream in(dir.file(name), std::ios::binary);
+      bytes.assign(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
+    }
+    for (int trial = 0; trial < 150; ++trial) {
+      std::string b = bytes;
+      const int edits = 1 + int(rng.below(4));
+      for (int e = 0; e < edits; ++e) {
+        const std::size_t at = std::size_t(rng.below(b.size()));
+        if (rng.below(4) == 0) b.resize(at);  // truncate
+        else if (!b.empty()) b[at] = rng.below(2) ? junk[rng.below(sizeof(junk))] : char(rng.below(256));
+        if (b.empty()) break;
+      }
+      const std::string f = dir.file(std::string("fuzz_") + name);
+      write_text(f, b);
+      try {
+        const std::string ext = fs::path(name).extension().string();
+        if (ext == ".ply") read_ply(f);
+        else if (ext == ".obj") read_obj(f);
+        else if (ext == ".xyz") read_xyz(f);
+        else read_anime(f);
+        ++read;
+      } catch (const Error& err) {
+        ++thrown;
+        CHECK(std::string(err.what()).find(f) != std::string::npos);  // names the file
+      }
+    }
+  }
+  MESSAGE("corrupted files: ", read, " still read, ", thrown, " rejected with an Error");
+  CHECK(thrown > 0);
+}
+
 TEST_CASE("load_sequence: folders in natural order, mixed formats, .npy, single files") {
   TempDir dir("seq");
   const Points a = random_points(10, 11), b = random_points(20, 12), c = random_points(30, 13);
