@@ -1,4 +1,5 @@
-// marionette/marionette.hpp: the umbrella include.
+// marionette/marionette.hpp: the umbrella include for the engine (tensors, autograd, ops, nn, optim).
+// Model, pipeline, I/O and checkpoint headers are included on their own (cereal is heavy to compile).
 #pragma once
 #include "config.hpp"
 #include "core/error.hpp"
@@ -12,3 +13,23 @@
 #include "ops/elementwise.hpp"
 #include "ops/unary.hpp"
 #include "ops/reduce.hpp"
+#include "ops/shape.hpp"
+#include "ops/linalg.hpp"
+#include "ops/softmax.hpp"
+#include "ops/loss.hpp"
+#include "ops/distributions.hpp"
+#include "ops/conv3d.hpp"
+#include "ops/norm.hpp"
+#include "ops/upsample.hpp"
+#include "ops/gru.hpp"
+#include "ops/gaussian.hpp"
+#include "ops/rotation.hpp"
+#include "nn/module.hpp"
+#include "nn/init.hpp"
+#include "nn/linear.hpp"
+#include "nn/conv3d.hpp"
+#include "nn/conv_transpose3d.hpp"
+#include "nn/group_norm.hpp"
+#include "nn/gru_cell.hpp"
+#include "optim/adam.hpp"
+#include "optim/schedule.hpp"
