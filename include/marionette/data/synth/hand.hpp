@@ -40,7 +40,7 @@ inline Tree tree() {
   return t;
 }
 
-inline std::vector<CapsuleDef> capsules(const Tree& t) {
+inline std::vector<CapsuleDef> capsules() {
   using V = Eigen::Vector3d;
   std::vector<CapsuleDef> c = {
       CapsuleDef{kWrist, V(0, -0.03, 0), kWrist, V(0, 0, 0), 0.016},              // wrist / forearm end
@@ -55,7 +55,6 @@ inline std::vector<CapsuleDef> capsules(const Tree& t) {
     c.push_back(bone(kWrist, kFinger[f], f == 3 ? 0.012 : 0.013));  // palm ray
     for (int k = 0; k < 3; ++k) c.push_back(bone(kFinger[f] + k, kFinger[f] + k + 1, r[f][k]));
   }
-  (void)t;
   return c;
 }
 
@@ -136,7 +135,7 @@ inline BodyInstance make_hand(const std::string& motion, Rng& rng) {
   MARIONETTE_CHECK(fn != nullptr, "synthesize: hand has no motion '", motion, "' (hand motions: grasp, count, wave)");
   const MotionJitter jit(rng, motion == "count" ? 3.0 : motion == "grasp" ? 1.4 : 1.0);
   const Tree t = tree();
-  const std::vector<CapsuleDef> defs = capsules(t);
+  const std::vector<CapsuleDef> defs = capsules();
   // The thumb flexes about the axis across it (its direction x the palm normal).
   const Eigen::Vector3d thumb_axis = t.offsets[kThumb + 1].normalized().cross(Eigen::Vector3d::UnitZ()).normalized();
   BodyInstance b;
