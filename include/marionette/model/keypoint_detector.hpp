@@ -48,10 +48,10 @@ struct DetectorConfig {
     c.grid = 32;
     c.width = 32;
     c.context_width = 64;
-    c.hg_widths = {16, 24, 32};
+    c.hg_widths = {8, 12, 18};
     c.dec_adjust = 32;
     c.dec_mid = 16;
-    c.dec_out = 16;
+    c.dec_out = 8;
     return c;
   }
   void validate() const {
