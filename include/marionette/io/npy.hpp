@@ -17,9 +17,6 @@
 //   write_npy("out.npy", t);                    // <f4; written to a temp file, then renamed
 //   write_npy("idx.npy", std::vector<std::int64_t>{...}, {n, 2});
 #pragma once
-#include <unistd.h>
-
-#include <atomic>
 #include <cerrno>
 #include <cstdint>
 #include <cstdio>
@@ -33,6 +30,7 @@
 
 #include "../core/error.hpp"
 #include "../core/tensor.hpp"
+#include "atomic_file.hpp"
 
 namespace marionette {
 
@@ -396,31 +394,6 @@ inline std::string npy_prefix(const std::string& dtype, const std::vector<index_
   fail("write_npy: header too long");
 }
 
-inline void write_file_atomically(const std::string& path, const std::string& prefix, const void* data,
-                                  std::size_t nbytes) {
-  static std::atomic<unsigned> counter{0};
-  // The temp file sits next to the target (same directory, so the same filesystem): rename() then
-  // replaces the target in one step, and a reader never sees a half-written file.
-  const std::string tmp = path + ".tmp." + std::to_string(::getpid()) + "." + std::to_string(counter++);
-  std::FILE* f = std::fopen(tmp.c_str(), "wb");
-  MARIONETTE_CHECK(f != nullptr, "write_npy: ", path, ": cannot create temp file ", tmp, " (", std::strerror(errno),
-                   ")");
-  bool ok = std::fwrite(prefix.data(), 1, prefix.size(), f) == prefix.size();
-  if (ok && nbytes > 0) ok = std::fwrite(data, 1, nbytes, f) == nbytes;
-  ok = (std::fflush(f) == 0) && ok;
-  const int saved_errno = errno;
-  ok = (std::fclose(f) == 0) && ok;
-  if (!ok) {
-    std::remove(tmp.c_str());
-    fail("write_npy: ", path, ": write failed (", std::strerror(saved_errno), ")");
-  }
-  if (std::rename(tmp.c_str(), path.c_str()) != 0) {
-    const int e = errno;
-    std::remove(tmp.c_str());
-    fail("write_npy: ", path, ": cannot rename the temp file into place (", std::strerror(e), ")");
-  }
-}
-
 template <class V>
 void write_npy_values(const std::string& path, const char* dtype, const std::vector<index_t>& shape,
                       const V* values, index_t n) {
@@ -430,17 +403,20 @@ void write_npy_values(const std::string& path, const char* dtype, const std::vec
     need *= d;
   }
   MARIONETTE_CHECK(need == n, "write_npy: ", path, ": ", n, " values for shape ", shape_string(shape));
-  const std::string prefix = npy_prefix(dtype, shape);
+  // One buffer, the prefix then the little-endian data, written by io/atomic_file.hpp: a temp file
+  // next to the target, then rename(), so a reader never sees a half-written file.
+  std::string image = npy_prefix(dtype, shape);
+  const std::size_t off = image.size();
+  image.resize(off + sizeof(V) * std::size_t(n));
+  char* d = &image[off];
   if (host_is_little_endian()) {
-    write_file_atomically(path, prefix, values, sizeof(V) * std::size_t(n));
+    if (n > 0) std::memcpy(d, values, sizeof(V) * std::size_t(n));
   } else {
-    std::vector<unsigned char> le(sizeof(V) * std::size_t(n));
     for (index_t i = 0; i < n; ++i)
       for (std::size_t b = 0; b < sizeof(V); ++b)
-        le[std::size_t(i) * sizeof(V) + b] =
-            reinterpret_cast<const unsigned char*>(values + i)[sizeof(V) - 1 - b];
-    write_file_atomically(path, prefix, le.data(), le.size());
+        d[std::size_t(i) * sizeof(V) + b] = reinterpret_cast<const char*>(values + i)[sizeof(V) - 1 - b];
   }
+  write_file_atomic(path, image, "write_npy");
 }
 
 }  // namespace detail
@@ -465,7 +441,9 @@ inline void write_npy(const std::string& path, const NpyArray& a) {
   MARIONETTE_CHECK(item > 0, "write_npy: ", path, ": unsupported dtype '", a.dtype, "'");
   MARIONETTE_CHECK(a.bytes.size() == item * std::size_t(a.numel()), "write_npy: ", path, ": ", a.bytes.size(),
                    " bytes for shape ", detail::shape_string(a.shape), " of ", a.dtype);
-  detail::write_file_atomically(path, detail::npy_prefix(a.dtype, a.shape), a.bytes.data(), a.bytes.size());
+  std::string image = detail::npy_prefix(a.dtype, a.shape);
+  image.append(a.bytes.begin(), a.bytes.end());
+  write_file_atomic(path, image, "write_npy");
 }
 
 }  // namespace marionette
