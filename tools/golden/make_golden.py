@@ -143,17 +143,9 @@ def bce_cases():
     torch.manual_seed(seed_for(case))
     pred = torch.tensor([0.0, 0.0, 1.0, 1.0, 0.25, 0.5, 0.9, 1e-30])
     target = torch.tensor([0.0, 1.0, 0.0, 1.0, 1.0, 0.0, 1.0, 1.0])
-    p = pred.clone().requires_grad_(True)
-    out = F.binary_cross_entropy(p, target)
-    probe = torch.randn(out.shape)
-    (out * probe).sum().backward()
-    save(case, "pred", pred)
     save(case, "target", target)
-    save(case, "out", out)
-    save(case, "probe", probe)
-    save(case, "dpred", p.grad)
-    save(case, "params", np.array([pred.numel()], dtype="<i8"))
-    CASES[case] = "numel (reduction = mean); pred only has a gradient"
+    record(case, [pred.numel()], "numel (reduction = mean); pred only has a gradient", {"pred": pred},
+           lambda p: F.binary_cross_entropy(p, target))
 
 
 def npy_format_files():
