@@ -38,5 +38,12 @@ inline float hsum(VecF a) {
 inline VecF select_gt(VecF a, VecF b, VecF x, VecF y) {
   return {_mm256_blendv_ps(y.v, x.v, _mm256_cmp_ps(a.v, b.v, _CMP_GT_OQ))};
 }
+// Interleave: zip_lo(a, b) = a0 b0 a1 b1 a2 b2 a3 b3, zip_hi(a, b) = a4 b4 ... a7 b7.
+inline VecF zip_lo(VecF a, VecF b) {
+  return {_mm256_permute2f128_ps(_mm256_unpacklo_ps(a.v, b.v), _mm256_unpackhi_ps(a.v, b.v), 0x20)};
+}
+inline VecF zip_hi(VecF a, VecF b) {
+  return {_mm256_permute2f128_ps(_mm256_unpacklo_ps(a.v, b.v), _mm256_unpackhi_ps(a.v, b.v), 0x31)};
+}
 
 }  // namespace marionette::simd

@@ -42,5 +42,13 @@ inline float hsum(VecF a) {
 inline VecF select_gt(VecF a, VecF b, VecF x, VecF y) {
   return {_mm512_mask_blend_ps(_mm512_cmp_ps_mask(a.v, b.v, _CMP_GT_OQ), y.v, x.v)};
 }
+// Interleave: zip_lo(a, b) = a0 b0 a1 b1 ... a7 b7, zip_hi(a, b) = a8 b8 ... a15 b15.
+inline VecF zip_lo(VecF a, VecF b) {
+  return {_mm512_permutex2var_ps(a.v, _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23), b.v)};
+}
+inline VecF zip_hi(VecF a, VecF b) {
+  return {_mm512_permutex2var_ps(a.v, _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31),
+                                 b.v)};
+}
 
 }  // namespace marionette::simd

@@ -28,5 +28,8 @@ inline VecF max(VecF a, VecF b) { return {std::max(a.v, b.v)}; }
 inline VecF min(VecF a, VecF b) { return {std::min(a.v, b.v)}; }
 inline float hsum(VecF a) { return a.v; }
 inline VecF select_gt(VecF a, VecF b, VecF x, VecF y) { return {a.v > b.v ? x.v : y.v}; }
+// Interleave of one-lane vectors: a0 b0 is zip_lo = a, zip_hi = b.
+inline VecF zip_lo(VecF a, VecF) { return a; }
+inline VecF zip_hi(VecF, VecF b) { return b; }
 
 }  // namespace marionette::simd
