@@ -124,6 +124,8 @@ TEST_CASE("conv3d fast float kernels match the reference") {
       {1, 6, 7, 5, 5, 18, 4, 2, 1, true},    // k4 (a W-tap group of 4)
       {1, 2, 3, 4, 4, 9, 7, 1, 3, true},     // k7: two W-tap groups
       {1, 3, 4, 5, 5, 11, 3, 1, 2, true},    // padding larger than (k-1)/2
+      {1, 9, 5, 3, 3, 130, 3, 1, 1, true},   // long rows: the reduction runs in several channel groups
+      {1, 9, 5, 3, 6, 130, 3, 2, 1, true},   // the same with stride 2
       {1, 2, 3, 7, 7, 10, 3, 3, 1, true},    // stride 3: reference fallback for the backward
   };
   for (const Case& c : cases) fast_vs_reference(c, false);

@@ -29,6 +29,7 @@
 #pragma once
 #include <algorithm>
 #include <cstring>
+#include <type_traits>
 #include <vector>
 
 #include "../../core/parallel.hpp"
@@ -41,8 +42,11 @@ namespace marionette::cpu {
 namespace conv_detail {
 using namespace simd;
 
-constexpr int kCB = 4;                         // output channels per register tile
-constexpr int kR = kLanes == 8 ? 3 : 6;        // vectors per tile (AVX2 has 16 registers, AVX-512 32)
+// Register tile of `correlate`/`transposed`: kCB output channels x kR vectors (AVX2 has 16 registers,
+// AVX-512 32). 4 x 6 measured best on Zen 5 among 4x6, 6x4, 8x3, 3x8, 5x5; kCB = 4 also divides every
+// channel count of the model (24, 32, 48, 72, ...).
+constexpr int kCB = 4;
+constexpr int kR = kLanes == 8 ? 3 : 6;
 constexpr int kAccBudget = kLanes == 8 ? 12 : 24;  // accumulators for the weight-gradient tile
 constexpr index_t kSlack = 4 * 64;             // floats after every padded buffer: vector over-reads
 
@@ -109,26 +113,28 @@ struct Slot {
 };
 
 // What is the same for every tile of one call. Taps are (input offset, weight offset) pairs, one list per
-// W phase; the weights of one reduction channel sit at w + c*wstride, CB consecutive floats per tap.
+// W phase; the weights of one reduction channel sit at w + c*wstride, kCB consecutive floats per tap.
 struct TileArgs {
-  index_t Cred = 0;       // reduction channels
-  index_t in_cstride = 0; // between reduction channels in the padded input
-  index_t wstride = 0;    // between reduction channels in the packed weights
+  index_t Cred = 0;        // reduction channels
+  index_t in_cstride = 0;  // between reduction channels in the padded input
+  index_t wstride = 0;     // between reduction channels in the packed weights
   index_t out_cstride = 0;
-  const index_t* ioff[2] = {nullptr, nullptr};
-  const index_t* woff[2] = {nullptr, nullptr};
-  int ntaps[2] = {0, 0};
-  bool accumulate = false;  // out += result (else out = result + bias)
+  // One W phase (NPH = 1): taps (ioff[t], woff[t]).
+  const index_t* ioff = nullptr;
+  const index_t* woff = nullptr;
+  int ntaps = 0;
+  // Two W phases (NPH = 2): groups of taps that read the same input vector at goff[g]; gn[2g] taps of phase
+  // 0 then gn[2g + 1] of phase 1, whose weight offsets follow one another in gw.
+  const index_t* goff = nullptr;
+  const int* gn = nullptr;
+  const index_t* gw = nullptr;
+  int ngroups = 0;
+  // Two W phases with a compile-time W program (WProg2): rows at input offset roff[i] whose W taps have
+  // their weights at rw[i] + kw*kCB.
+  const index_t* roff = nullptr;
+  const index_t* rw = nullptr;
+  int nrows = 0;
 };
-
-inline void interleave(VecF a, VecF b, VecF& lo, VecF& hi) {
-  alignas(64) float fa[kLanes], fb[kLanes], fl[2 * kLanes];
-  storeu(fa, a);
-  storeu(fb, b);
-  for (int i = 0; i < kLanes; ++i) fl[2 * i] = fa[i], fl[2 * i + 1] = fb[i];
-  lo = loadu(fl);
-  hi = loadu(fl + kLanes);
-}
 
 inline void put(float* o, VecF v, int n, bool accumulate) {
   if (n <= 0) return;
@@ -139,67 +145,178 @@ inline void put(float* o, VecF v, int n, bool accumulate) {
   }
 }
 
-template <int R, int NPH>
-struct TapLoop {
-  // acc[b][r] += w[t][b] * in_r[t] over the taps of one phase of one reduction channel.
-  static inline void run(VecF (&acc)[kCB][R], const float* const (&in)[R], const float* wc,
-                         const index_t* io, const index_t* wo, int nt) {
-    for (int t = 0; t < nt; ++t) {
-      const index_t off = io[t];
-      const float* wt = wc + wo[t];
-      VecF v[R];
-      for (int r = 0; r < R; ++r) v[r] = loadu(in[r] + off);
-      for (int b = 0; b < kCB; ++b) {
-        const VecF wb = set1(wt[b]);
-        for (int r = 0; r < R; ++r) acc[b][r] = fma(wb, v[r], acc[b][r]);
+// acc[b][r] += w[t][b] * in_r[t] over the taps of one reduction channel.
+template <int R>
+inline void tap_loop(VecF (&acc)[kCB][R], const float* const (&in)[R], const float* wc, const index_t* io,
+                     const index_t* wo, int nt) {
+  for (int t = 0; t < nt; ++t) {
+    const index_t off = io[t];
+    const float* wt = wc + wo[t];
+    VecF v[R];
+    for (int r = 0; r < R; ++r) v[r] = loadu(in[r] + off);
+    for (int b = 0; b < kCB; ++b) {
+      const VecF wb = set1(wt[b]);
+      for (int r = 0; r < R; ++r) acc[b][r] = fma(wb, v[r], acc[b][r]);
+    }
+  }
+}
+
+template <int R>
+inline void fma_taps(VecF (&acc)[kCB][R], const VecF (&v)[R], const float* wc, const index_t*& wo, int n) {
+  for (int i = 0; i < n; ++i, ++wo) {
+    const float* wt = wc + *wo;
+    for (int b = 0; b < kCB; ++b) {
+      const VecF wb = set1(wt[b]);
+      for (int r = 0; r < R; ++r) acc[b][r] = fma(wb, v[r], acc[b][r]);
+    }
+  }
+}
+
+// The same for two W phases: each input vector is loaded once and feeds the taps of both phases that read it.
+template <int R>
+inline void group_loop(VecF (&acc)[2][kCB][R], const float* const (&in)[R], const float* wc, const TileArgs& a) {
+  const index_t* wo = a.gw;
+  for (int g = 0; g < a.ngroups; ++g) {
+    const index_t off = a.goff[g];
+    VecF v[R];
+    for (int r = 0; r < R; ++r) v[r] = loadu(in[r] + off);
+    fma_taps<R>(acc[0], v, wc, wo, a.gn[2 * g]);
+    fma_taps<R>(acc[1], v, wc, wo, a.gn[2 * g + 1]);
+  }
+}
+
+// The W taps of stride-2 polyphase with kernel K and padding PAD, known at compile time: phase e of
+// dx[2j + e] uses tap t = r + 2m reading dy[j + c - m] (r = (e+PAD) mod 2, c = (e+PAD) div 2), i.e. the input
+// at offset u = c - m. tap(e, u) is that tap or -1.
+template <int K, int PAD>
+struct WProg2 {
+  static constexpr int r(int e) { return (e + PAD) % 2; }
+  static constexpr int c(int e) { return (e + PAD) / 2; }
+  static constexpr int M(int e) { return r(e) < K ? (K - r(e) + 1) / 2 : 0; }
+  static constexpr int tap(int e, int u) { return c(e) - u >= 0 && c(e) - u < M(e) ? r(e) + 2 * (c(e) - u) : -1; }
+  static constexpr int ulo = std::min(c(0) - M(0) + 1, c(1) - M(1) + 1);
+  static constexpr int uhi = std::max(c(0), c(1));
+};
+
+template <class Prog, int U, int R>
+inline void wprog_step(VecF (&acc)[2][kCB][R], const float* const (&in)[R], index_t off, const float* wr) {
+  constexpr int t0 = Prog::tap(0, U), t1 = Prog::tap(1, U);
+  if constexpr (t0 >= 0 || t1 >= 0) {
+    VecF v[R];
+    for (int r = 0; r < R; ++r) v[r] = loadu(in[r] + off + U);
+    for (int b = 0; b < kCB; ++b) {
+      if constexpr (t0 >= 0) {
+        const VecF wb = set1(wr[t0 * kCB + b]);
+        for (int r = 0; r < R; ++r) acc[0][b][r] = fma(wb, v[r], acc[0][b][r]);
+      }
+      if constexpr (t1 >= 0) {
+        const VecF wb = set1(wr[t1 * kCB + b]);
+        for (int r = 0; r < R; ++r) acc[1][b][r] = fma(wb, v[r], acc[1][b][r]);
       }
     }
   }
-};
+  if constexpr (U < Prog::uhi) wprog_step<Prog, U + 1, R>(acc, in, off, wr);
+}
 
-// ncb: how many of the kCB channels are real (the packed weights of the others are zero).
-template <int R, int NPH>
-void corr_tile(const TileArgs& a, const Slot* sl, const float* w, const float* bias, int ncb) {
+// The taps of one reduction channel for both W phases, branch-free: rows from the list, W from Prog.
+template <class Prog, int R>
+inline void wprog_loop(VecF (&acc)[2][kCB][R], const float* const (&in)[R], const float* wc, const TileArgs& a) {
+  for (int i = 0; i < a.nrows; ++i) wprog_step<Prog, Prog::ulo, R>(acc, in, a.roff[i], wc + a.rw[i]);
+}
+
+// One register tile over the reduction channels [c0, c1): kCB output channels (ncb of them real; the packed
+// weights of the others are zero) x R vectors x NPH W phases. accumulate: out += result, else
+// out = result + bias (bias may be null).
+template <int R, int NPH, class Prog>
+void corr_tile(const TileArgs& a, const Slot* sl, const float* w, const float* bias, int ncb, index_t c0,
+               index_t c1, bool accumulate) {
   VecF acc[NPH][kCB][R];
   for (int ph = 0; ph < NPH; ++ph)
     for (int b = 0; b < kCB; ++b) {
-      const VecF init = (!a.accumulate && bias && b < ncb) ? set1(bias[b]) : zero();
+      const VecF init = (!accumulate && bias && b < ncb) ? set1(bias[b]) : zero();
       for (int r = 0; r < R; ++r) acc[ph][b][r] = init;
     }
   const float* in[R];
-  for (int r = 0; r < R; ++r) in[r] = sl[r].in;
-  for (index_t c = 0; c < a.Cred; ++c) {
+  for (int r = 0; r < R; ++r) in[r] = sl[r].in + c0 * a.in_cstride;
+  for (index_t c = c0; c < c1; ++c) {
     const float* wc = w + c * a.wstride;
-    TapLoop<R, NPH>::run(acc[0], in, wc, a.ioff[0], a.woff[0], a.ntaps[0]);
-    if constexpr (NPH == 2) TapLoop<R, NPH>::run(acc[1], in, wc, a.ioff[1], a.woff[1], a.ntaps[1]);
+    if constexpr (NPH == 1) tap_loop<R>(acc[0], in, wc, a.ioff, a.woff, a.ntaps);
+    else if constexpr (std::is_void_v<Prog>) group_loop<R>(acc, in, wc, a);
+    else wprog_loop<Prog, R>(acc, in, wc, a);
     for (int r = 0; r < R; ++r) in[r] += a.in_cstride;
   }
   for (int b = 0; b < ncb; ++b)
     for (int r = 0; r < R; ++r) {
       float* o = sl[r].out + b * a.out_cstride;
       if constexpr (NPH == 1) {
-        put(o, acc[0][b][r], sl[r].n0, a.accumulate);
+        put(o, acc[0][b][r], sl[r].n0, accumulate);
       } else {
-        VecF lo, hi;
-        interleave(acc[0][b][r], acc[1][b][r], lo, hi);
-        put(o, lo, sl[r].n0, a.accumulate);
-        put(o + kLanes, hi, sl[r].n1, a.accumulate);
+        put(o, zip_lo(acc[0][b][r], acc[1][b][r]), sl[r].n0, accumulate);
+        put(o + kLanes, zip_hi(acc[0][b][r], acc[1][b][r]), sl[r].n1, accumulate);
       }
     }
 }
 
+// Vectors per tile: kR for one W phase; two phases hold two accumulators per vector.
 template <int NPH>
-void corr_tile_n(int n, const TileArgs& a, const Slot* sl, const float* w, const float* bias, int ncb) {
-  static_assert(kR <= 6, "corr_tile_n dispatches up to 6 vectors");
-  switch (n) {
-    case 1: corr_tile<1, NPH>(a, sl, w, bias, ncb); break;
-    case 2: corr_tile<2, NPH>(a, sl, w, bias, ncb); break;
-    case 3: corr_tile<3, NPH>(a, sl, w, bias, ncb); break;
-    case 4: if constexpr (kR >= 4) corr_tile<4, NPH>(a, sl, w, bias, ncb); break;
-    case 5: if constexpr (kR >= 5) corr_tile<5, NPH>(a, sl, w, bias, ncb); break;
-    case 6: if constexpr (kR >= 6) corr_tile<6, NPH>(a, sl, w, bias, ncb); break;
-    default: break;
+constexpr int tile_vectors() {
+  return NPH == 1 ? kR : kR / 2;
+}
+
+template <int NPH, class Prog, int R = tile_vectors<NPH>()>
+void corr_tile_n(int n, const TileArgs& a, const Slot* sl, const float* w, const float* bias, int ncb,
+                 index_t c0, index_t c1, bool accumulate) {
+  if constexpr (R > 1) {
+    if (n < R) return corr_tile_n<NPH, Prog, R - 1>(n, a, sl, w, bias, ncb, c0, c1, accumulate);
   }
+  corr_tile<R, NPH, Prog>(a, sl, w, bias, ncb, c0, c1, accumulate);
+}
+
+// Reduction channels per pass over the output-channel blocks, so that the input rows one pass reads
+// (rows_per_channel rows of row_floats each, per channel) stay in L1 while every block reuses them.
+inline index_t channel_group(index_t rows_per_channel, index_t row_floats, index_t Cred) {
+  constexpr index_t kL1Budget = 24 * 1024;  // of Zen 5's 48 KiB, leaving room for weights and outputs
+  const index_t per = std::max<index_t>(1, rows_per_channel * row_floats * index_t(sizeof(float)));
+  return std::clamp<index_t>(kL1Budget / per, 1, std::max<index_t>(1, Cred));
+}
+
+// Every tile of one call: tiles of tile_vectors<NPH>() consecutive slots run in parallel. A call may have
+// several classes of output rows (the D and H phases of `transposed`) that read the same input rows with
+// different taps: slot_of(cls, i, slot) fills slot i of class cls and says whether it exists. Each tile does
+// the channel groups in order and, within a group, every class and every block of kCB output channels, so
+// the input rows of one group are fetched once and reused from L1. w is packed as (blocks, Cred, wstride);
+// bias (nout) may be null.
+template <int NPH, class Prog, class SlotOf>
+void run_tiles(const TileArgs* cls, int ncls, index_t nslots, const SlotOf& slot_of, index_t nout,
+               const float* w, const float* bias, bool accumulate, index_t cgroup) {
+  constexpr int R = tile_vectors<NPH>();
+  constexpr int kMaxClasses = 4;
+  const index_t ntiles = ceil_div(nslots, R), nblk = ceil_div(nout, kCB), Cred = cls[0].Cred;
+  const index_t wstride = cls[0].wstride, out_cstride = cls[0].out_cstride;
+  parallel_for(0, ntiles, 1, [&](index_t tb, index_t te) {
+    Slot sl[kMaxClasses][R], sc[R];
+    int nsl[kMaxClasses];
+    for (index_t tile = tb; tile < te; ++tile) {
+      const index_t s0 = tile * R, s1 = std::min(nslots, s0 + R);
+      for (int c = 0; c < ncls; ++c) {
+        nsl[c] = 0;
+        for (index_t si = s0; si < s1; ++si)
+          if (slot_of(c, si, sl[c][nsl[c]])) ++nsl[c];
+      }
+      for (index_t c0 = 0; c0 < Cred; c0 += cgroup) {
+        const index_t c1 = std::min(Cred, c0 + cgroup);
+        for (int c = 0; c < ncls; ++c) {
+          if (nsl[c] == 0) continue;
+          for (index_t blk = 0; blk < nblk; ++blk) {
+            for (int r = 0; r < nsl[c]; ++r) sc[r] = sl[c][r], sc[r].out += blk * kCB * out_cstride;
+            const int nc = int(std::min<index_t>(kCB, nout - blk * kCB));
+            corr_tile_n<NPH, Prog>(nsl[c], cls[c], sc, w + blk * Cred * wstride, bias ? bias + blk * kCB : nullptr, nc,
+                             c0, c1, accumulate || c0 > 0);
+          }
+        }
+      }
+    }
+  });
 }
 
 // Packs w (Co, Ci, taps) as (ceil(Co/kCB), Ci, taps, kCB), zero for the missing channels of the last block:
@@ -251,36 +368,24 @@ inline void correlate(float* y, const float* x, const float* w, const float* b, 
   a.in_cstride = P.chan();
   a.wstride = taps * kCB;
   a.out_cstride = g.Do * g.Ho * g.Wo;
-  a.ioff[0] = ioff.data();
-  a.woff[0] = woff.data();
-  a.ntaps[0] = int(taps);
-  a.accumulate = accumulate;
+  a.ioff = ioff.data();
+  a.woff = woff.data();
+  a.ntaps = int(taps);
 
-  const index_t nwv = ceil_div(g.Wo, kLanes), per_n = g.Do * g.Ho * nwv, nslots = g.N * per_n;
-  const index_t ntiles = ceil_div(nslots, kR), ncb = ceil_div(g.Co, kCB);
+  const index_t nwv = ceil_div(g.Wo, kLanes), per_n = g.Do * g.Ho * nwv;
   const float* xpd = xp.data();
-  const float* wpd = wp.data();
-  parallel_for(0, ntiles, 1, [&](index_t tb, index_t te) {
-    Slot sl[kR];
-    for (index_t tile = tb; tile < te; ++tile) {
-      const index_t s0 = tile * kR;
-      const int nsl = int(std::min<index_t>(kR, nslots - s0));
-      for (int r = 0; r < nsl; ++r) {
-        const index_t si = s0 + r, n = si / per_n, rem = si % per_n;
-        const index_t od = rem / (g.Ho * nwv), oh = rem / nwv % g.Ho, wv = rem % nwv;
-        sl[r].in = xpd + n * g.Ci * P.chan() + (s * od) * P.plane() + (s * oh) * P.row() + wv * kLanes;
-        sl[r].out = y + ((n * g.Co * g.Do + od) * g.Ho + oh) * g.Wo + wv * kLanes;
-        sl[r].n0 = int(std::min<index_t>(kLanes, g.Wo - wv * kLanes));
-        sl[r].n1 = 0;
-      }
-      for (index_t cb = 0; cb < ncb; ++cb) {
-        Slot sc[kR];
-        for (int r = 0; r < nsl; ++r) sc[r] = sl[r], sc[r].out += cb * kCB * a.out_cstride;
-        const int nc = int(std::min<index_t>(kCB, g.Co - cb * kCB));
-        corr_tile_n<1>(nsl, a, sc, wpd + cb * g.Ci * a.wstride, b ? b + cb * kCB : nullptr, nc);
-      }
-    }
-  });
+  auto slot_of = [&](int, index_t si, Slot& sl) {
+    const index_t n = si / per_n, rem = si % per_n;
+    const index_t od = rem / (g.Ho * nwv), oh = rem / nwv % g.Ho, wv = rem % nwv;
+    sl.in = xpd + n * g.Ci * P.chan() + (s * od) * P.plane() + (s * oh) * P.row() + wv * kLanes;
+    sl.out = y + ((n * g.Co * g.Do + od) * g.Ho + oh) * g.Wo + wv * kLanes;
+    sl.n0 = int(std::min<index_t>(kLanes, g.Wo - wv * kLanes));
+    sl.n1 = 0;
+    return true;
+  };
+  const index_t out_rows = ceil_div(kR, nwv) + 1;  // output rows one tile can touch
+  const index_t cg = channel_group(k * (s * (out_rows - 1) + k), P.row(), g.Ci);
+  run_tiles<1, void>(&a, 1, g.N * per_n, slot_of, g.Co, wp.data(), b, accumulate, cg);
 }
 
 // ---- transposed: dx (=|+=) conv3d^T(dy, w) (+ b) ---------------------------------------------------------
@@ -319,73 +424,108 @@ inline void transposed(float* dx, const float* dy, const float* w, const float* 
   Tensor<float> yp = pad_split(dy, g.N * g.Co, g.Do, g.Ho, g.Wo, lpad, lpad, lpad, P);
   Tensor<float> wp = pack_in_blocks(w, g.Co, g.Ci, taps);
 
-  // Tap lists per (D phase, H phase, W phase).
-  const int nph = int(s);  // W phases computed together (1 or 2)
-  std::vector<std::vector<index_t>> ioff(s * s * s), woff(s * s * s);
-  for (index_t ed = 0; ed < s; ++ed)
-    for (index_t eh = 0; eh < s; ++eh)
-      for (index_t ew = 0; ew < s; ++ew) {
-        const AxisPhase pd = axis_phase(ed, g), ph = axis_phase(eh, g), pw = axis_phase(ew, g);
-        auto& io = ioff[(ed * s + eh) * s + ew];
-        auto& wo = woff[(ed * s + eh) * s + ew];
-        for (index_t md = 0; md < pd.M; ++md)
-          for (index_t mh = 0; mh < ph.M; ++mh)
-            for (index_t mw = 0; mw < pw.M; ++mw) {
-              io.push_back((pd.c - md) * P.plane() + (ph.c - mh) * P.row() + (pw.c - mw));
-              wo.push_back((((pd.r + s * md) * k + (ph.r + s * mh)) * k + (pw.r + s * mw)) * kCB);
-            }
-      }
-  const index_t in_vol = g.D * g.H * g.W;
-  const index_t nwv = ceil_div(ceil_div(g.W, s), kLanes);  // vectors of j per dx row
-  const index_t ncb = ceil_div(g.Ci, kCB);
-  const float* ypd = yp.data();
-  const float* wpd = wp.data();
-  // Slots of one (ed, eh) class: (n, jd, jh, jv) with s*jd + ed < D and s*jh + eh < H.
+  // Per (D phase, H phase) class, the taps of every W phase: (input offset, weight offset) with the input
+  // offsets ascending (m descending: the order the forward reads in). s = 2 computes both W phases in one
+  // tile, grouped by input offset.
+  struct ClassTaps {
+    std::vector<index_t> ioff, woff;  // s = 1
+    std::vector<index_t> goff, gw;    // s = 2, runtime W groups
+    std::vector<int> gn;
+    std::vector<index_t> roff, rw;    // s = 2, rows for a compile-time W program
+  };
+  std::vector<ClassTaps> cls(s * s);
   for (index_t ed = 0; ed < s; ++ed)
     for (index_t eh = 0; eh < s; ++eh) {
-      const index_t Jd = g.D > ed ? ceil_div(g.D - ed, s) : 0, Jh = g.H > eh ? ceil_div(g.H - eh, s) : 0;
-      const index_t per_n = Jd * Jh * nwv, nslots = g.N * per_n;
-      if (nslots == 0) continue;
-      TileArgs a;
-      a.Cred = g.Co;
-      a.in_cstride = P.chan();
-      a.wstride = taps * kCB;
-      a.out_cstride = in_vol;
-      for (int q = 0; q < nph; ++q) {
-        const auto& io = ioff[(ed * s + eh) * s + q];
-        a.ioff[q] = io.data();
-        a.woff[q] = woff[(ed * s + eh) * s + q].data();
-        a.ntaps[q] = int(io.size());
-      }
-      a.accumulate = accumulate;
-      const index_t ntiles = ceil_div(nslots, kR);
-      parallel_for(0, ntiles, 1, [&](index_t tb, index_t te) {
-        Slot sl[kR];
-        for (index_t tile = tb; tile < te; ++tile) {
-          const index_t s0 = tile * kR;
-          const int nsl = int(std::min<index_t>(kR, nslots - s0));
-          for (int r = 0; r < nsl; ++r) {
-            const index_t si = s0 + r, n = si / per_n, rem = si % per_n;
-            const index_t jd = rem / (Jh * nwv), jh = rem / nwv % Jh, jv = rem % nwv;
-            const index_t id = s * jd + ed, ih = s * jh + eh, iw0 = s * jv * kLanes;
-            sl[r].in = ypd + n * g.Co * P.chan() + (jd + lpad) * P.plane() + (jh + lpad) * P.row() +
-                       jv * kLanes + lpad;
-            sl[r].out = dx + ((n * g.Ci * g.D + id) * g.H + ih) * g.W + iw0;
-            sl[r].n0 = int(std::clamp<index_t>(g.W - iw0, 0, kLanes));
-            sl[r].n1 = int(std::clamp<index_t>(g.W - iw0 - kLanes, 0, kLanes));
+      const AxisPhase pd = axis_phase(ed, g), ph = axis_phase(eh, g);
+      ClassTaps& ct = cls[ed * s + eh];
+      for (index_t md = pd.M - 1; md >= 0; --md)
+        for (index_t mh = ph.M - 1; mh >= 0; --mh) {
+          const index_t row_off = (pd.c - md) * P.plane() + (ph.c - mh) * P.row();
+          const index_t wrow = ((pd.r + s * md) * k + (ph.r + s * mh)) * k;
+          ct.roff.push_back(row_off);
+          ct.rw.push_back(wrow * kCB);
+          // u = c - m per W phase; group the taps of all phases by u.
+          index_t ulo = 0, uhi = -1;
+          for (index_t e = 0; e < s; ++e) {
+            const AxisPhase pw = axis_phase(e, g);
+            if (pw.M == 0) continue;
+            ulo = uhi < ulo ? pw.c - (pw.M - 1) : std::min(ulo, pw.c - (pw.M - 1));
+            uhi = std::max(uhi, pw.c);
           }
-          for (index_t cb = 0; cb < ncb; ++cb) {
-            Slot sc[kR];
-            for (int r = 0; r < nsl; ++r) sc[r] = sl[r], sc[r].out += cb * kCB * in_vol;
-            const int nc = int(std::min<index_t>(kCB, g.Ci - cb * kCB));
-            const float* wb = wpd + cb * g.Co * a.wstride;
-            const float* bb = b ? b + cb * kCB : nullptr;
-            if (nph == 1) corr_tile_n<1>(nsl, a, sc, wb, bb, nc);
-            else corr_tile_n<2>(nsl, a, sc, wb, bb, nc);
+          for (index_t u = ulo; u <= uhi; ++u) {
+            int n[2] = {0, 0};
+            std::vector<index_t> wl;
+            for (index_t e = 0; e < s; ++e) {
+              const AxisPhase pw = axis_phase(e, g);
+              const index_t mw = pw.c - u;
+              if (mw < 0 || mw >= pw.M) continue;
+              const index_t wo = (wrow + pw.r + s * mw) * kCB;
+              if (s == 1) {
+                ct.ioff.push_back(row_off + u);
+                ct.woff.push_back(wo);
+              } else {
+                wl.push_back(wo);
+                ++n[e];
+              }
+            }
+            if (s == 2 && !wl.empty()) {
+              ct.goff.push_back(row_off + u);
+              ct.gn.push_back(n[0]);
+              ct.gn.push_back(n[1]);
+              ct.gw.insert(ct.gw.end(), wl.begin(), wl.end());
+            }
           }
         }
-      });
     }
+  const index_t in_vol = g.D * g.H * g.W;
+  const index_t nwv = ceil_div(ceil_div(g.W, s), kLanes);  // vectors of j per dx row
+  const index_t mmax = ceil_div(k, s);                        // taps per axis of the largest phase
+  const float* ypd = yp.data();
+  // Slots (n, jd, jh, jv) over j < ceil(size / s); in class (ed, eh) a slot exists if s*jd + ed < D and
+  // s*jh + eh < H.
+  const index_t Jd = ceil_div(g.D, s), Jh = ceil_div(g.H, s), per_n = Jd * Jh * nwv;
+  TileArgs args[4];
+  for (index_t c = 0; c < s * s; ++c) {
+    TileArgs& a = args[c];
+    a.Cred = g.Co;
+    a.in_cstride = P.chan();
+    a.wstride = taps * kCB;
+    a.out_cstride = in_vol;
+    const ClassTaps& ct = cls[c];
+    a.ioff = ct.ioff.data();
+    a.woff = ct.woff.data();
+    a.ntaps = int(ct.ioff.size());
+    a.goff = ct.goff.data();
+    a.gn = ct.gn.data();
+    a.gw = ct.gw.data();
+    a.ngroups = int(ct.goff.size());
+    a.roff = ct.roff.data();
+    a.rw = ct.rw.data();
+    a.nrows = int(ct.roff.size());
+  }
+  auto slot_of = [&](int c, index_t si, Slot& sl) {
+    const index_t ed = c / s, eh = c % s;
+    const index_t n = si / per_n, rem = si % per_n;
+    const index_t jd = rem / (Jh * nwv), jh = rem / nwv % Jh, jv = rem % nwv;
+    const index_t id = s * jd + ed, ih = s * jh + eh, iw0 = s * jv * kLanes;
+    if (id >= g.D || ih >= g.H) return false;
+    sl.in = ypd + n * g.Co * P.chan() + (jd + lpad) * P.plane() + (jh + lpad) * P.row() + jv * kLanes + lpad;
+    sl.out = dx + ((n * g.Ci * g.D + id) * g.H + ih) * g.W + iw0;
+    sl.n0 = int(std::clamp<index_t>(g.W - iw0, 0, kLanes));
+    sl.n1 = int(std::clamp<index_t>(g.W - iw0 - kLanes, 0, kLanes));
+    return true;
+  };
+  const index_t rows_out = ceil_div(kR, nwv) + 1;
+  const index_t cg = channel_group(mmax * (rows_out - 1 + mmax), P.row(), g.Co);
+  auto run = [&](auto prog) {
+    using Prog = typename decltype(prog)::type;
+    run_tiles<2, Prog>(args, 4, g.N * per_n, slot_of, g.Ci, wp.data(), b, accumulate, cg);
+  };
+  if (s == 1) run_tiles<1, void>(args, 1, g.N * per_n, slot_of, g.Ci, wp.data(), b, accumulate, cg);
+  else if (k == 2 && g.p == 0) run(std::common_type<WProg2<2, 0>>{});
+  else if (k == 3 && g.p == 1) run(std::common_type<WProg2<3, 1>>{});
+  else if (k == 4 && g.p == 1) run(std::common_type<WProg2<4, 1>>{});
+  else run(std::common_type<void>{});
 }
 
 // ---- weight_grad: dw (Co,Ci,k,k,k) += sum_n,o dy[n,co,o] x[n,ci,s*o + t - p] ------------------------------
