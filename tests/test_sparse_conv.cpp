@@ -11,6 +11,7 @@
 
 #include <algorithm>
 #include <set>
+#include <tuple>
 
 #include "testing.hpp"
 
@@ -54,6 +55,13 @@ std::vector<std::int32_t> make_sites(const Grid& g, const Pattern& p, std::uint6
     for (int a = 0; a < 4; ++a) std::swap(c[std::size_t(4 * i + a)], c[std::size_t(4 * j + a)]);
   }
   return c;
+}
+
+// The same sites in key order (the order of from_dense), which takes the column path of the map builder.
+CoordSetPtr sorted_set(const Grid& g, const Pattern& p, std::uint64_t seed) {
+  auto cs = CoordSet::make(make_sites(g, p, seed), g);
+  SparseTensor<float> ones(cs, Var<float>(Tensor<float>::ones({cs->size(), 1})));
+  return CoordSet::from_dense(sparse::to_dense(ones).value());
 }
 
 std::vector<Pattern> patterns() {
@@ -129,24 +137,43 @@ TEST_CASE("sparse: CoordSet::from_dense keeps the nonzero cells in dense order, 
 
 TEST_CASE("sparse: kernel maps are cached per (kernel, stride) and shared by stacked layers") {
   const Grid g{1, 6, 6, 6};
-  auto cs = CoordSet::make(make_sites(g, {"r", 0.3}, 5), g);
+  auto cs = sorted_set(g, {"r", 0.3}, 5);
   auto m3 = cs->kernel_map(3, 1);
   CHECK(cs->kernel_map(3, 1) == m3);
   CHECK(cs->kernel_map(5, 1) != m3);
   CHECK(cs->kernel_map(5, 1)->offsets() == 125);
   CHECK(cs->downsampled() == cs->downsampled());
   CHECK(cs->kernel_map(2, 2) == cs->stride2_map(cs->downsampled()));
-  // Submanifold: the centre offset pairs every site with itself; the views hold the same pairs.
-  const auto& f = m3->fwd;
-  CHECK(f.count(13) == cs->size());
-  CHECK(m3->bwd.pairs() == f.pairs());
-  std::set<std::pair<int, int>> a, b;
-  for (index_t k = 0; k < 27; ++k)
-    for (index_t p = f.off[k]; p < f.off[k + 1]; ++p) a.insert({int(k * 100000 + f.dst[p]), f.src[p]});
-  for (index_t k = 0; k < 27; ++k)
-    for (index_t p = m3->bwd.off[k]; p < m3->bwd.off[k + 1]; ++p)
-      b.insert({int(k * 100000 + m3->bwd.src[p]), m3->bwd.dst[p]});
-  CHECK(a == b);
+  // Submanifold: the centre offset pairs every site with itself.
+  CHECK(m3->forward_view().count(13) == cs->size());
+  // Both views of a map hold the same pairs (the backward one from dst = input rows), sorted by dst.
+  for (const auto& m : {m3, cs->kernel_map(5, 1), cs->kernel_map(2, 2)}) {
+    const sparse::PairView f = m->forward_view(), b = m->backward_view();
+    CHECK(b.pairs() == f.pairs());
+    std::set<std::tuple<index_t, int, int>> a, c;
+    for (index_t k = 0; k < f.K(); ++k) {
+      for (index_t p = f.begin(k); p < f.end(k); ++p) {
+        a.insert({k, f.dst()[p], f.src()[p]});
+        if (p > f.begin(k)) CHECK(f.dst()[p - 1] < f.dst()[p]);
+      }
+      for (index_t p = b.begin(k); p < b.end(k); ++p) {
+        c.insert({k, b.src()[p], b.dst()[p]});
+        if (p > b.begin(k)) CHECK(b.dst()[p - 1] < b.dst()[p]);
+      }
+    }
+    CHECK(a == c);
+    CHECK(index_t(a.size()) == f.pairs());
+  }
+  // A set whose rows are not in key order builds the same pairs by hashing every neighbour.
+  std::vector<std::int32_t> rev = cs->coords();
+  for (std::size_t i = 0, n = rev.size() / 4; i < n / 2; ++i)
+    for (int j = 0; j < 4; ++j) std::swap(rev[4 * i + j], rev[4 * (n - 1 - i) + j]);
+  auto cr = CoordSet::make(rev, g);
+  REQUIRE(cs->sorted());
+  REQUIRE_FALSE(cr->sorted());
+  auto mr = cr->kernel_map(3, 1);
+  CHECK(mr->pairs() == m3->pairs());
+  for (index_t k = 0; k < 27; ++k) CHECK(mr->forward_view().count(k) == m3->forward_view().count(k));
   // Layers reuse the map: two convs on one set leave one map in the cache.
   auto x = rand_sparse<float>(cs, 4, 1);
   auto w = rand_param<float>({4, 4, 3, 3, 3}, 2);
@@ -163,9 +190,10 @@ TEST_CASE("sparse: kernel maps are cached per (kernel, stride) and shared by sta
 TEST_CASE("sparse: submanifold conv equals the dense conv of the densified input at the active sites") {
   for (int k : {3, 5})
     for (const Grid& g : {Grid{1, 5, 6, 7}, Grid{2, 4, 4, 4}})
-      for (const Pattern& p : patterns()) {
-        INFO("k " << k << " grid " << g << " pattern " << p.name);
-        auto cs = CoordSet::make(make_sites(g, p, 11), g);
+      for (const Pattern& p : patterns())
+        for (bool sorted : {false, true}) {
+        INFO("k " << k << " grid " << g << " pattern " << p.name << " sorted " << sorted);
+        auto cs = sorted ? sorted_set(g, p, 11) : CoordSet::make(make_sites(g, p, 11), g);
         auto x = rand_sparse<double>(cs, 3, 12);
         auto w = rand_param<double>({5, 3, k, k, k}, 13);
         auto b = rand_param<double>({5}, 14);
@@ -239,7 +267,7 @@ enum class Kind { Submanifold, Down, Transposed };
 // with prefilled gradients (the fast backward must accumulate).
 void fast_vs_reference(Kind kind, int k, index_t Ci, index_t Co, const Grid& g, const Pattern& p) {
   INFO("kind " << int(kind) << " k " << k << " Ci " << Ci << " Co " << Co << " grid " << g << " pattern " << p.name);
-  auto cs = CoordSet::make(make_sites(g, p, 51 + Ci), g);
+  auto cs = sorted_set(g, p, 51 + Ci);
   CoordSetPtr in = kind == Kind::Transposed ? cs->downsampled() : cs;
   auto x = rand_sparse<float>(in, Ci, 52);
   const Shape ws = kind == Kind::Transposed ? Shape{Ci, Co, k, k, k} : Shape{Co, Ci, k, k, k};
@@ -253,7 +281,7 @@ void fast_vs_reference(Kind kind, int k, index_t Ci, index_t Co, const Grid& g, 
   const bool rev = kind == Kind::Transposed;
   kernels::ref::SparseConvShape s;
   s.n_in = x.size(), s.n_out = y.size(), s.Ci = Ci, s.Co = Co, s.K = index_t(k) * k * k, s.weight_in_out = rev;
-  const sparse::PairList& fwd = rev ? map->bwd : map->fwd;
+  const sparse::PairView fwd = rev ? map->backward_view() : map->forward_view();
   Tensor<float> ref({s.n_out, Co});
   kernels::ref::sparse_conv3d_forward<float>(ref.data(), x.feats.value().data(), w.value().data(), b.value().data(),
                                              fwd, s);

@@ -58,7 +58,7 @@ template <class T>
 SparseTensor<T> conv_over_map(const char* op, const SparseTensor<T>& x, const Var<T>& w, const Var<T>& b,
                               std::shared_ptr<const KernelMap> map, bool reversed, CoordSetPtr out,
                               bool weight_in_out) {
-  const PairList& fwd = reversed ? map->bwd : map->fwd;
+  const PairView fwd = reversed ? map->backward_view() : map->forward_view();
   kernels::ref::SparseConvShape s;
   s.n_in = x.size();
   s.n_out = out->size();
@@ -66,7 +66,7 @@ SparseTensor<T> conv_over_map(const char* op, const SparseTensor<T>& x, const Va
   s.Co = w.dim(weight_in_out ? 1 : 0);
   s.K = w.dim(2) * w.dim(3) * w.dim(4);
   s.weight_in_out = weight_in_out;
-  MARIONETTE_ASSERT(fwd.K == s.K && fwd.n_dst == s.n_out && fwd.n_src == s.n_in);
+  MARIONETTE_ASSERT(fwd.K() == s.K && fwd.n_dst() == s.n_out && fwd.n_src() == s.n_in);
   Tensor<T> y({s.n_out, s.Co});
   const T* bp = b.defined() ? b.value().data() : nullptr;
   if constexpr (use_fast_sparse<T>())
@@ -75,8 +75,8 @@ SparseTensor<T> conv_over_map(const char* op, const SparseTensor<T>& x, const Va
     kernels::ref::sparse_conv3d_forward<T>(y.data(), x.feats.value().data(), w.value().data(), bp, fwd, s);
   Var<T> yv = make_result<T>(std::move(y), op, {x.feats, w, b},
                              [xf = x.feats, w, b, map, reversed, s](const Tensor<T>& dy) {
-    const PairList& f = reversed ? map->bwd : map->fwd;
-    const PairList& bw = reversed ? map->fwd : map->bwd;
+    const PairView f = reversed ? map->backward_view() : map->forward_view();
+    const PairView bw = reversed ? map->forward_view() : map->backward_view();
     T* dx = needs_grad(xf) ? xf.grad_buffer().data() : nullptr;
     T* dw = needs_grad(w) ? w.grad_buffer().data() : nullptr;
     T* db = needs_grad(b) ? b.grad_buffer().data() : nullptr;

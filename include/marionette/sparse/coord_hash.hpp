@@ -15,8 +15,24 @@
 
 #include "../config.hpp"
 #include "../core/error.hpp"
+#include "../core/storage.hpp"
 
 namespace marionette::sparse {
+
+// A std::allocator over the caching allocator (core/storage.hpp).
+template <class T>
+struct CachingStdAlloc {
+  using value_type = T;
+  CachingStdAlloc() = default;
+  template <class U>
+  CachingStdAlloc(const CachingStdAlloc<U>&) {}
+  T* allocate(std::size_t n) { return static_cast<T*>(CachingAllocator::instance().allocate(n * sizeof(T))); }
+  void deallocate(T* p, std::size_t n) { CachingAllocator::instance().deallocate(p, n * sizeof(T)); }
+  template <class U>
+  bool operator==(const CachingStdAlloc<U>&) const { return true; }
+  template <class U>
+  bool operator!=(const CachingStdAlloc<U>&) const { return false; }
+};
 
 class CoordHash {
  public:
@@ -71,7 +87,8 @@ class CoordHash {
   std::uint64_t home(std::int64_t key) const {
     return (std::uint64_t(key) * 0x9E3779B97F4A7C15ull) >> (64 - bits_);
   }
-  std::vector<Slot> slots_;
+  // From the caching allocator: a set per frame per step would otherwise fault in fresh pages each time.
+  std::vector<Slot, CachingStdAlloc<Slot>> slots_;
   std::uint64_t mask_ = 0;
   int bits_ = 4;
   index_t size_ = 0;

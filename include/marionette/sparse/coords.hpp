@@ -39,6 +39,7 @@ class CoordSet {
     auto cs = std::make_shared<CoordSet>(Private{}, std::move(coords), g);
     const index_t n = cs->size();
     cs->hash_.reserve(n);
+    std::int64_t prev = -1;
     for (index_t r = 0; r < n; ++r) {
       const std::int32_t* p = cs->coord(r);
       MARIONETTE_CHECK(p[0] >= 0 && p[0] < g.B && p[1] >= 0 && p[1] < g.D && p[2] >= 0 && p[2] < g.H && p[3] >= 0 &&
@@ -49,6 +50,8 @@ class CoordSet {
       if (!cs->hash_.insert(key, std::int32_t(r)))
         fail(who, ": duplicate coordinate (", p[0], ", ", p[1], ", ", p[2], ", ", p[3], ") at rows ",
              cs->hash_.find(key), " and ", r);
+      cs->sorted_ = cs->sorted_ && key > prev;
+      prev = key;
     }
     return cs;
   }
@@ -86,6 +89,8 @@ class CoordSet {
     return grid_.key(p[0], p[1], p[2], p[3]);
   }
   const CoordHash& hash() const { return hash_; }
+  // True when the rows are in key (dense memory) order, as from_dense and downsampled() make them.
+  bool sorted() const { return sorted_; }
   // Row of site (b, x, y, z), or -1 (also for sites outside the grid).
   std::int32_t find(index_t b, index_t x, index_t y, index_t z) const {
     if (b < 0 || b >= grid_.B || x < 0 || x >= grid_.D || y < 0 || y >= grid_.H || z < 0 || z >= grid_.W) return -1;
@@ -109,7 +114,11 @@ class CoordSet {
                        kernel);
       std::lock_guard<std::mutex> lock(mu_);
       auto& m = submanifold_[kernel];
-      if (!m) m = std::make_shared<KernelMap>(build_submanifold_map(coords_.data(), size(), grid_, hash_, kernel));
+      if (!m) {
+        if (sorted_ && columns_.size() == 0 && size() > 0) build_columns();
+        m = std::make_shared<KernelMap>(
+            build_submanifold_map(coords_.data(), size(), grid_, hash_, kernel, sorted_, sorted_ ? &columns_ : nullptr));
+      }
       return m;
     }
     MARIONETTE_CHECK(kernel == 2 && stride == 2, "CoordSet::kernel_map: only submanifold (stride 1) and kernel 2 ",
@@ -159,8 +168,7 @@ class CoordSet {
       else if (it->first.lock() == coarse) return it->second;
       else ++it;
     }
-    auto m = std::make_shared<KernelMap>(
-        build_stride2_map(coords_.data(), size(), coarse->coords().data(), coarse->size(), cg, coarse->hash()));
+    auto m = std::make_shared<KernelMap>(build_stride2_map(coords_.data(), size(), coarse->size(), cg, coarse->hash()));
     stride2_.emplace_back(coarse, m);
     return m;
   }
@@ -174,9 +182,24 @@ class CoordSet {
   }
 
  private:
+  // Column key (b, x, y) -> the column's first row (rows in key order make a column consecutive rows).
+  void build_columns() const {
+    index_t cols = 0;
+    for (index_t r = 0; r < size(); ++r) cols += r == 0 || column_key(r) != column_key(r - 1);
+    columns_.reserve(cols);
+    for (index_t r = 0; r < size(); ++r)
+      if (r == 0 || column_key(r) != column_key(r - 1)) columns_.insert(column_key(r), std::int32_t(r));
+  }
+  std::int64_t column_key(index_t r) const {
+    const std::int32_t* p = coord(r);
+    return (std::int64_t(p[0]) * grid_.D + p[1]) * grid_.H + p[2];
+  }
+
   std::vector<std::int32_t> coords_;
   Grid grid_;
   CoordHash hash_;
+  bool sorted_ = true;
+  mutable CoordHash columns_;
   mutable std::mutex mu_;
   mutable std::map<int, std::shared_ptr<const KernelMap>> submanifold_;
   mutable std::vector<std::pair<std::weak_ptr<const CoordSet>, std::shared_ptr<const KernelMap>>> stride2_;

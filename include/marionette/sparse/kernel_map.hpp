@@ -1,36 +1,73 @@
-// marionette/sparse/kernel_map.hpp: kernel maps, the (input row, output row) pairs of a sparse
+// marionette/sparse/kernel_map.hpp: kernel maps, the (output row, input row) pairs of a sparse
 // convolution, one list per kernel offset (MinkowskiEngine / torchsparse), built from coordinates only.
 //
 // A convolution from an input site set to an output site set is, for every kernel offset k (the dense
 // kernel tap, k = (tx*ks + ty)*ks + tz, the weight layout of ops/conv3d.hpp), a list of pairs
 // (out row o, in row i) whose sites are related by that tap:
-//   submanifold, kernel ks odd:   in site = out site + (t - (ks-1)/2) per axis   (output sites = input sites)
-//   strided, kernel 2 stride 2:   in site = 2 * out site + t                      (output = coarse cells)
-//   transposed, kernel 2 stride 2: the strided map read the other way round     (output = the fine sites)
+//   submanifold, kernel ks odd:    in site = out site + (t - (ks-1)/2) per axis  (output sites = input sites)
+//   strided, kernel 2 stride 2:    in site = 2 * out site + t                     (output = coarse cells)
+//   transposed, kernel 2 stride 2: the strided map read the other way round      (output = the fine sites)
 // so that y[o] = b + sum over k and pairs (o, i) of x[i] · A_k is exactly the dense convolution read at
 // the output sites (A_k the (Ci, Co) slice of the weight at tap k).
 //
-// Each map is kept in two views, both sorted by their destination row inside every offset:
-//   fwd: dst = output row, src = input row   (forward: out += in · A_k)
-//   bwd: dst = input row,  src = output row  (backward-data: din += dout · A_kᵀ)
+// Each map has two views (PairView), both sorted by their destination row inside every offset:
+//   forward:  dst = output row, src = input row   (forward: out += in · A_k; also the weight gradient)
+//   backward: dst = input row,  src = output row  (backward-data: din += dout · A_kᵀ)
 // Inside one offset a destination row appears at most once, so threads that own disjoint ranges of
 // destination rows scatter without atomics; `blk` indexes each offset's pairs by blocks of kBlock
-// destination rows, so a kernel walks (block, offset) ranges without searching. A destination row
-// accumulates its offsets in offset order whatever the thread count: results are deterministic.
+// destination rows, so a kernel walks (block, offset) ranges without searching. A destination row adds
+// its offsets in offset order whatever the thread count: results are deterministic.
+// For a submanifold map the backward view of offset k is the forward list of the mirrored offset
+// K-1-k (the pair (o, i) at offset d is the pair (i, o) at offset -d), so it is not stored.
 //
 // Building a map is separate from applying it (kernels/cpu/sparse_conv3d.hpp); sparse/coords.hpp caches
 // the maps of a coordinate set per (kernel, stride), so stacked layers at one resolution share them.
+// The pair arrays come from the caching allocator with sizes rounded to a geometric grid, so maps of
+// slightly different sizes from step to step reuse the same memory instead of faulting in fresh pages
+// (~10 us per 4 KiB page on this machine, shared/PERF.md).
 #pragma once
 #include <algorithm>
 #include <chrono>
 #include <cstdint>
+#include <new>
 #include <ostream>
 #include <vector>
 
 #include "../core/parallel.hpp"
+#include "../core/storage.hpp"
 #include "coord_hash.hpp"
 
 namespace marionette::sparse {
+
+// std::allocator replacement: the caching allocator, geometric size classes above 64 KiB (4 per octave,
+// <= 25% slack), and default-initialisation on resize (no zero fill of arrays that are written anyway).
+template <class T>
+struct CachedAlloc {
+  using value_type = T;
+  CachedAlloc() = default;
+  template <class U>
+  CachedAlloc(const CachedAlloc<U>&) {}
+  static std::size_t bucket(std::size_t bytes) {
+    if (bytes <= (std::size_t(64) << 10)) return bytes;
+    int lg = 0;
+    while ((std::size_t(2) << lg) <= bytes) ++lg;
+    const std::size_t step = std::size_t(1) << (lg - 2);
+    return (bytes + step - 1) / step * step;
+  }
+  T* allocate(std::size_t n) { return static_cast<T*>(CachingAllocator::instance().allocate(bucket(n * sizeof(T)))); }
+  void deallocate(T* p, std::size_t n) { CachingAllocator::instance().deallocate(p, bucket(n * sizeof(T))); }
+  template <class U, class... Args>
+  void construct(U* p, Args&&... args) {
+    if constexpr (sizeof...(Args) == 0) ::new (static_cast<void*>(p)) U;
+    else ::new (static_cast<void*>(p)) U(std::forward<Args>(args)...);
+  }
+  template <class U>
+  bool operator==(const CachedAlloc<U>&) const { return true; }
+  template <class U>
+  bool operator!=(const CachedAlloc<U>&) const { return false; }
+};
+template <class T>
+using cvector = std::vector<T, CachedAlloc<T>>;
 
 // The extent of a coordinate set: B batch elements of a D x H x W grid. Coordinates are (b, x, y, z)
 // with x along D, y along H, z along W, as the dense (B, C, D, H, W) layout.
@@ -47,21 +84,17 @@ inline std::ostream& operator<<(std::ostream& os, const Grid& g) {
   return os << "(B " << g.B << ", " << g.D << "x" << g.H << "x" << g.W << ")";
 }
 
-// One view of a kernel map.
+// The stored pairs of one direction of a kernel map.
 struct PairList {
   static constexpr index_t kBlock = 128;  // destination rows per block
   index_t K = 0;                          // kernel offsets
   index_t n_dst = 0, n_src = 0;           // rows of the destination and source sets
   std::vector<index_t> off;               // (K + 1): offset k owns pairs [off[k], off[k+1])
-  std::vector<std::int32_t> dst, src;     // the pairs, sorted by dst inside every offset
+  cvector<std::int32_t> dst, src;         // the pairs, sorted by dst inside every offset
   std::vector<index_t> blk;               // (K, blocks() + 1): first pair of offset k with dst >= b*kBlock
 
   index_t blocks() const { return (n_dst + kBlock - 1) / kBlock; }
   index_t pairs() const { return off.empty() ? 0 : off.back(); }
-  index_t count(index_t k) const { return off[k + 1] - off[k]; }
-  // Pairs of offset k whose destination lies in block b: [begin, end).
-  index_t block_begin(index_t k, index_t b) const { return blk[std::size_t(k * (blocks() + 1) + b)]; }
-  index_t block_end(index_t k, index_t b) const { return blk[std::size_t(k * (blocks() + 1) + b + 1)]; }
 
   // Fills blk from dst/off (dst sorted inside each offset).
   void index_blocks() {
@@ -69,7 +102,7 @@ struct PairList {
     blk.assign(std::size_t(K * (nb + 1)), 0);
     for (index_t k = 0; k < K; ++k) {
       index_t p = off[k];
-      for (index_t b = 0; b <= nb; ++b) {
+      for (index_t b = 0; b < nb; ++b) {
         const index_t lo = b * kBlock;
         while (p < off[k + 1] && dst[std::size_t(p)] < lo) ++p;
         blk[std::size_t(k * (nb + 1) + b)] = p;
@@ -79,153 +112,163 @@ struct PairList {
   }
 };
 
+// One direction of a map as the kernels read it: offset k's pairs are list k of `pl`, or, for a
+// mirrored (submanifold backward) view, list K-1-k.
+struct PairView {
+  const PairList* pl = nullptr;
+  bool mirror = false;
+  index_t K() const { return pl->K; }
+  index_t n_dst() const { return pl->n_dst; }
+  index_t n_src() const { return pl->n_src; }
+  index_t blocks() const { return pl->blocks(); }
+  index_t pairs() const { return pl->pairs(); }
+  index_t list(index_t k) const { return mirror ? pl->K - 1 - k : k; }
+  index_t begin(index_t k) const { return pl->off[list(k)]; }
+  index_t end(index_t k) const { return pl->off[list(k) + 1]; }
+  index_t count(index_t k) const { return end(k) - begin(k); }
+  // Pairs of offset k whose destination lies in block b: [block_begin, block_end).
+  index_t block_begin(index_t k, index_t b) const { return pl->blk[std::size_t(list(k) * (blocks() + 1) + b)]; }
+  index_t block_end(index_t k, index_t b) const { return pl->blk[std::size_t(list(k) * (blocks() + 1) + b + 1)]; }
+  const std::int32_t* dst() const { return pl->dst.data(); }
+  const std::int32_t* src() const { return pl->src.data(); }
+};
+
 struct KernelMap {
   int kernel = 0, stride = 0;
   index_t n_in = 0, n_out = 0;
-  PairList fwd;  // dst = output rows
-  PairList bwd;  // dst = input rows
-  double build_ms = 0;  // wall time of the build (for the benchmark's report)
-  index_t offsets() const { return fwd.K; }
-  index_t pairs() const { return fwd.pairs(); }
+  PairList out_sorted;  // dst = output rows
+  PairList in_sorted;   // dst = input rows; empty for a submanifold map (the mirror of out_sorted)
+  bool mirrored = false;
+  double build_ms = 0;  // wall time of the build (reported by the benchmark)
+
+  PairView forward_view() const { return {&out_sorted, false}; }
+  PairView backward_view() const { return mirrored ? PairView{&out_sorted, true} : PairView{&in_sorted, false}; }
+  index_t offsets() const { return out_sorted.K; }
+  index_t pairs() const { return out_sorted.pairs(); }
 };
 
 namespace map_detail {
-
-// The same pairs with dst and src exchanged, sorted by the new dst inside each offset.
-inline PairList transpose(const PairList& a) {
-  PairList t;
-  t.K = a.K;
-  t.n_dst = a.n_src;
-  t.n_src = a.n_dst;
-  t.off = a.off;
-  t.dst.resize(a.dst.size());
-  t.src.resize(a.src.size());
-  std::vector<std::uint64_t> tmp;
-  for (index_t k = 0; k < a.K; ++k) {
-    const index_t b = a.off[k], e = a.off[k + 1];
-    tmp.resize(std::size_t(e - b));
-    for (index_t p = b; p < e; ++p)
-      tmp[std::size_t(p - b)] = (std::uint64_t(std::uint32_t(a.src[p])) << 32) | std::uint32_t(a.dst[p]);
-    std::sort(tmp.begin(), tmp.end());
-    for (index_t p = b; p < e; ++p) {
-      t.dst[p] = std::int32_t(tmp[std::size_t(p - b)] >> 32);
-      t.src[p] = std::int32_t(tmp[std::size_t(p - b)] & 0xffffffffu);
-    }
-  }
-  t.index_blocks();
-  return t;
-}
-
-// Concatenates per-chunk, per-offset pair lists (chunks in order) into one PairList.
-inline void gather_chunks(PairList& pl, const std::vector<std::vector<std::vector<std::int32_t>>>& cd,
-                          const std::vector<std::vector<std::vector<std::int32_t>>>& cs) {
-  pl.off.assign(std::size_t(pl.K + 1), 0);
-  for (index_t k = 0; k < pl.K; ++k) {
-    index_t n = 0;
-    for (const auto& c : cd) n += index_t(c[k].size());
-    pl.off[k + 1] = pl.off[k] + n;
-  }
-  pl.dst.resize(std::size_t(pl.pairs()));
-  pl.src.resize(std::size_t(pl.pairs()));
-  for (index_t k = 0; k < pl.K; ++k) {
-    index_t p = pl.off[k];
-    for (std::size_t c = 0; c < cd.size(); ++c) {
-      std::copy(cd[c][k].begin(), cd[c][k].end(), pl.dst.begin() + p);
-      std::copy(cs[c][k].begin(), cs[c][k].end(), pl.src.begin() + p);
-      p += index_t(cd[c][k].size());
-    }
-  }
-  pl.index_blocks();
-}
 
 inline double ms_since(std::chrono::steady_clock::time_point t0) {
   return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
 }
 
+// Pairs found by one chunk of destination rows, in destination order: offsets and (dst, src).
+struct ChunkPairs {
+  cvector<std::uint16_t> k;
+  cvector<std::int32_t> ds;  // dst, src interleaved
+  std::vector<index_t> count;  // per offset
+};
+
+// Joins chunks (in order) into `pl`: counting sort by offset, keeping each chunk's destination order,
+// so every offset's list is sorted by dst. The scatter runs one chunk per thread.
+inline void join_chunks(PairList& pl, std::vector<ChunkPairs>& ch) {
+  const index_t K = pl.K;
+  pl.off.assign(std::size_t(K + 1), 0);
+  for (const auto& c : ch)
+    for (index_t k = 0; k < K; ++k) pl.off[k + 1] += c.count[std::size_t(k)];
+  for (index_t k = 0; k < K; ++k) pl.off[k + 1] += pl.off[k];
+  std::vector<std::vector<index_t>> cur(ch.size(), std::vector<index_t>(std::size_t(K)));
+  for (index_t k = 0; k < K; ++k) {
+    index_t p = pl.off[k];
+    for (std::size_t c = 0; c < ch.size(); ++c) {
+      cur[c][std::size_t(k)] = p;
+      p += ch[c].count[std::size_t(k)];
+    }
+  }
+  pl.dst.resize(std::size_t(pl.pairs()));
+  pl.src.resize(std::size_t(pl.pairs()));
+  parallel_for(0, index_t(ch.size()), 1, [&](index_t c0, index_t c1) {
+    for (index_t c = c0; c < c1; ++c) {
+      const ChunkPairs& cp = ch[std::size_t(c)];
+      std::vector<index_t>& cc = cur[std::size_t(c)];
+      for (std::size_t j = 0; j < cp.k.size(); ++j) {
+        const index_t p = cc[cp.k[j]]++;
+        pl.dst[std::size_t(p)] = cp.ds[2 * j];
+        pl.src[std::size_t(p)] = cp.ds[2 * j + 1];
+      }
+    }
+  });
+  pl.index_blocks();
+}
+
 }  // namespace map_detail
 
-// Submanifold map of kernel ks (odd) on one site set: coords (n, 4) = (b, x, y, z), hash of its keys.
-// Neighbours outside the grid are absent (the dense op's zero padding). Built in parallel over chunks
-// of output rows; each chunk's pairs come out sorted by output row, and the chunks are joined in order.
+// Submanifold map of kernel ks (odd) on one site set: coords (n, 4) = (b, x, y, z), h the hash of its
+// keys. Neighbours outside the grid are absent (the dense op's zero padding). Built in parallel over
+// chunks of output rows.
+//
+// When the rows are in key order (`sorted`: every set made by from_dense or downsampled() is), the sites
+// of one (b, x, y) column are consecutive rows with increasing z, so a neighbour column is found with one
+// lookup in `columns` (column key -> its first row) and its ks z-neighbours by a short scan, instead of
+// ks hash lookups: 25 lookups instead of 125 per site for a 5^3 kernel.
 inline KernelMap build_submanifold_map(const std::int32_t* coords, index_t n, const Grid& g, const CoordHash& h,
-                                       int ks) {
+                                       int ks, bool sorted = false, const CoordHash* columns = nullptr) {
   const auto t0 = std::chrono::steady_clock::now();
-  MARIONETTE_CHECK(ks >= 1 && ks % 2 == 1, "submanifold map: kernel size ", ks, " must be odd");
+  MARIONETTE_CHECK(ks >= 1 && ks % 2 == 1 && ks <= 15, "submanifold map: kernel size ", ks, " must be odd and <= 15");
   KernelMap m;
   m.kernel = ks;
   m.stride = 1;
   m.n_in = m.n_out = n;
+  m.mirrored = true;
   const index_t K = index_t(ks) * ks * ks, pad = (ks - 1) / 2;
-  m.fwd.K = K;
-  m.fwd.n_dst = m.fwd.n_src = n;
-  const int chunks = std::max(1, parallel_chunks(n, 512));
-  std::vector<std::vector<std::vector<std::int32_t>>> cd(static_cast<std::size_t>(chunks)), cs(static_cast<std::size_t>(chunks));
-  parallel_for_chunks(0, n, 512, [&](index_t b, index_t e, int c) {
-    auto& d = cd[std::size_t(c)];
-    auto& s = cs[std::size_t(c)];
-    d.assign(std::size_t(K), {});
-    s.assign(std::size_t(K), {});
-    for (auto& v : d) v.reserve(std::size_t(e - b));
-    for (auto& v : s) v.reserve(std::size_t(e - b));
+  m.out_sorted.K = K;
+  m.out_sorted.n_dst = m.out_sorted.n_src = n;
+  constexpr index_t kGrain = 256;
+  std::vector<map_detail::ChunkPairs> ch(std::size_t(std::max(1, parallel_chunks(n, kGrain))));
+  for (auto& c : ch) c.count.assign(std::size_t(K), 0);
+  const bool by_columns = sorted && columns != nullptr;
+  parallel_for_chunks(0, n, kGrain, [&](index_t b, index_t e, int ci) {
+    map_detail::ChunkPairs& cp = ch[std::size_t(ci)];
+    cp.k.reserve(std::size_t((e - b) * std::min<index_t>(K, 32)));
+    cp.ds.reserve(cp.k.capacity() * 2);
+    auto add = [&](index_t k, index_t o, std::int32_t i) {
+      cp.k.push_back(std::uint16_t(k));
+      cp.ds.push_back(std::int32_t(o));
+      cp.ds.push_back(i);
+      ++cp.count[std::size_t(k)];
+    };
     for (index_t o = b; o < e; ++o) {
       const std::int32_t* p = coords + 4 * o;
       const index_t bb = p[0], x = p[1], y = p[2], z = p[3];
-      index_t k = 0;
       for (index_t dx = -pad; dx <= pad; ++dx) {
         const index_t xx = x + dx;
-        if (xx < 0 || xx >= g.D) {
-          k += index_t(ks) * ks;
-          continue;
-        }
+        if (xx < 0 || xx >= g.D) continue;
         for (index_t dy = -pad; dy <= pad; ++dy) {
           const index_t yy = y + dy;
-          if (yy < 0 || yy >= g.H) {
-            k += ks;
-            continue;
-          }
-          const std::int64_t row_key = g.key(bb, xx, yy, 0);
-          for (index_t dz = -pad; dz <= pad; ++dz, ++k) {
-            const index_t zz = z + dz;
-            if (zz < 0 || zz >= g.W) continue;
-            const std::int32_t i = h.find(row_key + zz);
-            if (i >= 0) {
-              d[std::size_t(k)].push_back(std::int32_t(o));
-              s[std::size_t(k)].push_back(i);
+          if (yy < 0 || yy >= g.H) continue;
+          const index_t kbase = ((dx + pad) * ks + (dy + pad)) * ks + pad - z;  // + zz gives the offset
+          if (by_columns) {
+            std::int32_t r = columns->find((bb * g.D + xx) * g.H + yy);
+            if (r < 0) continue;
+            // The column's rows: consecutive, same (b, x, y), increasing z.
+            for (; r < n; ++r) {
+              const std::int32_t* q = coords + 4 * index_t(r);
+              if (q[0] != bb || q[1] != xx || q[2] != yy || q[3] > z + pad) break;
+              if (q[3] >= z - pad) add(kbase + q[3], o, r);
+            }
+          } else {
+            const std::int64_t row_key = g.key(bb, xx, yy, 0);
+            for (index_t zz = std::max<index_t>(0, z - pad); zz <= std::min<index_t>(g.W - 1, z + pad); ++zz) {
+              const std::int32_t i = h.find(row_key + zz);
+              if (i >= 0) add(kbase + zz, o, i);
             }
           }
         }
       }
     }
   });
-  for (auto& c : cd)  // chunks that did not run (n == 0)
-    if (c.empty()) c.assign(std::size_t(K), {});
-  for (auto& c : cs)
-    if (c.empty()) c.assign(std::size_t(K), {});
-  map_detail::gather_chunks(m.fwd, cd, cs);
-  // The backward view of offset k is the forward view of the mirrored offset K-1-k (the pair (o, i) at
-  // offset d is the pair (i, o) at offset -d), already sorted by its destination: a copy, no sort.
-  m.bwd.K = K;
-  m.bwd.n_dst = m.bwd.n_src = n;
-  m.bwd.off.assign(std::size_t(K + 1), 0);
-  for (index_t k = 0; k < K; ++k) m.bwd.off[k + 1] = m.bwd.off[k] + m.fwd.count(K - 1 - k);
-  m.bwd.dst.resize(m.fwd.dst.size());
-  m.bwd.src.resize(m.fwd.src.size());
-  for (index_t k = 0; k < K; ++k) {
-    const index_t from = m.fwd.off[K - 1 - k], cnt = m.fwd.count(K - 1 - k), to = m.bwd.off[k];
-    std::copy(m.fwd.dst.begin() + from, m.fwd.dst.begin() + from + cnt, m.bwd.dst.begin() + to);
-    std::copy(m.fwd.src.begin() + from, m.fwd.src.begin() + from + cnt, m.bwd.src.begin() + to);
-  }
-  m.bwd.index_blocks();
+  map_detail::join_chunks(m.out_sorted, ch);
   m.build_ms = map_detail::ms_since(t0);
   return m;
 }
 
 // Kernel-2, stride-2 map from fine sites to coarse sites (coarse grid = fine grid / 2): the pair
 // (coarse c, fine i) at offset t = parity of i exists when i's parent cell is in the coarse set. The
-// strided conv uses it as is (fwd: dst = coarse); the transposed conv onto the fine sites reads it the
-// other way round (its forward is this map's bwd view).
-inline KernelMap build_stride2_map(const std::int32_t* fine, index_t n_fine, const std::int32_t* /*coarse*/,
-                                   index_t n_coarse, const Grid& coarse_grid, const CoordHash& coarse_hash) {
+// strided conv uses it as is; the transposed conv onto the fine sites reads it the other way round
+// (its forward is this map's backward view).
+inline KernelMap build_stride2_map(const std::int32_t* fine, index_t n_fine, index_t n_coarse, const Grid& coarse_grid,
+                                   const CoordHash& coarse_hash) {
   const auto t0 = std::chrono::steady_clock::now();
   KernelMap m;
   m.kernel = 2;
@@ -233,24 +276,56 @@ inline KernelMap build_stride2_map(const std::int32_t* fine, index_t n_fine, con
   m.n_in = n_fine;
   m.n_out = n_coarse;
   const index_t K = 8;
-  m.bwd.K = K;
-  m.bwd.n_dst = n_fine;
-  m.bwd.n_src = n_coarse;
-  std::vector<std::vector<std::vector<std::int32_t>>> cd(1), cs(1);
-  cd[0].assign(std::size_t(K), {});
-  cs[0].assign(std::size_t(K), {});
-  for (auto& v : cd[0]) v.reserve(std::size_t(n_fine / 4 + 8));
-  for (auto& v : cs[0]) v.reserve(std::size_t(n_fine / 4 + 8));
-  for (index_t i = 0; i < n_fine; ++i) {  // fine rows in order: the bwd view comes out sorted by dst
-    const std::int32_t* p = fine + 4 * i;
-    const std::int32_t c = coarse_hash.find(coarse_grid.key(p[0], p[1] >> 1, p[2] >> 1, p[3] >> 1));
-    if (c < 0) continue;
-    const index_t t = ((p[1] & 1) * 2 + (p[2] & 1)) * 2 + (p[3] & 1);
-    cd[0][std::size_t(t)].push_back(std::int32_t(i));
-    cs[0][std::size_t(t)].push_back(c);
+  // One pass over the fine rows finds every pair: per fine row its coarse row (or -1) and parity.
+  cvector<std::int32_t> parent(static_cast<std::size_t>(n_fine));
+  cvector<std::uint8_t> parity(static_cast<std::size_t>(n_fine));
+  parallel_for(0, n_fine, 4096, [&](index_t b, index_t e) {
+    for (index_t i = b; i < e; ++i) {
+      const std::int32_t* p = fine + 4 * i;
+      parent[std::size_t(i)] = coarse_hash.find(coarse_grid.key(p[0], p[1] >> 1, p[2] >> 1, p[3] >> 1));
+      parity[std::size_t(i)] = std::uint8_t(((p[1] & 1) * 2 + (p[2] & 1)) * 2 + (p[3] & 1));
+    }
+  });
+  // in_sorted (dst = fine): fine rows in order.
+  std::vector<map_detail::ChunkPairs> ch(1);
+  ch[0].count.assign(std::size_t(K), 0);
+  ch[0].k.reserve(std::size_t(n_fine));
+  ch[0].ds.reserve(std::size_t(2 * n_fine));
+  for (index_t i = 0; i < n_fine; ++i) {
+    if (parent[std::size_t(i)] < 0) continue;
+    ch[0].k.push_back(parity[std::size_t(i)]);
+    ch[0].ds.push_back(std::int32_t(i));
+    ch[0].ds.push_back(parent[std::size_t(i)]);
+    ++ch[0].count[parity[std::size_t(i)]];
   }
-  map_detail::gather_chunks(m.bwd, cd, cs);
-  m.fwd = map_detail::transpose(m.bwd);
+  m.in_sorted.K = K;
+  m.in_sorted.n_dst = n_fine;
+  m.in_sorted.n_src = n_coarse;
+  map_detail::join_chunks(m.in_sorted, ch);
+  // out_sorted (dst = coarse): inside one offset every coarse row has at most one child, so a counting
+  // sort by coarse row per offset (a slot per coarse row) orders them.
+  m.out_sorted.K = K;
+  m.out_sorted.n_dst = n_coarse;
+  m.out_sorted.n_src = n_fine;
+  m.out_sorted.off = m.in_sorted.off;
+  m.out_sorted.dst.resize(m.in_sorted.dst.size());
+  m.out_sorted.src.resize(m.in_sorted.src.size());
+  parallel_for(0, K, 1, [&](index_t k0, index_t k1) {
+    cvector<std::int32_t> slot(static_cast<std::size_t>(n_coarse));
+    for (index_t k = k0; k < k1; ++k) {
+      std::fill(slot.begin(), slot.end(), -1);
+      for (index_t p = m.in_sorted.off[k]; p < m.in_sorted.off[k + 1]; ++p)
+        slot[std::size_t(m.in_sorted.src[std::size_t(p)])] = m.in_sorted.dst[std::size_t(p)];
+      index_t q = m.out_sorted.off[k];
+      for (index_t c = 0; c < n_coarse; ++c)
+        if (slot[std::size_t(c)] >= 0) {
+          m.out_sorted.dst[std::size_t(q)] = std::int32_t(c);
+          m.out_sorted.src[std::size_t(q)] = slot[std::size_t(c)];
+          ++q;
+        }
+    }
+  });
+  m.out_sorted.index_blocks();
   m.build_ms = map_detail::ms_since(t0);
   return m;
 }

@@ -151,25 +151,25 @@ inline void for_column_chunks(index_t Cd, const F& fn) {
 // overwrite: every destination row is first set to `init` (Cd floats, or zeros if null); otherwise the
 // kernel accumulates into dst.
 inline void sparse_apply_pairs(float* dst, index_t Cd, const float* src, index_t Cs, const float* A, index_t lda,
-                               const sparse::PairList& pl, const float* init, bool overwrite) {
+                               const sparse::PairView& pl, const float* init, bool overwrite) {
   using namespace sparse_detail;
-  const index_t nb = pl.blocks();
+  const index_t nb = pl.blocks(), K = pl.K(), n_dst = pl.n_dst();
   const double macs = double(pl.pairs()) * double(Cs) * double(Cd);
   parallel_for(0, nb, macs < kParallelMinMacs ? std::max<index_t>(nb, 1) : 1, [&](index_t b0, index_t b1) {
     for (index_t b = b0; b < b1; ++b) {
       if (overwrite) {
-        const index_t r1 = std::min(pl.n_dst, (b + 1) * sparse::PairList::kBlock);
+        const index_t r1 = std::min(n_dst, (b + 1) * sparse::PairList::kBlock);
         for (index_t r = b * sparse::PairList::kBlock; r < r1; ++r) {
           if (init) std::memcpy(dst + r * Cd, init, sizeof(float) * std::size_t(Cd));
           else std::memset(dst + r * Cd, 0, sizeof(float) * std::size_t(Cd));
         }
       }
-      for (index_t k = 0; k < pl.K; ++k) {
+      for (index_t k = 0; k < K; ++k) {
         const index_t s = pl.block_begin(k, b), e = pl.block_end(k, b);
         if (s == e) continue;
         const float* Ak = A + k * Cs * lda;
-        const std::int32_t* dr = pl.dst.data() + s;
-        const std::int32_t* sr = pl.src.data() + s;
+        const std::int32_t* dr = pl.dst() + s;
+        const std::int32_t* sr = pl.src() + s;
         for_column_chunks(Cd, [&](index_t c0, int nv, int tail) {
           switch (nv) {
             case 1: pair_range<1>(dst + c0, Cd, dr, src, Cs, sr, e - s, Ak + c0, lda, Cs, tail); break;
@@ -186,7 +186,7 @@ inline void sparse_apply_pairs(float* dst, index_t Cd, const float* src, index_t
 
 // y (n_out, Co) = b + conv over fwd. Scratch for the packed weight comes from the caching allocator.
 inline void sparse_conv3d_forward(float* y, const float* x, const float* w, const float* b,
-                                  const sparse::PairList& fwd, const SparseConvShape& s) {
+                                  const sparse::PairView& fwd, const SparseConvShape& s) {
   using namespace sparse_detail;
   const index_t ld = round_up(s.Co, kLanes);
   Tensor<float> A({std::max<index_t>(1, s.K * s.Ci * ld)});
@@ -196,7 +196,7 @@ inline void sparse_conv3d_forward(float* y, const float* x, const float* w, cons
 
 // dx (n_in, Ci) += over bwd: dy · A_kᵀ;  dw += over fwd: x[i]ᵀ dy[o];  db += sum dy. Null pointers skip.
 inline void sparse_conv3d_backward(float* dx, float* dw, float* db, const float* dy, const float* x, const float* w,
-                                   const sparse::PairList& fwd, const sparse::PairList& bwd,
+                                   const sparse::PairView& fwd, const sparse::PairView& bwd,
                                    const SparseConvShape& s) {
   using namespace sparse_detail;
   if (dx) {
@@ -213,18 +213,18 @@ inline void sparse_conv3d_backward(float* dx, float* dw, float* db, const float*
     const int T = macs < kParallelMinMacs || in_parallel() ? 1 : std::max(1, std::min<int>(num_threads(), int(s.K)));
     std::vector<index_t> kb(std::size_t(T + 1), s.K);
     kb[0] = 0;
-    for (int t = 1, k = 0; t < T; ++t) {
-      const double goal = double(fwd.pairs()) * t / T;
-      while (k < s.K && double(fwd.off[k + 1]) <= goal) ++k;
+    for (index_t t = 1, k = 0, done = 0; t < T; ++t) {
+      const double goal = double(fwd.pairs()) * double(t) / T;
+      while (k < s.K && double(done + fwd.count(k)) <= goal) done += fwd.count(k++);
       kb[std::size_t(t)] = std::max<index_t>(kb[std::size_t(t - 1)], k);
     }
     constexpr index_t kChunk = 256;  // pairs per pass over the channel tiles (their rows stay in L1/L2)
     parallel_for(0, T, 1, [&](index_t t0, index_t t1) {
       for (index_t k = kb[std::size_t(t0)]; k < kb[std::size_t(t1)]; ++k)
-        for (index_t p0 = fwd.off[k]; p0 < fwd.off[k + 1]; p0 += kChunk) {
-          const index_t n = std::min(kChunk, fwd.off[k + 1] - p0);
-          const std::int32_t* orow = fwd.dst.data() + p0;
-          const std::int32_t* irow = fwd.src.data() + p0;
+        for (index_t p0 = fwd.begin(k); p0 < fwd.end(k); p0 += kChunk) {
+          const index_t n = std::min(kChunk, fwd.end(k) - p0);
+          const std::int32_t* orow = fwd.dst() + p0;
+          const std::int32_t* irow = fwd.src() + p0;
           float* dAk = dA.data() + k * s.Ci * ld;
           for_column_chunks(s.Co, [&](index_t c0, int nv, int tail) {
             switch (nv) {

@@ -11,8 +11,8 @@
 //   y[o] = b + sum_k sum_{(o, i) in map.fwd[k]} x[i] · A_k
 // and its backward (dout = dy; these ACCUMULATE into dx, dw, db):
 //   dx[i] += dy[o] · A_kᵀ,   dA_k += x[i]ᵀ dy[o],   db += sum_o dy[o]        over the same pairs.
-// The reference walks the fwd view only, so testing the fast kernels against it also checks the bwd
-// view that they use for dx.
+// The reference walks the forward view only, so testing the fast kernels against it also checks the
+// backward view that they use for dx.
 //
 // Group norm over active sites (spec 2.1's GN with the statistics of a batch element taken over its
 // active sites only): for batch element b and group g (C/G consecutive channels), over the rows r of b
@@ -38,13 +38,13 @@ struct SparseConvShape {
 };
 
 template <class T>
-void sparse_conv3d_forward(T* y, const T* x, const T* w, const T* b, const sparse::PairList& fwd,
+void sparse_conv3d_forward(T* y, const T* x, const T* w, const T* b, const sparse::PairView& fwd,
                            const SparseConvShape& s) {
   for (index_t o = 0; o < s.n_out; ++o)
     for (index_t co = 0; co < s.Co; ++co) y[o * s.Co + co] = b ? b[co] : T(0);
   for (index_t k = 0; k < s.K; ++k)
-    for (index_t p = fwd.off[k]; p < fwd.off[k + 1]; ++p) {
-      const index_t o = fwd.dst[p], i = fwd.src[p];
+    for (index_t p = fwd.begin(k); p < fwd.end(k); ++p) {
+      const index_t o = fwd.dst()[p], i = fwd.src()[p];
       for (index_t co = 0; co < s.Co; ++co) {
         T acc = 0;
         for (index_t ci = 0; ci < s.Ci; ++ci) acc += x[i * s.Ci + ci] * w[s.w_index(k, ci, co)];
@@ -54,14 +54,14 @@ void sparse_conv3d_forward(T* y, const T* x, const T* w, const T* b, const spars
 }
 
 template <class T>
-void sparse_conv3d_backward(T* dx, T* dw, T* db, const T* dy, const T* x, const T* w, const sparse::PairList& fwd,
+void sparse_conv3d_backward(T* dx, T* dw, T* db, const T* dy, const T* x, const T* w, const sparse::PairView& fwd,
                             const SparseConvShape& s) {
   if (db)
     for (index_t o = 0; o < s.n_out; ++o)
       for (index_t co = 0; co < s.Co; ++co) db[co] += dy[o * s.Co + co];
   for (index_t k = 0; k < s.K; ++k)
-    for (index_t p = fwd.off[k]; p < fwd.off[k + 1]; ++p) {
-      const index_t o = fwd.dst[p], i = fwd.src[p];
+    for (index_t p = fwd.begin(k); p < fwd.end(k); ++p) {
+      const index_t o = fwd.dst()[p], i = fwd.src()[p];
       for (index_t ci = 0; ci < s.Ci; ++ci)
         for (index_t co = 0; co < s.Co; ++co) {
           const index_t wi = s.w_index(k, ci, co);
