@@ -120,11 +120,14 @@ TEST_CASE("conv3d fast float kernels match the reference") {
       {1, 4, 6, 7, 5, 17, 5, 1, 2, true},    // the 5^3 first conv, small
       {1, 3, 5, 6, 6, 21, 5, 2, 2, true},    // k5 s2
       {2, 17, 9, 3, 5, 7, 1, 1, 0, true},    // k1
+      {2, 5, 3, 2, 4, 8, 1, 1, 0, true},     // k1 on a volume of whole vectors: x and dy read in place
+      {1, 3, 17, 3, 4, 5, 1, 1, 0, true},    // k1 with Co >= 16: channels-last weight gradient
+      {1, 3, 4, 4, 5, 18, 3, 1, 0, true},    // no padding, Wo = 16: x read in place
       {1, 3, 4, 4, 5, 6, 1, 2, 0, true},     // k1 s2
       {1, 6, 7, 5, 5, 18, 4, 2, 1, true},    // k4 (a W-tap group of 4)
       {1, 2, 3, 4, 4, 9, 7, 1, 3, true},     // k7: two W-tap groups
       {1, 3, 4, 5, 5, 11, 3, 1, 2, true},    // padding larger than (k-1)/2
-      {1, 9, 5, 3, 3, 130, 3, 1, 1, true},   // long rows: the reduction runs in several channel groups
+      {1, 9, 5, 3, 3, 130, 3, 1, 1, true},   // long rows (9 vectors per row)
       {1, 9, 5, 3, 6, 130, 3, 2, 1, true},   // the same with stride 2
       {1, 2, 3, 7, 7, 10, 3, 3, 1, true},    // stride 3: reference fallback for the backward
   };

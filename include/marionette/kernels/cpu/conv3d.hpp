@@ -62,6 +62,36 @@ struct Padded {
   index_t chan() const { return Dp * plane(); }
 };
 
+// The inverse of zip: (a, b) = (even lanes, odd lanes) of the 2*kLanes floats a:b. zip is the perfect
+// shuffle x -> 2x mod (2L - 1) on 2L elements, of order log2(2L), so applying it log2(L) times inverts it.
+inline void unzip(VecF& a, VecF& b) {
+  for (int n = kLanes; n > 1; n /= 2) {
+    const VecF lo = zip_lo(a, b), hi = zip_hi(a, b);
+    a = lo, b = hi;
+  }
+}
+
+// One source row of W floats into its two W phases, padded by lw on the left: d0/d1 (Wq floats each,
+// zero where no source column lands) get column w at phase (w + lw) mod 2, index (w + lw) div 2.
+inline void split_row2(float* d0, float* d1, const float* src, index_t W, index_t lw, index_t Wq) {
+  std::fill(d0, d0 + Wq, 0.f);
+  std::fill(d1, d1 + Wq, 0.f);
+  float* de = lw % 2 == 0 ? d0 : d1;  // even columns 2m go to index m + lw/2
+  float* dod = lw % 2 == 0 ? d1 : d0; // odd columns 2m+1 go to index m + (lw+1)/2
+  const index_t je = lw / 2, jo = (lw + 1) / 2;
+  index_t m = 0;
+  for (; 2 * (m + kLanes) <= W && m + kLanes + jo <= Wq; m += kLanes) {
+    VecF a = loadu(src + 2 * m), b = loadu(src + 2 * m + kLanes);
+    unzip(a, b);
+    storeu(de + je + m, a);
+    storeu(dod + jo + m, b);
+  }
+  for (index_t w = 2 * m; w < W; ++w) {
+    const index_t j = (w + lw) / 2;
+    if (j < Wq) ((w + lw) % 2 == 0 ? d0 : d1)[j] = src[w];
+  }
+}
+
 inline Tensor<float> pad_split(const float* src, index_t NC, index_t D, index_t H, index_t W, index_t ld,
                                index_t lh, index_t lw, const Padded& P) {
   Tensor<float> buf(Shape{NC * P.chan() + kSlack});
@@ -89,6 +119,10 @@ inline Tensor<float> pad_split(const float* src, index_t NC, index_t D, index_t 
           if (n > 0) std::memcpy(drow + lw, srow, sizeof(float) * n);
           const index_t tail = std::max(a, lw + n);
           std::memset(drow + tail, 0, sizeof(float) * (P.Wq - tail));
+          continue;
+        }
+        if (P.s == 2) {
+          split_row2(drow, drow + P.Wq, srow, W, lw, P.Wq);
           continue;
         }
         for (index_t q = 0; q < P.s; ++q)
@@ -224,12 +258,11 @@ inline void wprog_loop(VecF (&acc)[2][kCB][R], const float* const (&in)[R], cons
   for (int i = 0; i < a.nrows; ++i) wprog_step<Prog, Prog::ulo, R>(acc, in, a.roff[i], wc + a.rw[i]);
 }
 
-// One register tile over the reduction channels [c0, c1): kCB output channels (ncb of them real; the packed
+// One register tile over all reduction channels: kCB output channels (ncb of them real; the packed
 // weights of the others are zero) x R vectors x NPH W phases. accumulate: out += result, else
 // out = result + bias (bias may be null).
 template <int R, int NPH, class Prog>
-void corr_tile(const TileArgs& a, const Slot* sl, const float* w, const float* bias, int ncb, index_t c0,
-               index_t c1, bool accumulate) {
+void corr_tile(const TileArgs& a, const Slot* sl, const float* w, const float* bias, int ncb, bool accumulate) {
   VecF acc[NPH][kCB][R];
   for (int ph = 0; ph < NPH; ++ph)
     for (int b = 0; b < kCB; ++b) {
@@ -237,8 +270,8 @@ void corr_tile(const TileArgs& a, const Slot* sl, const float* w, const float* b
       for (int r = 0; r < R; ++r) acc[ph][b][r] = init;
     }
   const float* in[R];
-  for (int r = 0; r < R; ++r) in[r] = sl[r].in + c0 * a.in_cstride;
-  for (index_t c = c0; c < c1; ++c) {
+  for (int r = 0; r < R; ++r) in[r] = sl[r].in;
+  for (index_t c = 0; c < a.Cred; ++c) {
     const float* wc = w + c * a.wstride;
     if constexpr (NPH == 1) tap_loop<R>(acc[0], in, wc, a.ioff, a.woff, a.ntaps);
     else if constexpr (std::is_void_v<Prog>) group_loop<R>(acc, in, wc, a);
@@ -265,30 +298,22 @@ constexpr int tile_vectors() {
 
 template <int NPH, class Prog, int R = tile_vectors<NPH>()>
 void corr_tile_n(int n, const TileArgs& a, const Slot* sl, const float* w, const float* bias, int ncb,
-                 index_t c0, index_t c1, bool accumulate) {
+                 bool accumulate) {
   if constexpr (R > 1) {
-    if (n < R) return corr_tile_n<NPH, Prog, R - 1>(n, a, sl, w, bias, ncb, c0, c1, accumulate);
+    if (n < R) return corr_tile_n<NPH, Prog, R - 1>(n, a, sl, w, bias, ncb, accumulate);
   }
-  corr_tile<R, NPH, Prog>(a, sl, w, bias, ncb, c0, c1, accumulate);
-}
-
-// Reduction channels per pass over the output-channel blocks, so that the input rows one pass reads
-// (rows_per_channel rows of row_floats each, per channel) stay in L1 while every block reuses them.
-inline index_t channel_group(index_t rows_per_channel, index_t row_floats, index_t Cred) {
-  constexpr index_t kL1Budget = 24 * 1024;  // of Zen 5's 48 KiB, leaving room for weights and outputs
-  const index_t per = std::max<index_t>(1, rows_per_channel * row_floats * index_t(sizeof(float)));
-  return std::clamp<index_t>(kL1Budget / per, 1, std::max<index_t>(1, Cred));
+  corr_tile<R, NPH, Prog>(a, sl, w, bias, ncb, accumulate);
 }
 
 // Every tile of one call: tiles of tile_vectors<NPH>() consecutive slots run in parallel. A call may have
 // several classes of output rows (the D and H phases of `transposed`) that read the same input rows with
-// different taps: slot_of(cls, i, slot) fills slot i of class cls and says whether it exists. Each tile does
-// the channel groups in order and, within a group, every class and every block of kCB output channels, so
-// the input rows of one group are fetched once and reused from L1. w is packed as (blocks, Cred, wstride);
-// bias (nout) may be null.
+// different taps: slot_of(cls, i, slot) fills slot i of class cls and says whether it exists. Each tile runs
+// every class and every block of kCB output channels, so that they reuse the tile's input rows from cache
+// (splitting the reduction into L1-sized channel groups measured slower: the accumulators are then loaded
+// and stored once per group). w is packed as (blocks, Cred, wstride); bias (nout) may be null.
 template <int NPH, class Prog, class SlotOf>
 void run_tiles(const TileArgs* cls, int ncls, index_t nslots, const SlotOf& slot_of, index_t nout,
-               const float* w, const float* bias, bool accumulate, index_t cgroup) {
+               const float* w, const float* bias, bool accumulate) {
   constexpr int R = tile_vectors<NPH>();
   constexpr int kMaxClasses = 4;
   const index_t ntiles = ceil_div(nslots, R), nblk = ceil_div(nout, kCB), Cred = cls[0].Cred;
@@ -303,16 +328,13 @@ void run_tiles(const TileArgs* cls, int ncls, index_t nslots, const SlotOf& slot
         for (index_t si = s0; si < s1; ++si)
           if (slot_of(c, si, sl[c][nsl[c]])) ++nsl[c];
       }
-      for (index_t c0 = 0; c0 < Cred; c0 += cgroup) {
-        const index_t c1 = std::min(Cred, c0 + cgroup);
-        for (int c = 0; c < ncls; ++c) {
-          if (nsl[c] == 0) continue;
-          for (index_t blk = 0; blk < nblk; ++blk) {
-            for (int r = 0; r < nsl[c]; ++r) sc[r] = sl[c][r], sc[r].out += blk * kCB * out_cstride;
-            const int nc = int(std::min<index_t>(kCB, nout - blk * kCB));
-            corr_tile_n<NPH, Prog>(nsl[c], cls[c], sc, w + blk * Cred * wstride, bias ? bias + blk * kCB : nullptr, nc,
-                             c0, c1, accumulate || c0 > 0);
-          }
+      for (int c = 0; c < ncls; ++c) {
+        if (nsl[c] == 0) continue;
+        for (index_t blk = 0; blk < nblk; ++blk) {
+          for (int r = 0; r < nsl[c]; ++r) sc[r] = sl[c][r], sc[r].out += blk * kCB * out_cstride;
+          const int nc = int(std::min<index_t>(kCB, nout - blk * kCB));
+          corr_tile_n<NPH, Prog>(nsl[c], cls[c], sc, w + blk * Cred * wstride, bias ? bias + blk * kCB : nullptr,
+                                 nc, accumulate);
         }
       }
     }
@@ -344,16 +366,31 @@ inline Tensor<float> pack_in_blocks(const float* w, index_t Co, index_t Ci, inde
   return p;
 }
 
+// A pointwise conv (k = 1, s = 1, p = 0) seen as one over a single row holding the whole volume: longer
+// rows, fewer partial vectors.
+inline Conv3dShape flatten_pointwise(const Conv3dShape& g) {
+  if (g.k != 1 || g.s != 1 || g.p != 0) return g;
+  Conv3dShape f = g;
+  f.D = f.H = f.Do = f.Ho = 1;
+  f.W = f.Wo = g.D * g.H * g.W;
+  return f;
+}
+
 // ---- correlate: y (=|+=) conv3d(x, w) (+ b) -------------------------------------------------------------
-inline void correlate(float* y, const float* x, const float* w, const float* b, const Conv3dShape& g,
+inline void correlate(float* y, const float* x, const float* w, const float* b, const Conv3dShape& g0,
                       bool accumulate) {
+  const Conv3dShape g = flatten_pointwise(g0);
   const index_t k = g.k, s = g.s, taps = k * k * k;
   Padded P;
   P.s = s;
   P.Dp = g.D + 2 * g.p;
   P.Hp = g.H + 2 * g.p;
   P.Wq = ceil_div(g.W + 2 * g.p, s);
-  Tensor<float> xp = pad_split(x, g.N * g.Ci, g.D, g.H, g.W, g.p, g.p, g.p, P);
+  // Without padding or stride, x itself has the padded layout; if the output rows are whole vectors no
+  // load reads past the end of a row either, so no copy is needed.
+  const bool direct = g.p == 0 && s == 1 && g.Wo % kLanes == 0;
+  Tensor<float> xp = direct ? Tensor<float>() : pad_split(x, g.N * g.Ci, g.D, g.H, g.W, g.p, g.p, g.p, P);
+  const float* xpd = direct ? x : xp.data();
   Tensor<float> wp = pack_out_blocks(w, g.Co, g.Ci, taps);
   std::vector<index_t> ioff(taps), woff(taps);
   for (index_t kd = 0; kd < k; ++kd)
@@ -373,7 +410,6 @@ inline void correlate(float* y, const float* x, const float* w, const float* b, 
   a.ntaps = int(taps);
 
   const index_t nwv = ceil_div(g.Wo, kLanes), per_n = g.Do * g.Ho * nwv;
-  const float* xpd = xp.data();
   auto slot_of = [&](int, index_t si, Slot& sl) {
     const index_t n = si / per_n, rem = si % per_n;
     const index_t od = rem / (g.Ho * nwv), oh = rem / nwv % g.Ho, wv = rem % nwv;
@@ -383,9 +419,7 @@ inline void correlate(float* y, const float* x, const float* w, const float* b, 
     sl.n1 = 0;
     return true;
   };
-  const index_t out_rows = ceil_div(kR, nwv) + 1;  // output rows one tile can touch
-  const index_t cg = channel_group(k * (s * (out_rows - 1) + k), P.row(), g.Ci);
-  run_tiles<1, void>(&a, 1, g.N * per_n, slot_of, g.Co, wp.data(), b, accumulate, cg);
+  run_tiles<1, void>(&a, 1, g.N * per_n, slot_of, g.Co, wp.data(), b, accumulate);
 }
 
 // ---- transposed: dx (=|+=) conv3d^T(dy, w) (+ b) ---------------------------------------------------------
@@ -402,8 +436,9 @@ inline AxisPhase axis_phase(index_t e, const Conv3dShape& g) {
   return a;
 }
 
-inline void transposed(float* dx, const float* dy, const float* w, const float* b, const Conv3dShape& g,
+inline void transposed(float* dx, const float* dy, const float* w, const float* b, const Conv3dShape& g0,
                        bool accumulate) {
+  const Conv3dShape g = flatten_pointwise(g0);
   const index_t k = g.k, s = g.s, taps = k * k * k;
   // dy is read at j + c - m for j < ceil(size/s): pad it so that every such read is in the buffer.
   index_t lpad = 0, cmax = 0;
@@ -421,7 +456,10 @@ inline void transposed(float* dx, const float* dy, const float* w, const float* 
   P.Dp = padded_len(g.D, g.Do, 1);
   P.Hp = padded_len(g.H, g.Ho, 1);
   P.Wq = padded_len(g.W, g.Wo, kLanes);
-  Tensor<float> yp = pad_split(dy, g.N * g.Co, g.Do, g.Ho, g.Wo, lpad, lpad, lpad, P);
+  // As in correlate: dy itself when it needs no padding and its rows are whole vectors.
+  const bool direct = lpad == 0 && P.Dp == g.Do && P.Hp == g.Ho && P.Wq == g.Wo && g.Wo % kLanes == 0;
+  Tensor<float> yp = direct ? Tensor<float>() : pad_split(dy, g.N * g.Co, g.Do, g.Ho, g.Wo, lpad, lpad, lpad, P);
+  const float* ypd = direct ? dy : yp.data();
   Tensor<float> wp = pack_in_blocks(w, g.Co, g.Ci, taps);
 
   // Per (D phase, H phase) class, the taps of every W phase: (input offset, weight offset) with the input
@@ -479,8 +517,6 @@ inline void transposed(float* dx, const float* dy, const float* w, const float* 
     }
   const index_t in_vol = g.D * g.H * g.W;
   const index_t nwv = ceil_div(ceil_div(g.W, s), kLanes);  // vectors of j per dx row
-  const index_t mmax = ceil_div(k, s);                        // taps per axis of the largest phase
-  const float* ypd = yp.data();
   // Slots (n, jd, jh, jv) over j < ceil(size / s); in class (ed, eh) a slot exists if s*jd + ed < D and
   // s*jh + eh < H.
   const index_t Jd = ceil_div(g.D, s), Jh = ceil_div(g.H, s), per_n = Jd * Jh * nwv;
@@ -515,13 +551,11 @@ inline void transposed(float* dx, const float* dy, const float* w, const float* 
     sl.n1 = int(std::clamp<index_t>(g.W - iw0 - kLanes, 0, kLanes));
     return true;
   };
-  const index_t rows_out = ceil_div(kR, nwv) + 1;
-  const index_t cg = channel_group(mmax * (rows_out - 1 + mmax), P.row(), g.Co);
   auto run = [&](auto prog) {
     using Prog = typename decltype(prog)::type;
-    run_tiles<2, Prog>(args, 4, g.N * per_n, slot_of, g.Ci, wp.data(), b, accumulate, cg);
+    run_tiles<2, Prog>(args, 4, g.N * per_n, slot_of, g.Ci, wp.data(), b, accumulate);
   };
-  if (s == 1) run_tiles<1, void>(args, 1, g.N * per_n, slot_of, g.Ci, wp.data(), b, accumulate, cg);
+  if (s == 1) run_tiles<1, void>(args, 1, g.N * per_n, slot_of, g.Ci, wp.data(), b, accumulate);
   else if (k == 2 && g.p == 0) run(std::common_type<WProg2<2, 0>>{});
   else if (k == 3 && g.p == 1) run(std::common_type<WProg2<3, 1>>{});
   else if (k == 4 && g.p == 1) run(std::common_type<WProg2<4, 1>>{});
@@ -529,22 +563,42 @@ inline void transposed(float* dx, const float* dy, const float* w, const float* 
 }
 
 // ---- weight_grad: dw (Co,Ci,k,k,k) += sum_n,o dy[n,co,o] x[n,ci,s*o + t - p] ------------------------------
+// Transposes the kLanes x kLanes block held in r (row i = r[i]): log2(kLanes) rounds of
+// r'[2i] = zip_lo(r[i], r[i + L/2]), r'[2i+1] = zip_hi(r[i], r[i + L/2]).
+inline void transpose_block(VecF (&r)[kLanes]) {
+  for (int n = kLanes; n > 1; n /= 2) {
+    VecF t[kLanes];
+    for (int i = 0; i < kLanes / 2; ++i) {
+      t[2 * i] = zip_lo(r[i], r[i + kLanes / 2]);
+      t[2 * i + 1] = zip_hi(r[i], r[i + kLanes / 2]);
+    }
+    for (int i = 0; i < kLanes; ++i) r[i] = t[i];
+  }
+}
+
 // Channels-last copy of dy: (N, Do*Ho*Wo, Cp) with Cp = Co rounded up to whole vectors, zeros beyond Co.
+// Blocks of kLanes positions x kLanes channels are transposed in registers.
 inline Tensor<float> channels_last(const float* src, index_t N, index_t C, index_t vol, index_t Cp) {
   Tensor<float> t(Shape{N * vol * Cp});
   float* dst = t.data();
-  constexpr index_t kBlock = 64;
-  const index_t nblk = ceil_div(vol, kBlock);
+  constexpr index_t kSpan = 4 * kLanes;  // positions per task: 4 consecutive vectors of every channel row
+  const index_t nblk = ceil_div(vol, kSpan);
   parallel_for(0, N * nblk, 4, [&](index_t b, index_t e) {
     for (index_t i = b; i < e; ++i) {
-      const index_t n = i / nblk, p0 = i % nblk * kBlock, np = std::min(kBlock, vol - p0);
-      float* d = dst + (n * vol + p0) * Cp;
-      for (index_t c = 0; c < C; ++c) {
-        const float* sc = src + (n * C + c) * vol + p0;
-        for (index_t j = 0; j < np; ++j) d[j * Cp + c] = sc[j];
-      }
-      for (index_t j = 0; j < np; ++j)
-        for (index_t c = C; c < Cp; ++c) d[j * Cp + c] = 0.f;
+      const index_t n = i / nblk, pb = i % nblk * kSpan, pe = std::min(vol, pb + kSpan);
+      for (index_t c0 = 0; c0 < Cp; c0 += kLanes)
+        for (index_t p0 = pb; p0 < pe; p0 += kLanes) {
+          const index_t np = std::min<index_t>(kLanes, pe - p0);
+          const float* sn = src + n * C * vol + p0;
+          VecF r[kLanes];
+          for (int q = 0; q < kLanes; ++q) {
+            const index_t c = c0 + q;
+            r[q] = c >= C ? zero() : np == kLanes ? loadu(sn + c * vol) : load_partial(sn + c * vol, int(np));
+          }
+          transpose_block(r);
+          float* d = dst + (n * vol + p0) * Cp + c0;
+          for (index_t j = 0; j < np; ++j) store(d + j * Cp, r[j]);
+        }
     }
   });
   return t;
@@ -553,14 +607,13 @@ inline Tensor<float> channels_last(const float* src, index_t N, index_t C, index
 struct WgradArgs {
   index_t Wo = 0, Cp = 0;  // output row length, padded channel count of dyT (whole vectors)
   index_t xc = 0;          // channel stride of the padded x
-  index_t Wq = 0;          // phase pitch of the padded x rows
   index_t k = 0;
 };
 
 // One register tile: acc[i][q][v] += x[ci0 + i][row, tap (kd, kh, kw0 + q)] * dyT[row][ow][c0 + v*kLanes ...]
 // summed over every output position of a group of rows. part points at the partial gradient
-// (k, k, Ci, k, Cp) at [kd][kh][ci0][0][0]; xrow0[r] + xoff is x at (ci0, kd, kh) for row r.
-// kw0 is a multiple of S, so tap kw0 + q reads phase q mod S at column ow + kw0/S + q/S.
+// (k, k, Ci, k, Cp) at [kd][kh][ci0][0][0]; xrow0[r] + xoff is the zero-padded x row of (ci0, kd, kh) for
+// output row r, read at column S*ow + kw (one float, broadcast).
 template <int CV, int CIB, int KW, int S>
 void wgrad_tile(const WgradArgs& a, float* part, const float* const* xrow0, index_t xoff,
                 const float* const* dyrow, int nrows, index_t kw0, index_t c0) {
@@ -570,15 +623,14 @@ void wgrad_tile(const WgradArgs& a, float* part, const float* const* xrow0, inde
       for (int v = 0; v < CV; ++v) acc[i][q][v] = loadu(part + (i * a.k + kw0 + q) * a.Cp + c0 + v * kLanes);
   for (int rr = 0; rr < nrows; ++rr) {
     const float* d = dyrow[rr] + c0;
-    const float* xs[CIB][S];
-    for (int i = 0; i < CIB; ++i)
-      for (int ph = 0; ph < S; ++ph) xs[i][ph] = xrow0[rr] + xoff + i * a.xc + ph * a.Wq + kw0 / S;
+    const float* xs[CIB];
+    for (int i = 0; i < CIB; ++i) xs[i] = xrow0[rr] + xoff + i * a.xc + kw0;
     for (index_t ow = 0; ow < a.Wo; ++ow) {
       VecF dv[CV];
       for (int v = 0; v < CV; ++v) dv[v] = load(d + ow * a.Cp + v * kLanes);
       for (int i = 0; i < CIB; ++i)
         for (int q = 0; q < KW; ++q) {
-          const VecF xv = set1(xs[i][q % S][ow + q / S]);
+          const VecF xv = set1(xs[i][S * ow + q]);
           for (int v = 0; v < CV; ++v) acc[i][q][v] = fma(xv, dv[v], acc[i][q][v]);
         }
     }
@@ -626,15 +678,62 @@ WgradFn wgrad_pick(int cv, int kw) {
   }
 }
 
+// The weight gradient of a pointwise conv with few output channels, dw[co][ci] += sum_o dy[co][o] x[ci][o],
+// as dot products vectorized over positions (the channels-last form would pad Co up to kLanes). Threads
+// take contiguous position ranges of every sample into their own partials, summed in chunk order.
+inline void weight_grad_pointwise(float* dw, const float* dy, const float* x, const Conv3dShape& g) {
+  const index_t Ci = g.Ci, Co = g.Co, vol = g.D * g.H * g.W;
+  constexpr int kCoB = 2, kCiB = kAccBudget / 2 / kCoB;  // accumulators: kCoB x kCiB
+  const int nchunks = parallel_chunks(vol, 4096);
+  std::vector<double> parts(std::size_t(nchunks) * Co * Ci, 0.0);
+  parallel_for_chunks(0, vol, 4096, [&](index_t pb, index_t pe, int chunk) {
+    double* part = parts.data() + std::size_t(chunk) * Co * Ci;
+    for (index_t n = 0; n < g.N; ++n)
+      for (index_t co0 = 0; co0 < Co; co0 += kCoB)
+        for (index_t ci0 = 0; ci0 < Ci; ci0 += kCiB) {
+          const int nco = int(std::min<index_t>(kCoB, Co - co0)), nci = int(std::min<index_t>(kCiB, Ci - ci0));
+          VecF acc[kCoB][kCiB];
+          for (auto& row : acc)
+            for (auto& v : row) v = zero();
+          const float* dyn = dy + (n * Co + co0) * vol;
+          const float* xn = x + (n * Ci + ci0) * vol;
+          index_t o = pb;
+          for (; o + kLanes <= pe; o += kLanes) {
+            VecF d[kCoB];
+            for (int a = 0; a < kCoB; ++a) d[a] = a < nco ? loadu(dyn + a * vol + o) : zero();
+            for (int b = 0; b < kCiB; ++b) {
+              if (b >= nci) break;
+              const VecF xv = loadu(xn + b * vol + o);
+              for (int a = 0; a < kCoB; ++a) acc[a][b] = fma(d[a], xv, acc[a][b]);
+            }
+          }
+          for (int a = 0; a < nco; ++a)
+            for (int b = 0; b < nci; ++b) {
+              double t = hsum(acc[a][b]);
+              for (index_t r = o; r < pe; ++r) t += double(dyn[a * vol + r]) * xn[b * vol + r];
+              part[(co0 + a) * Ci + ci0 + b] += t;
+            }
+        }
+  });
+  for (index_t i = 0; i < Co * Ci; ++i) {
+    double t = 0;
+    for (int c = 0; c < nchunks; ++c) t += parts[std::size_t(c) * Co * Ci + i];
+    dw[i] += float(t);
+  }
+}
+
 // dw (Co, Ci, k, k, k) += the weight gradient of correlate(x, w) given dy. Needs s in {1, 2}.
 inline void weight_grad(float* dw, const float* dy, const float* x, const Conv3dShape& g) {
+  if (g.k == 1 && g.s == 1 && g.p == 0 && g.Co < kLanes) return weight_grad_pointwise(dw, dy, x, g);
   const index_t k = g.k, s = g.s, Ci = g.Ci, Co = g.Co;
+  // x zero-padded but not phase-split (the tile broadcasts single floats at column s*ow + kw); without
+  // padding, x itself.
   Padded P;
-  P.s = s;
   P.Dp = g.D + 2 * g.p;
   P.Hp = g.H + 2 * g.p;
-  P.Wq = ceil_div(g.W + 2 * g.p, s);
-  Tensor<float> xp = pad_split(x, g.N * Ci, g.D, g.H, g.W, g.p, g.p, g.p, P);
+  P.Wq = g.W + 2 * g.p;
+  Tensor<float> xp = g.p == 0 ? Tensor<float>() : pad_split(x, g.N * Ci, g.D, g.H, g.W, g.p, g.p, g.p, P);
+  const float* xpd = g.p == 0 ? x : xp.data();
   const index_t vol = g.Do * g.Ho * g.Wo, Cp = ceil_div(Co, kLanes) * kLanes;
   Tensor<float> dyt = channels_last(dy, g.N, Co, vol, Cp);
 
@@ -642,11 +741,10 @@ inline void weight_grad(float* dw, const float* dy, const float* x, const Conv3d
   a.Wo = g.Wo;
   a.Cp = Cp;
   a.xc = P.chan();
-  a.Wq = P.Wq;
   a.k = k;
   const index_t nv = Cp / kLanes;
   const int cv = nv % 4 == 0 ? 4 : nv % 3 == 0 ? 3 : nv % 2 == 0 ? 2 : 1;
-  // W taps in groups of at most 5 (groups of 4 above that, so that every group starts at a multiple of s).
+  // W taps in groups of at most 5 (of 4 above that).
   std::vector<std::pair<index_t, int>> kw_groups;
   for (index_t kw0 = 0; kw0 < k; kw0 += (k <= 5 ? k : 4)) kw_groups.push_back({kw0, int(std::min<index_t>(k <= 5 ? k : 4, k - kw0))});
 
@@ -654,7 +752,6 @@ inline void weight_grad(float* dw, const float* dy, const float* x, const Conv3d
   const int nchunks = parallel_chunks(nrows, 1);
   Tensor<float> parts = Tensor<float>::zeros(Shape{index_t(nchunks) * psize});
   const index_t group = std::max<index_t>(1, 256 / std::max<index_t>(1, g.Wo));  // rows per pass over the taps
-  const float* xpd = xp.data();
   const float* dyd = dyt.data();
   parallel_for_chunks(0, nrows, 1, [&](index_t rb, index_t re, int chunk) {
     float* part = parts.data() + chunk * psize;
