@@ -15,9 +15,9 @@
 #pragma once
 #include <algorithm>
 #include <cmath>
-#include <vector>
 
 #include "../../core/parallel.hpp"
+#include "../../core/tensor.hpp"
 #include "../reference/group_norm.hpp"
 #include "../simd/vec.hpp"
 
@@ -148,7 +148,10 @@ inline void group_norm_forward(float* y, float* mean, float* rstd, const float* 
   if (s.N * s.C * s.S == 0) return;
   const Items it(s);
   const index_t Cg = s.channels_per_group();
-  std::vector<double> psum(std::size_t(it.count)), psq(std::size_t(it.count));
+  // Per-item partial sums; scratch from the caching allocator (a large malloc would page-fault per call).
+  Tensor<double> partial(Shape{2, it.count});
+  double* psum = partial.data();
+  double* psq = psum + it.count;
   // Pass 1: per item, moments of (x - K) with K the group's first value.
   parallel_for(0, it.count, it.grain, [&](index_t b, index_t e) {
     for (index_t item = b; item < e; ++item) {
@@ -156,20 +159,22 @@ inline void group_norm_forward(float* y, float* mean, float* rstd, const float* 
       const index_t n = row / s.C, g = (row % s.C) / Cg;
       const float k = x[(n * s.C + g * Cg) * s.S];
       const index_t i0 = it.begin(p, s.S), i1 = it.end(p, s.S);
-      shifted_moments(x + row * s.S + i0, i1 - i0, k, psum[std::size_t(item)], psq[std::size_t(item)]);
+      shifted_moments(x + row * s.S + i0, i1 - i0, k, psum[item], psq[item]);
     }
   });
   // Per group: combine the items in order; then per (n, c) the coefficients of y = a (x - mean) + b.
   const index_t per_group = Cg * it.pieces_per_row;
   const double M = double(Cg * s.S);
-  std::vector<float> coef_a(std::size_t(s.N * s.C)), coef_b(std::size_t(s.N * s.C));
+  Tensor<float> coef(Shape{2, s.N * s.C});
+  float* coef_a = coef.data();
+  float* coef_b = coef_a + s.N * s.C;
   for (index_t n = 0; n < s.N; ++n) {
     for (index_t g = 0; g < s.G; ++g) {
       const index_t first = (n * s.C + g * Cg) * it.pieces_per_row;
       double sm = 0, sq = 0;
       for (index_t j = first; j < first + per_group; ++j) {
-        sm += psum[std::size_t(j)];
-        sq += psq[std::size_t(j)];
+        sm += psum[j];
+        sq += psq[j];
       }
       const double k = double(x[(n * s.C + g * Cg) * s.S]);
       const double d = sm / M, var = std::max(0.0, sq / M - d * d);
@@ -178,8 +183,8 @@ inline void group_norm_forward(float* y, float* mean, float* rstd, const float* 
       rstd[n * s.G + g] = rs;
       for (index_t c = g * Cg; c < (g + 1) * Cg; ++c) {
         const float ga = gamma ? gamma[c] : 1.f, be = beta ? beta[c] : 0.f;
-        coef_a[std::size_t(n * s.C + c)] = rs * ga;
-        coef_b[std::size_t(n * s.C + c)] = be;
+        coef_a[n * s.C + c] = rs * ga;
+        coef_b[n * s.C + c] = be;
       }
     }
   }
@@ -189,8 +194,8 @@ inline void group_norm_forward(float* y, float* mean, float* rstd, const float* 
       const index_t row = item / it.pieces_per_row, p = item % it.pieces_per_row;
       const index_t i0 = it.begin(p, s.S), i1 = it.end(p, s.S);
       const index_t n = row / s.C, g = (row % s.C) / Cg;
-      affine_row(y + row * s.S + i0, x + row * s.S + i0, i1 - i0, mean[n * s.G + g], coef_a[std::size_t(row)],
-                 coef_b[std::size_t(row)]);
+      affine_row(y + row * s.S + i0, x + row * s.S + i0, i1 - i0, mean[n * s.G + g], coef_a[row],
+                 coef_b[row]);
     }
   });
 }
@@ -205,7 +210,9 @@ inline void group_norm_backward(float* dx, float* dgamma, float* dbeta, const fl
   if (s.N * s.C * s.S == 0) return;
   const Items it(s);
   const index_t Cg = s.channels_per_group();
-  std::vector<double> psum(std::size_t(it.count)), pdot(std::size_t(it.count));
+  Tensor<double> partial(Shape{2, it.count});
+  double* psum = partial.data();
+  double* pdot = psum + it.count;
   // Pass 1: per item, sum dy and sum dy (x - mean).
   parallel_for(0, it.count, it.grain, [&](index_t b, index_t e) {
     for (index_t item = b; item < e; ++item) {
@@ -213,13 +220,18 @@ inline void group_norm_backward(float* dx, float* dgamma, float* dbeta, const fl
       const index_t n = row / s.C, g = (row % s.C) / Cg;
       const index_t i0 = it.begin(p, s.S), i1 = it.end(p, s.S);
       grad_moments(dy + row * s.S + i0, x + row * s.S + i0, i1 - i0, mean[n * s.G + g],
-                   psum[std::size_t(item)], pdot[std::size_t(item)]);
+                   psum[item], pdot[item]);
     }
   });
   // Per (n, c) sums in item order; dgamma, dbeta summed over n in order; per group the coefficients of
   // dx = a dy + b (x - mean) + c.
-  std::vector<float> ca(std::size_t(s.N * s.C)), cb(std::size_t(s.N * s.C)), cc(std::size_t(s.N * s.C));
-  std::vector<double> dg(std::size_t(s.C), 0.0), db(std::size_t(s.C), 0.0);
+  Tensor<float> coef(Shape{3, s.N * s.C});
+  float* ca = coef.data();
+  float* cb = ca + s.N * s.C;
+  float* cc = cb + s.N * s.C;
+  Tensor<double> dgb = Tensor<double>::zeros(Shape{2, s.C});
+  double* dg = dgb.data();
+  double* db = dg + s.C;
   const double M = double(Cg * s.S);
   for (index_t n = 0; n < s.N; ++n) {
     for (index_t g = 0; g < s.G; ++g) {
@@ -229,12 +241,12 @@ inline void group_norm_backward(float* dx, float* dgamma, float* dbeta, const fl
         const index_t first = (n * s.C + c) * it.pieces_per_row;
         double sdy = 0, sdx = 0;
         for (index_t j = first; j < first + it.pieces_per_row; ++j) {
-          sdy += psum[std::size_t(j)];
-          sdx += pdot[std::size_t(j)];
+          sdy += psum[j];
+          sdx += pdot[j];
         }
         const double ga = gamma ? double(gamma[c]) : 1.0;
-        dg[std::size_t(c)] += sdx * rs;  // sum dy xhat
-        db[std::size_t(c)] += sdy;
+        dg[c] += sdx * rs;  // sum dy xhat
+        db[c] += sdy;
         sum_dxhat += ga * sdy;
         sum_dxhat_xhat += ga * sdx * rs;
       }
@@ -242,15 +254,15 @@ inline void group_norm_backward(float* dx, float* dgamma, float* dbeta, const fl
       // dx = rs (ga dy - m1 - (x - mu) rs m2)
       for (index_t c = g * Cg; c < (g + 1) * Cg; ++c) {
         const double ga = gamma ? double(gamma[c]) : 1.0;
-        ca[std::size_t(n * s.C + c)] = float(rs * ga);
-        cb[std::size_t(n * s.C + c)] = float(-rs * rs * m2);
-        cc[std::size_t(n * s.C + c)] = float(-rs * m1);
+        ca[n * s.C + c] = float(rs * ga);
+        cb[n * s.C + c] = float(-rs * rs * m2);
+        cc[n * s.C + c] = float(-rs * m1);
       }
     }
   }
   for (index_t c = 0; c < s.C; ++c) {
-    if (dgamma) dgamma[c] += float(dg[std::size_t(c)]);
-    if (dbeta) dbeta[c] += float(db[std::size_t(c)]);
+    if (dgamma) dgamma[c] += float(dg[c]);
+    if (dbeta) dbeta[c] += float(db[c]);
   }
   if (!dx) return;
   // Pass 2: dx (+)= a dy + b (x - mean) + c.
@@ -259,7 +271,7 @@ inline void group_norm_backward(float* dx, float* dgamma, float* dbeta, const fl
       const index_t row = item / it.pieces_per_row, p = item % it.pieces_per_row;
       const index_t i0 = it.begin(p, s.S), i1 = it.end(p, s.S), off = row * s.S + i0;
       const float mu = mean[(row / s.C) * s.G + (row % s.C) / Cg];
-      const float a = ca[std::size_t(row)], bb = cb[std::size_t(row)], c = cc[std::size_t(row)];
+      const float a = ca[row], bb = cb[row], c = cc[row];
       if (overwrite_dx) grad_row<false>(dx + off, dy + off, x + off, i1 - i0, mu, a, bb, c);
       else grad_row<true>(dx + off, dy + off, x + off, i1 - i0, mu, a, bb, c);
     }

@@ -13,7 +13,6 @@
 #include <Eigen/Core>
 #include <algorithm>
 #include <cmath>
-#include <vector>
 
 #include "../../core/parallel.hpp"
 #include "../../core/tensor.hpp"

@@ -20,9 +20,9 @@
 // plain strided loop, which the compiler vectorizes with permutes. Scratch is per chunk, in L1/L2.
 #pragma once
 #include <algorithm>
-#include <vector>
 
 #include "../../core/parallel.hpp"
+#include "../../core/tensor.hpp"
 #include "../reference/upsample.hpp"
 #include "../simd/vec.hpp"
 
@@ -169,7 +169,7 @@ inline void upsample_trilinear2x_forward(float* y, const float* x, const Upsampl
   const index_t plane_in = H * W, plane_out = OH * OW;
   const index_t items = s.NC * 2 * D;
   parallel_for(0, items, std::max<index_t>(1, kGrainValues / plane_out), [&](index_t b, index_t e) {
-    std::vector<float> buf(std::size_t(5 * plane_in + 2));
+    Tensor<float> buf(Shape{5 * plane_in + 2});  // caching allocator: no page faults per call
     float* P = buf.data() + 1;       // (H, W): two input planes blended along D; P[-1], P[H*W] padding
     float* even = P + plane_in + 1;  // (H, W)
     float* odd = even + plane_in;    // (H, W)
@@ -203,7 +203,7 @@ inline void upsample_trilinear2x_backward(float* dx, const float* dy, const Upsa
   const index_t plane_in = H * W, plane_out = OH * OW;
   const index_t items = s.NC * D;
   parallel_for(0, items, std::max<index_t>(1, kGrainValues / (4 * plane_out)), [&](index_t b, index_t e) {
-    std::vector<float> buf(std::size_t(plane_out + 2 * plane_in + 3 * (plane_in + 1)));
+    Tensor<float> buf(Shape{plane_out + 2 * plane_in + 3 * (plane_in + 1)});
     float* R = buf.data();          // (2H, 2W): 4 output planes gathered along D
     float* S = R + plane_out;       // (H, 2W): R gathered along H
     float* even = S + 2 * plane_in;  // plane_in + 1 values
