@@ -97,6 +97,9 @@ double frame_time_of(const std::string& path, double fallback) {
 
 // ---- train-skeleton ---------------------------------------------------------------------------------
 struct TrainArgs {
+  int keypoints = 0;         // > 0 overrides the preset
+  double fusion_init = -1;   // >= 0 overrides the config
+  double heat_init_std = -1; // > 0 overrides the config
   std::vector<std::string> data;
   std::string preset = "panda", config = "fast", out;
   pipeline::Stage1Options opt;
@@ -105,6 +108,9 @@ struct TrainArgs {
 pipeline::Stage1Result run_train(TrainArgs a) {
   a.opt.detector = a.config == "paper" ? model::DetectorConfig::paper() : model::DetectorConfig::fast();
   a.opt.preset = a.preset;
+  if (a.fusion_init >= 0) a.opt.detector.fusion_init = a.fusion_init;
+  if (a.heat_init_std > 0) a.opt.detector.heat_init_std = a.heat_init_std;
+  a.opt.keypoints_override = a.keypoints;
   std::vector<Sequence> seqs;
   for (const auto& p : a.data) seqs.push_back(load_data(p));
   std::fprintf(stderr, "train-skeleton: %zu sequence(s), config %s, preset %s, %lld steps of %d x %d frames -> %s\n",
@@ -194,6 +200,8 @@ int main(int argc, char** argv) {
   synth->add_option("--out", sa.out, "output folder")->required();
 
   TrainArgs ta;
+  int keypoints_override = 0;
+  double fusion_init = -1, heat_init_std = -1;
   auto* train = app.add_subcommand("train-skeleton", "Train stage 1 (keypoint detector + affinity) on sequences");
   train->add_option("--data", ta.data, "sequences: .npy (T,N,>=3), .anime, folders of .ply/.obj/.xyz, synth folders")
       ->required()->expected(1, -1);
@@ -206,7 +214,10 @@ int main(int argc, char** argv) {
   train->add_option("--clip-len", ta.opt.clip_len, "frames per clip (T)")->capture_default_str()->check(CLI::Range(3, 1000));
   train->add_option("--sample-rate", ta.opt.sample_rate, "take every n-th frame")->capture_default_str()->check(CLI::PositiveNumber);
   train->add_option("--lr", ta.opt.lr, "Adam learning rate")->capture_default_str();
-  train->add_option("--keypoints", ta.opt.detector.keypoints, "override the preset's K");
+  train->add_option("--keypoints", keypoints_override, "override the preset's K");
+  train->add_option("--fusion-init", fusion_init, "fusion weights init (0 = the paper's N(0, 0.02^2))");
+  train->add_option("--heat-init-std", heat_init_std, "std of the heat heads' init (paper 0.02)");
+  train->add_option("--vol-reverse", ta.opt.vol_reverse, "weight of the keypoint-to-voxel term (default: 0 paper, 1 fast)");
   train->add_option("--checkpoint-every", ta.opt.checkpoint_every, "steps between checkpoints")->capture_default_str();
   train->add_option("--seed", ta.opt.seed, "random seed (init and data order)")->capture_default_str();
   train->add_flag("--reset-optimizer-each-epoch", ta.opt.reset_optimizer_each_epoch,
@@ -242,7 +253,12 @@ int main(int argc, char** argv) {
   if (threads > 0) set_num_threads(threads);
   try {
     if (*synth) run_synth(sa);
-    if (*train) run_train(ta);
+    if (*train) {
+      ta.keypoints = keypoints_override;
+      ta.fusion_init = fusion_init;
+      ta.heat_init_std = heat_init_std;
+      run_train(ta);
+    }
     if (*skel) run_skeleton(ka);
     if (*ev) run_eval(ep, eg, ej);
     if (*demo) {

@@ -35,6 +35,15 @@ struct DetectorConfig {
   index_t dec_adjust = 128, dec_mid = 64, dec_out = 32;  // decoder widths at g, 2g, 4g
   double sigma_g = 1.5;                    // Gaussian std in heatmap cells of a 16-grid (spec 2.4)
   std::string encoder = "dense";           // "dense" or "sparse"
+  // Init of the 2->1 fusion m = softplus(a h + b h_ctx + c): 0 = the paper's N(0, 0.02^2) for a, b
+  // (spec 2.6); s > 0 sets a = b = s, c = 0. With a ~ 0.02 the heatmaps start uniform, every keypoint
+  // starts at the grid centre, and Adam (steps of ~lr) needs thousands of steps to grow a to O(1)
+  // before the keypoints separate; the fast configuration starts at a = b = 1 instead.
+  double fusion_init = 0;
+  // Std of the 1x1 heat heads' init (spec 2.6: 0.02). The CPU-fast configuration uses 0.3, so that the K
+  // heatmaps differ from the first step and the keypoints start apart: with 0.02 they all start at the
+  // same point, receive the same gradients, and move as one clump for thousands of steps.
+  double heat_init_std = kHeadInitStd;
 
   int heat_grid() const { return grid / 4; }
   // sigma_g / 16 in normalized [-1, 1] units at g = 16 (spec 2.4); the same cell-relative width on
@@ -52,6 +61,8 @@ struct DetectorConfig {
     c.dec_adjust = 32;
     c.dec_mid = 16;
     c.dec_out = 8;
+    c.fusion_init = 1.0;
+    c.heat_init_std = 0.3;
     return c;
   }
   void validate() const {
@@ -145,6 +156,11 @@ class KeypointDetector : public nn::Module<T> {
       this->register_module("ctx_enc", *ctx_enc);
     }
     for (auto* m : {&heat, &ctx_heat, &fuse, &adjust, &c2a, &c2b, &c4a, &c4b, &out}) init_conv_normal<T>(*m, rng, kHeadInitStd);
+    if (c.fusion_init > 0) nn::init::constant_(fuse.weight, c.fusion_init);
+    if (c.heat_init_std != kHeadInitStd) {
+      nn::init::normal_(heat.weight, rng, 0.0, c.heat_init_std);
+      nn::init::normal_(ctx_heat.weight, rng, 0.0, c.heat_init_std);
+    }
     this->register_module("heat", heat);
     if (c.context_width > 0) this->register_module("ctx_heat", ctx_heat);
     this->register_module("fuse", fuse);

@@ -20,6 +20,9 @@ namespace marionette::model {
 
 struct LossWeights {
   double recon = 100, sparse = 5, sep = 0.1, vol = 10, local = 0.001, time = 1, complex = 0.01, traj = 1;
+  // Not in the paper (0 there): the reverse direction of L_vol, each keypoint to its nearest occupied
+  // voxel (keypoint_volume_loss). See DetectorConfig::fast() and docs/DESIGN.md.
+  double vol_reverse = 0;
 };
 
 // Per-dataset presets of spec 6.1 (K, sigma_g and the weights that differ).
@@ -109,6 +112,57 @@ Var<T> volume_loss(const Var<T>& mu, const std::vector<Tensor<T>>& points) {
                         });
 }
 
+// The reverse of L_vol (not in the paper): for every keypoint, min over the frame's occupied voxels of
+// |p - mu_{n,k}|^2, averaged over keypoints and frames. L_vol only moves a keypoint that is the nearest
+// one to some voxel; a keypoint stranded in empty space (all keypoints start near the grid centre,
+// which the corner-anchored normalization of spec 1.4 often leaves outside the body) gets no gradient
+// from it and stays dead. This term pulls every keypoint onto the body, where L_vol takes over.
+template <class T>
+Var<T> keypoint_volume_loss(const Var<T>& mu, const std::vector<Tensor<T>>& points) {
+  MARIONETTE_CHECK(mu.rank() == 3 && mu.dim(2) == 3 && index_t(points.size()) == mu.dim(0), "keypoint_volume_loss: mu ",
+                   mu.shape(), " needs shape (N, K, 3) with N = ", points.size(), " point sets");
+  const index_t N = mu.dim(0), K = mu.dim(1);
+  const T* m = mu.value().data();
+  std::vector<index_t> nearest(static_cast<std::size_t>(N * K), -1);
+  double total = 0;
+  index_t frames = 0;
+  for (index_t n = 0; n < N; ++n) {
+    const Tensor<T>& P = points[std::size_t(n)];
+    if (!P.defined() || P.numel() == 0) continue;
+    ++frames;
+    const index_t M = P.dim(0);
+    for (index_t k = 0; k < K; ++k) {
+      const T* q = m + (n * K + k) * 3;
+      T best = std::numeric_limits<T>::max();
+      index_t bi = 0;
+      for (index_t i = 0; i < M; ++i) {
+        T dx = P[i * 3] - q[0], dy = P[i * 3 + 1] - q[1], dz = P[i * 3 + 2] - q[2];
+        T d = dx * dx + dy * dy + dz * dz;
+        if (d < best) {
+          best = d;
+          bi = i;
+        }
+      }
+      nearest[std::size_t(n * K + k)] = bi;
+      total += double(best) / double(K);
+    }
+  }
+  const double denom = frames ? double(frames) : 1.0;
+  return make_result<T>(Tensor<T>::scalar(T(total / denom)), "keypoint_volume_loss", {mu},
+                        [mu, points, nearest, N, K, denom](const Tensor<T>& dout) {
+                          Tensor<T>& g = mu.grad_buffer();
+                          const T* m = mu.value().data();
+                          const T c = T(2.0 / (double(K) * denom)) * dout[0];
+                          for (index_t n = 0; n < N; ++n)
+                            for (index_t k = 0; k < K; ++k) {
+                              const index_t i = nearest[std::size_t(n * K + k)];
+                              if (i < 0) continue;
+                              const T* P = points[std::size_t(n)].data() + i * 3;
+                              for (int d = 0; d < 3; ++d) g[(n * K + k) * 3 + d] += c * (m[(n * K + k) * 3 + d] - P[d]);
+                            }
+                        });
+}
+
 // Pairwise squared distances l[b,t,k,k'] = |mu_k - mu_k'|^2 for mu (B, T, K, 3).
 template <class T>
 Var<T> pairwise_sq_dist(const Var<T>& mu) {
@@ -132,7 +186,7 @@ Var<T> pairwise_cosine(const Var<T>& v) {
 
 template <class T>
 struct Stage1Losses {
-  Var<T> total, recon, sparse, sep, vol, local, time, complex, traj;
+  Var<T> total, recon, sparse, sep, vol, local, time, complex, traj, vol_reverse;
 };
 
 // All stage-1 terms. mu (B, T, K, 3), raw_alpha (B, T, K), recon/target (B, T, 1, G, G, G) (recon may be
@@ -157,6 +211,8 @@ Stage1Losses<T> stage1_losses(const Var<T>& mu, const Var<T>& raw_alpha, const V
   L.sep = scale(sum(exp(scale(D, -inv_2s2)) * Var<T>(offdiag)), T(1.0 / double(B * K * (K - 1))));
 
   L.vol = volume_loss(reshape(mu, {B * T_, K, 3}), points);
+  L.vol_reverse = w.vol_reverse > 0 ? keypoint_volume_loss(reshape(mu, {B * T_, K, 3}), points)
+                                    : Var<T>(Tensor<T>::scalar(0));
 
   // Graph losses (spec 3.2), A broadcast over (B, T).
   Var<T> l = pairwise_sq_dist(mu);  // (B, T, K, K)
@@ -179,7 +235,7 @@ Stage1Losses<T> stage1_losses(const Var<T>& mu, const Var<T>& raw_alpha, const V
 
   L.total = scale(L.recon, T(w.recon)) + scale(L.sparse, T(w.sparse)) + scale(L.sep, T(w.sep)) +
             scale(L.vol, T(w.vol)) + scale(L.local, T(w.local)) + scale(L.time, T(w.time)) +
-            scale(L.complex, T(w.complex)) + scale(L.traj, T(w.traj));
+            scale(L.complex, T(w.complex)) + scale(L.traj, T(w.traj)) + scale(L.vol_reverse, T(w.vol_reverse));
   return L;
 }
 

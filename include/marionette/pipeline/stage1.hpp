@@ -67,7 +67,9 @@ inline json detector_to_json(const model::DetectorConfig& c) {
           {"dec_mid", c.dec_mid},
           {"dec_out", c.dec_out},
           {"sigma_g", c.sigma_g},
-          {"encoder", c.encoder}};
+          {"encoder", c.encoder},
+          {"fusion_init", c.fusion_init},
+          {"heat_init_std", c.heat_init_std}};
 }
 inline model::DetectorConfig detector_from_json(const json& j, const std::string& who) {
   try {
@@ -83,6 +85,8 @@ inline model::DetectorConfig detector_from_json(const json& j, const std::string
     c.dec_out = j.at("dec_out");
     c.sigma_g = j.at("sigma_g");
     c.encoder = j.at("encoder");
+    c.fusion_init = j.at("fusion_init");
+    c.heat_init_std = j.at("heat_init_std");
     c.validate();
     return c;
   } catch (const json::exception& e) {
@@ -106,13 +110,16 @@ struct Stage1Options {
   long long stop_after = 0;       // > 0: stop (with a checkpoint) at this step, as if the run were killed
   std::uint64_t seed = 0;
   bool quiet = false;
+  int keypoints_override = 0;     // > 0: use this K instead of the preset's
+  double vol_reverse = -1;        // >= 0 overrides the default (0 for paper, 1 for fast; docs/DESIGN.md)
 
   // Applies the preset's K, sigma_g and weights to the detector config and the weights.
   void resolve() {
     model::Preset p = model::preset(preset);
-    detector.keypoints = p.keypoints;
+    detector.keypoints = keypoints_override > 0 ? keypoints_override : p.keypoints;
     detector.sigma_g = p.sigma_g;
     weights = p.w;
+    weights.vol_reverse = vol_reverse >= 0 ? vol_reverse : (detector.name == "paper" ? 0.0 : 1.0);
   }
   json to_json() const {
     return {{"stage", 1},
@@ -120,7 +127,7 @@ struct Stage1Options {
             {"preset", preset},
             {"weights",
              {weights.recon, weights.sparse, weights.sep, weights.vol, weights.local, weights.time, weights.complex,
-              weights.traj}},
+              weights.traj, weights.vol_reverse}},
             {"clip_len", clip_len},
             {"sample_rate", sample_rate},
             {"batch", batch},
@@ -296,9 +303,10 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
     ++step;
     res.last_loss = total;
     res.last_terms = terms;
-    char text[160];
-    std::snprintf(text, sizeof text, "loss %.4f recon %.4f vol %.4f sep %.3g traj %.3f", total, L.recon.item(),
-                  L.vol.item(), L.sep.item(), L.traj.item());
+    terms["vol_reverse"] = L.vol_reverse.item();
+    char text[200];
+    std::snprintf(text, sizeof text, "loss %.4f recon %.4f vol %.4f rev %.4f sep %.3f traj %.3f", total, L.recon.item(),
+                  L.vol.item(), L.vol_reverse.item(), L.sep.item(), L.traj.item());
     progress.update(step, text);
     if (step % opt.checkpoint_every == 0 || step == stop) save(step);
   }
