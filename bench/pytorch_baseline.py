@@ -196,6 +196,18 @@ def build_heatmap_readout(c):
     return forward, [m], [], 0.0
 
 
+def build_sparse_conv3d(c):
+    # marionette's sparse conv against PyTorch's dense conv on the same grid (submanifold k: padding
+    # (k-1)/2; k2 s2: no padding); FLOPs are the dense op's.
+    stride = c.get("stride", 1)
+    return build_conv3d(dict(c, stride=stride, pad=(c["k"] - 1) // 2 if stride == 1 else 0))
+
+
+def build_sparse_conv_transpose3d(c):
+    # k2 s2 transposed conv from size/2 onto size, dense
+    return build_conv_transpose3d(dict(c, size=c["size"] // 2, stride=2, pad=0))
+
+
 BUILDERS = {
     "conv3d": build_conv3d,
     "conv_transpose3d": build_conv_transpose3d,
@@ -204,6 +216,8 @@ BUILDERS = {
     "gru_cell": build_gru_cell,
     "gaussian_render": build_gaussian_render,
     "heatmap_readout": build_heatmap_readout,
+    "sparse_conv3d": build_sparse_conv3d,
+    "sparse_conv_transpose3d": build_sparse_conv_transpose3d,
 }
 
 

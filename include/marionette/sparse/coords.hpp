@@ -115,9 +115,13 @@ class CoordSet {
       std::lock_guard<std::mutex> lock(mu_);
       auto& m = submanifold_[kernel];
       if (!m) {
-        if (sorted_ && columns_.size() == 0 && size() > 0) build_columns();
+        std::vector<std::int64_t> keys;
+        if (sorted_) {
+          keys.resize(std::size_t(size()));
+          for (index_t r = 0; r < size(); ++r) keys[std::size_t(r)] = key(r);
+        }
         m = std::make_shared<KernelMap>(
-            build_submanifold_map(coords_.data(), size(), grid_, hash_, kernel, sorted_, sorted_ ? &columns_ : nullptr));
+            build_submanifold_map(coords_.data(), size(), grid_, hash_, kernel, sorted_ ? keys.data() : nullptr));
       }
       return m;
     }
@@ -182,24 +186,10 @@ class CoordSet {
   }
 
  private:
-  // Column key (b, x, y) -> the column's first row (rows in key order make a column consecutive rows).
-  void build_columns() const {
-    index_t cols = 0;
-    for (index_t r = 0; r < size(); ++r) cols += r == 0 || column_key(r) != column_key(r - 1);
-    columns_.reserve(cols);
-    for (index_t r = 0; r < size(); ++r)
-      if (r == 0 || column_key(r) != column_key(r - 1)) columns_.insert(column_key(r), std::int32_t(r));
-  }
-  std::int64_t column_key(index_t r) const {
-    const std::int32_t* p = coord(r);
-    return (std::int64_t(p[0]) * grid_.D + p[1]) * grid_.H + p[2];
-  }
-
   std::vector<std::int32_t> coords_;
   Grid grid_;
   CoordHash hash_;
   bool sorted_ = true;
-  mutable CoordHash columns_;
   mutable std::mutex mu_;
   mutable std::map<int, std::shared_ptr<const KernelMap>> submanifold_;
   mutable std::vector<std::pair<std::weak_ptr<const CoordSet>, std::shared_ptr<const KernelMap>>> stride2_;

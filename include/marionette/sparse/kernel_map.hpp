@@ -195,15 +195,17 @@ inline void join_chunks(PairList& pl, std::vector<ChunkPairs>& ch) {
 }  // namespace map_detail
 
 // Submanifold map of kernel ks (odd) on one site set: coords (n, 4) = (b, x, y, z), h the hash of its
-// keys. Neighbours outside the grid are absent (the dense op's zero padding). Built in parallel over
-// chunks of output rows.
+// keys. Neighbours outside the grid are absent (the dense op's zero padding).
 //
-// When the rows are in key order (`sorted`: every set made by from_dense or downsampled() is), the sites
-// of one (b, x, y) column are consecutive rows with increasing z, so a neighbour column is found with one
-// lookup in `columns` (column key -> its first row) and its ks z-neighbours by a short scan, instead of
-// ks hash lookups: 25 lookups instead of 125 per site for a 5^3 kernel.
+// Rows in key order (`keys` non-null: the sorted keys, as every set from from_dense or downsampled()
+// has them): a merge join, no hashing. For a fixed (dx, dy) the neighbour column's key range
+// [key(b, x+dx, y+dy, z-pad), key(..., z+pad)] only moves forward as the output rows go up, so one
+// cursor per (dx, dy) walks the key array once, and the rows it passes over are the ks z-neighbours,
+// found in output order: each offset's list comes out sorted by dst. Sequential reads only; the
+// ks^2 passes run in parallel. Otherwise (rows in any order): ks^3 hash lookups per site, in parallel
+// over chunks of output rows, joined in order.
 inline KernelMap build_submanifold_map(const std::int32_t* coords, index_t n, const Grid& g, const CoordHash& h,
-                                       int ks, bool sorted = false, const CoordHash* columns = nullptr) {
+                                       int ks, const std::int64_t* keys = nullptr) {
   const auto t0 = std::chrono::steady_clock::now();
   MARIONETTE_CHECK(ks >= 1 && ks % 2 == 1 && ks <= 15, "submanifold map: kernel size ", ks, " must be odd and <= 15");
   KernelMap m;
@@ -212,22 +214,55 @@ inline KernelMap build_submanifold_map(const std::int32_t* coords, index_t n, co
   m.n_in = m.n_out = n;
   m.mirrored = true;
   const index_t K = index_t(ks) * ks * ks, pad = (ks - 1) / 2;
-  m.out_sorted.K = K;
-  m.out_sorted.n_dst = m.out_sorted.n_src = n;
+  PairList& pl = m.out_sorted;
+  pl.K = K;
+  pl.n_dst = pl.n_src = n;
+  if (keys) {
+    std::vector<cvector<std::int32_t>> lists(static_cast<std::size_t>(K));  // (dst, src) interleaved
+    parallel_for(0, index_t(ks) * ks, 1, [&](index_t p0, index_t p1) {
+      for (index_t pass = p0; pass < p1; ++pass) {
+        const index_t dx = pass / ks - pad, dy = pass % ks - pad, kbase = pass * ks;
+        for (index_t dz = 0; dz < ks; ++dz) lists[std::size_t(kbase + dz)].reserve(std::size_t(n));
+        index_t cur = 0;
+        for (index_t o = 0; o < n; ++o) {
+          const std::int32_t* p = coords + 4 * o;
+          const index_t xx = p[1] + dx, yy = p[2] + dy, z = p[3];
+          if (xx < 0 || xx >= g.D || yy < 0 || yy >= g.H) continue;
+          const std::int64_t base = g.key(p[0], xx, yy, 0);
+          const std::int64_t lo = base + std::max<index_t>(0, z - pad), hi = base + std::min<index_t>(g.W - 1, z + pad);
+          while (cur < n && keys[cur] < lo) ++cur;
+          for (index_t r = cur; r < n && keys[r] <= hi; ++r) {
+            auto& l = lists[std::size_t(kbase + (keys[r] - base) - z + pad)];
+            l.push_back(std::int32_t(o));
+            l.push_back(std::int32_t(r));
+          }
+        }
+      }
+    });
+    pl.off.assign(std::size_t(K + 1), 0);
+    for (index_t k = 0; k < K; ++k) pl.off[k + 1] = pl.off[k] + index_t(lists[std::size_t(k)].size() / 2);
+    pl.dst.resize(std::size_t(pl.pairs()));
+    pl.src.resize(std::size_t(pl.pairs()));
+    parallel_for(0, K, 1, [&](index_t k0, index_t k1) {
+      for (index_t k = k0; k < k1; ++k) {
+        const auto& l = lists[std::size_t(k)];
+        for (std::size_t j = 0, q = std::size_t(pl.off[k]); j < l.size(); j += 2, ++q) {
+          pl.dst[q] = l[j];
+          pl.src[q] = l[j + 1];
+        }
+      }
+    });
+    pl.index_blocks();
+    m.build_ms = map_detail::ms_since(t0);
+    return m;
+  }
   constexpr index_t kGrain = 256;
   std::vector<map_detail::ChunkPairs> ch(std::size_t(std::max(1, parallel_chunks(n, kGrain))));
   for (auto& c : ch) c.count.assign(std::size_t(K), 0);
-  const bool by_columns = sorted && columns != nullptr;
   parallel_for_chunks(0, n, kGrain, [&](index_t b, index_t e, int ci) {
     map_detail::ChunkPairs& cp = ch[std::size_t(ci)];
     cp.k.reserve(std::size_t((e - b) * std::min<index_t>(K, 32)));
     cp.ds.reserve(cp.k.capacity() * 2);
-    auto add = [&](index_t k, index_t o, std::int32_t i) {
-      cp.k.push_back(std::uint16_t(k));
-      cp.ds.push_back(std::int32_t(o));
-      cp.ds.push_back(i);
-      ++cp.count[std::size_t(k)];
-    };
     for (index_t o = b; o < e; ++o) {
       const std::int32_t* p = coords + 4 * o;
       const index_t bb = p[0], x = p[1], y = p[2], z = p[3];
@@ -238,27 +273,20 @@ inline KernelMap build_submanifold_map(const std::int32_t* coords, index_t n, co
           const index_t yy = y + dy;
           if (yy < 0 || yy >= g.H) continue;
           const index_t kbase = ((dx + pad) * ks + (dy + pad)) * ks + pad - z;  // + zz gives the offset
-          if (by_columns) {
-            std::int32_t r = columns->find((bb * g.D + xx) * g.H + yy);
-            if (r < 0) continue;
-            // The column's rows: consecutive, same (b, x, y), increasing z.
-            for (; r < n; ++r) {
-              const std::int32_t* q = coords + 4 * index_t(r);
-              if (q[0] != bb || q[1] != xx || q[2] != yy || q[3] > z + pad) break;
-              if (q[3] >= z - pad) add(kbase + q[3], o, r);
-            }
-          } else {
-            const std::int64_t row_key = g.key(bb, xx, yy, 0);
-            for (index_t zz = std::max<index_t>(0, z - pad); zz <= std::min<index_t>(g.W - 1, z + pad); ++zz) {
-              const std::int32_t i = h.find(row_key + zz);
-              if (i >= 0) add(kbase + zz, o, i);
-            }
+          const std::int64_t row_key = g.key(bb, xx, yy, 0);
+          for (index_t zz = std::max<index_t>(0, z - pad); zz <= std::min<index_t>(g.W - 1, z + pad); ++zz) {
+            const std::int32_t i = h.find(row_key + zz);
+            if (i < 0) continue;
+            cp.k.push_back(std::uint16_t(kbase + zz));
+            cp.ds.push_back(std::int32_t(o));
+            cp.ds.push_back(i);
+            ++cp.count[std::size_t(kbase + zz)];
           }
         }
       }
     }
   });
-  map_detail::join_chunks(m.out_sorted, ch);
+  map_detail::join_chunks(pl, ch);
   m.build_ms = map_detail::ms_since(t0);
   return m;
 }

@@ -69,7 +69,10 @@ inline void pair_tile(float* dst, index_t ldd, const std::int32_t* drow, const f
     sp[r] = src + index_t(srow[r]) * lds;
     for (int v = 0; v < NV; ++v) acc[r][v] = zero();
   }
-  for (index_t c = 0; c < Cs; ++c) {
+  // A do-while (Cs >= 1): with a loop that may run zero times GCC 12 keeps the accumulators in a stack
+  // array and stores all of them every iteration; with this one they stay in registers.
+  index_t c = 0;
+  do {
     const float* wr = Ak + c * lda;
     VecF wv[NV];
     for (int v = 0; v < NV; ++v) wv[v] = load(wr + v * kLanes);
@@ -77,7 +80,7 @@ inline void pair_tile(float* dst, index_t ldd, const std::int32_t* drow, const f
       const VecF xb = set1(sp[r][c]);
       for (int v = 0; v < NV; ++v) acc[r][v] = fma(xb, wv[v], acc[r][v]);
     }
-  }
+  } while (++c < Cs);
   for (int r = 0; r < R; ++r) {
     float* d = dst + index_t(drow[r]) * ldd;
     for (int v = 0; v < NV - 1; ++v) storeu(d + v * kLanes, add(loadu(d + v * kLanes), acc[r][v]));
@@ -105,8 +108,9 @@ inline void wgrad_tile(float* dA, index_t lda, const float* x, index_t ldx, cons
                        index_t ldy, const std::int32_t* orow, index_t n, int tail) {
   VecF acc[CIB][NV];
   for (int u = 0; u < CIB; ++u)
-    for (int v = 0; v < NV; ++v) acc[u][v] = load(dA + u * lda + v * kLanes);
-  for (index_t p = 0; p < n; ++p) {
+    for (int v = 0; v < NV; ++v) acc[u][v] = zero();
+  index_t p = 0;
+  do {  // n >= 1; a do-while keeps the accumulators in registers (see pair_tile)
     const float* g = dy + index_t(orow[p]) * ldy;
     const float* xr = x + index_t(irow[p]) * ldx;
     VecF gv[NV];
@@ -116,9 +120,9 @@ inline void wgrad_tile(float* dA, index_t lda, const float* x, index_t ldx, cons
       const VecF xb = set1(xr[u]);
       for (int v = 0; v < NV; ++v) acc[u][v] = fma(xb, gv[v], acc[u][v]);
     }
-  }
+  } while (++p < n);
   for (int u = 0; u < CIB; ++u)
-    for (int v = 0; v < NV; ++v) store(dA + u * lda + v * kLanes, acc[u][v]);
+    for (int v = 0; v < NV; ++v) store(dA + u * lda + v * kLanes, add(load(dA + u * lda + v * kLanes), acc[u][v]));
 }
 
 template <int NV>
@@ -154,6 +158,7 @@ inline void sparse_apply_pairs(float* dst, index_t Cd, const float* src, index_t
                                const sparse::PairView& pl, const float* init, bool overwrite) {
   using namespace sparse_detail;
   const index_t nb = pl.blocks(), K = pl.K(), n_dst = pl.n_dst();
+  const bool any_work = Cs > 0 && Cd > 0;  // the tiles need Cs >= 1
   const double macs = double(pl.pairs()) * double(Cs) * double(Cd);
   parallel_for(0, nb, macs < kParallelMinMacs ? std::max<index_t>(nb, 1) : 1, [&](index_t b0, index_t b1) {
     for (index_t b = b0; b < b1; ++b) {
@@ -164,7 +169,7 @@ inline void sparse_apply_pairs(float* dst, index_t Cd, const float* src, index_t
           else std::memset(dst + r * Cd, 0, sizeof(float) * std::size_t(Cd));
         }
       }
-      for (index_t k = 0; k < K; ++k) {
+      for (index_t k = 0; k < K && any_work; ++k) {
         const index_t s = pl.block_begin(k, b), e = pl.block_end(k, b);
         if (s == e) continue;
         const float* Ak = A + k * Cs * lda;
