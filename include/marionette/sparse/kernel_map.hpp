@@ -86,7 +86,7 @@ inline std::ostream& operator<<(std::ostream& os, const Grid& g) {
 
 // The stored pairs of one direction of a kernel map.
 struct PairList {
-  static constexpr index_t kBlock = 128;  // destination rows per block
+  static constexpr index_t kBlock = 256;  // destination rows per block
   index_t K = 0;                          // kernel offsets
   index_t n_dst = 0, n_src = 0;           // rows of the destination and source sets
   std::vector<index_t> off;               // (K + 1): offset k owns pairs [off[k], off[k+1])

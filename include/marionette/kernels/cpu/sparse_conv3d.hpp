@@ -13,9 +13,10 @@
 //   ld = Cd rounded up to whole vectors (zero columns), which makes every weight load one aligned vector;
 //   the destination's last vector is stored with a mask.
 // weight_grad: dA_k += sum over the pairs of x[i]ᵀ dy[o]: a tile of CIB input channels x NV vectors of
-//   output channels stays in registers over a chunk of pairs (one dy vector load and CIB broadcasts per
-//   pair). Threads take contiguous groups of offsets balanced by pair count, and each offset is summed
-//   by one thread in pair order: deterministic for any thread count, no partial buffers.
+//   output channels stays in registers over the pairs of one (block of output rows, offset) (one dy
+//   vector load and CIB broadcasts per pair). Threads take contiguous groups of offsets balanced by pair
+//   count and walk the blocks in order, so each offset is summed by one thread in pair order:
+//   deterministic for any thread count, no partial buffers.
 // group norm: per-chunk partial sums per (batch element, channel) in double, summed in chunk order
 //   (deterministic for a fixed thread count), then one vectorized FMA pass per row.
 #pragma once
@@ -96,9 +97,22 @@ inline void pair_range(float* dst, index_t ldd, const std::int32_t* drow, const 
   constexpr int R = kAccRegs / NV;
   index_t p = 0;
   for (; p + R <= n; p += R) pair_tile<NV, R>(dst, ldd, drow + p, src, lds, srow + p, Ak, lda, Cs, tail);
+  // The remainder in tiles of 8, 4, 2, 1 (a 1-row tile has only NV accumulator chains: latency bound).
+  if constexpr (R > 8)
+    if (p + 8 <= n) {
+      pair_tile<NV, 8>(dst, ldd, drow + p, src, lds, srow + p, Ak, lda, Cs, tail);
+      p += 8;
+    }
   if constexpr (R > 4)
-    for (; p + 4 <= n; p += 4) pair_tile<NV, 4>(dst, ldd, drow + p, src, lds, srow + p, Ak, lda, Cs, tail);
-  for (; p < n; ++p) pair_tile<NV, 1>(dst, ldd, drow + p, src, lds, srow + p, Ak, lda, Cs, tail);
+    if (p + 4 <= n) {
+      pair_tile<NV, 4>(dst, ldd, drow + p, src, lds, srow + p, Ak, lda, Cs, tail);
+      p += 4;
+    }
+  if (p + 2 <= n) {
+    pair_tile<NV, 2>(dst, ldd, drow + p, src, lds, srow + p, Ak, lda, Cs, tail);
+    p += 2;
+  }
+  if (p < n) pair_tile<NV, 1>(dst, ldd, drow + p, src, lds, srow + p, Ak, lda, Cs, tail);
 }
 
 // CIB input channels x NV output-channel vectors of dA_k (rows of lda floats, aligned) += over n pairs
@@ -223,11 +237,16 @@ inline void sparse_conv3d_backward(float* dx, float* dw, float* db, const float*
       while (k < s.K && double(done + fwd.count(k)) <= goal) done += fwd.count(k++);
       kb[std::size_t(t)] = std::max<index_t>(kb[std::size_t(t - 1)], k);
     }
-    constexpr index_t kChunk = 256;  // pairs per pass over the channel tiles (their rows stay in L1/L2)
+    // Each thread walks the blocks of output rows and, inside a block, its own offsets: the block's dy
+    // rows and their neighbours' x rows are read from cache by all of the thread's offsets (walking one
+    // offset at a time instead streams every feature row once per offset, which at 33k sites is
+    // memory-bound). An offset's pairs are still summed by one thread in pair order.
+    const index_t nb = fwd.blocks();
     parallel_for(0, T, 1, [&](index_t t0, index_t t1) {
-      for (index_t k = kb[std::size_t(t0)]; k < kb[std::size_t(t1)]; ++k)
-        for (index_t p0 = fwd.begin(k); p0 < fwd.end(k); p0 += kChunk) {
-          const index_t n = std::min(kChunk, fwd.end(k) - p0);
+      for (index_t b = 0; b < nb; ++b)
+        for (index_t k = kb[std::size_t(t0)]; k < kb[std::size_t(t1)]; ++k) {
+          const index_t p0 = fwd.block_begin(k, b), n = fwd.block_end(k, b) - p0;
+          if (n == 0) continue;
           const std::int32_t* orow = fwd.dst() + p0;
           const std::int32_t* irow = fwd.src() + p0;
           float* dAk = dA.data() + k * s.Ci * ld;
@@ -258,15 +277,18 @@ inline void sparse_conv3d_backward(float* dx, float* dw, float* db, const float*
 
 // ---- group norm over active sites -------------------------------------------------------------------
 namespace sparse_detail {
-constexpr index_t kNormGrain = 1024;  // rows per chunk below which one thread does the pass
+constexpr index_t kNormGrainElems = 128 * 1024;  // elements per chunk below which one thread does a pass
+
+inline index_t norm_grain(const SparseGroupNormShape& s) { return std::max<index_t>(64, kNormGrainElems / std::max<index_t>(1, s.C)); }
 
 // part[chunk][b*C + c] = sum over the chunk's rows of batch b of f(row, c); returns the sum over chunks
 // (in chunk order) as (B, C) doubles.
 template <class F>
 std::vector<double> per_batch_channel_sums(const SparseGroupNormShape& s, const F& f) {
-  const int chunks = std::max(1, parallel_chunks(s.N, kNormGrain));
+  const index_t grain = norm_grain(s);
+  const int chunks = std::max(1, parallel_chunks(s.N, grain));
   std::vector<std::vector<double>> part(std::size_t(chunks), std::vector<double>(std::size_t(s.B * s.C), 0.0));
-  parallel_for_chunks(0, s.N, kNormGrain, [&](index_t b, index_t e, int c) {
+  parallel_for_chunks(0, s.N, grain, [&](index_t b, index_t e, int c) {
     std::vector<double>& pc = part[std::size_t(c)];
     for (index_t r = b; r < e; ++r) f(r, pc.data() + s.batch(r) * s.C);
   });
@@ -318,7 +340,7 @@ inline void sparse_group_norm_forward(float* y, float* mean, float* rstd, const 
         shift[std::size_t(b * C + c)] = (beta ? beta[c] : 0.f) - mean[b * G + g] * sc;
       }
     }
-  parallel_for(0, s.N, kNormGrain, [&](index_t r0, index_t r1) {
+  parallel_for(0, s.N, norm_grain(s), [&](index_t r0, index_t r1) {
     for (index_t r = r0; r < r1; ++r) {
       const float* sc = scale.data() + s.batch(r) * C;
       const float* sh = shift.data() + s.batch(r) * C;
@@ -389,7 +411,7 @@ inline void sparse_group_norm_backward(float* dx, float* dgamma, float* dbeta, c
         R[std::size_t(b * C + c)] = float(rr);
       }
     }
-  parallel_for(0, s.N, kNormGrain, [&](index_t r0, index_t r1) {
+  parallel_for(0, s.N, norm_grain(s), [&](index_t r0, index_t r1) {
     namespace v = simd;
     for (index_t r = r0; r < r1; ++r) {
       const index_t o = s.batch(r) * C;
