@@ -84,6 +84,13 @@ void fast_vs_reference(const Case& c, bool transposed) {
   CHECK(rel_max_diff(x.grad(), dx) <= tol::kFastVsRefFloat);
   CHECK(rel_max_diff(w.grad(), dw) <= tol::kFastVsRefFloat);
   if (c.bias) CHECK(rel_max_diff(b.grad(), db) <= tol::kFastVsRefFloat);
+
+  // The first gradient to reach x goes into a fresh buffer (written, not accumulated): same values.
+  x.zero_grad(true);
+  Var<float> y2 = transposed ? conv_transpose3d(x, w, b, {c.s, c.p, c.op}) : conv3d(x, w, b, {c.s, c.p});
+  y2.backward(probe);
+  for (index_t i = 0; i < dx.numel(); ++i) dx[i] -= prefill;
+  CHECK(rel_max_diff(x.grad(), dx) <= tol::kFastVsRefFloat);
 }
 
 }  // namespace

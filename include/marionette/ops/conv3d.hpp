@@ -25,41 +25,64 @@ struct ConvTranspose3dParams {
 
 namespace detail {
 
-// Kernel selection: one place decides fast (float) or reference.
+// Kernel selection: one place decides fast (float) or reference. The backward kernels accumulate into dx;
+// the fast ones can also overwrite it (kOverwritesDx), which spares zero-filling a fresh gradient buffer.
 template <class T>
 struct ConvKernels {
+  static constexpr bool kOverwritesDx = false;
   static void conv_fwd(T* y, const T* x, const T* w, const T* b, const Conv3dShape& g) {
     conv3d_forward_ref<T>(y, x, w, b, g);
   }
-  static void conv_bwd(T* dx, T* dw, T* db, const T* dy, const T* x, const T* w, const Conv3dShape& g) {
+  static void conv_bwd(T* dx, T* dw, T* db, const T* dy, const T* x, const T* w, const Conv3dShape& g, bool) {
     conv3d_backward_ref<T>(dx, dw, db, dy, x, w, g);
   }
   static void tconv_fwd(T* y, const T* x, const T* w, const T* b, const Conv3dShape& g) {
     conv_transpose3d_forward_ref<T>(y, x, w, b, g);
   }
-  static void tconv_bwd(T* dx, T* dw, T* db, const T* dy, const T* x, const T* w, const Conv3dShape& g) {
+  static void tconv_bwd(T* dx, T* dw, T* db, const T* dy, const T* x, const T* w, const Conv3dShape& g, bool) {
     conv_transpose3d_backward_ref<T>(dx, dw, db, dy, x, w, g);
   }
 };
 #ifndef MARIONETTE_FORCE_REFERENCE
 template <>
 struct ConvKernels<float> {
+  static constexpr bool kOverwritesDx = true;
   static void conv_fwd(float* y, const float* x, const float* w, const float* b, const Conv3dShape& g) {
     cpu::conv3d_forward(y, x, w, b, g);
   }
   static void conv_bwd(float* dx, float* dw, float* db, const float* dy, const float* x, const float* w,
-                       const Conv3dShape& g) {
-    cpu::conv3d_backward(dx, dw, db, dy, x, w, g);
+                       const Conv3dShape& g, bool accumulate_dx) {
+    cpu::conv3d_backward(dx, dw, db, dy, x, w, g, accumulate_dx);
   }
   static void tconv_fwd(float* y, const float* x, const float* w, const float* b, const Conv3dShape& g) {
     cpu::conv_transpose3d_forward(y, x, w, b, g);
   }
   static void tconv_bwd(float* dx, float* dw, float* db, const float* dy, const float* x, const float* w,
-                        const Conv3dShape& g) {
-    cpu::conv_transpose3d_backward(dx, dw, db, dy, x, w, g);
+                        const Conv3dShape& g, bool accumulate_dx) {
+    cpu::conv_transpose3d_backward(dx, dw, db, dy, x, w, g, accumulate_dx);
   }
 };
 #endif
+
+// The backward of both ops: gradients only for the inputs that need them. When no gradient has reached x
+// yet and the kernels can overwrite, dx goes into a fresh (not zero-filled) buffer that becomes x's grad.
+template <class T, class Bwd>
+void conv_backward_into(const Var<T>& x, const Var<T>& w, const Var<T>& b, const Tensor<T>& dy, Bwd&& bwd) {
+  Tensor<T> fresh;
+  T* dx = nullptr;
+  if (needs_grad(x)) {
+    if (ConvKernels<T>::kOverwritesDx && !x.has_grad()) {
+      fresh = Tensor<T>(x.shape());
+      dx = fresh.data();
+    } else {
+      dx = x.grad_buffer().data();
+    }
+  }
+  T* dw = needs_grad(w) ? w.grad_buffer().data() : nullptr;
+  T* db = needs_grad(b) ? b.grad_buffer().data() : nullptr;
+  bwd(dx, dw, db, dy.data(), !fresh.defined());
+  if (fresh.defined()) x.node()->grad = std::move(fresh);
+}
 
 // Shared checks; `wc_in` is the weight axis that must match x's channels (1 for conv3d, 0 for the
 // transposed conv) and `wc_out` the one that gives the output channels.
@@ -99,10 +122,9 @@ Var<T> conv3d(const Var<T>& x, const Var<T>& w, const Var<T>& b, Conv3dParams p 
   detail::ConvKernels<T>::conv_fwd(y.data(), x.value().data(), w.value().data(),
                                    b.defined() ? b.value().data() : nullptr, g);
   return make_result<T>(std::move(y), "conv3d", {x, w, b}, [x, w, b, g](const Tensor<T>& dy) {
-    T* dx = needs_grad(x) ? x.grad_buffer().data() : nullptr;
-    T* dw = needs_grad(w) ? w.grad_buffer().data() : nullptr;
-    T* db = needs_grad(b) ? b.grad_buffer().data() : nullptr;
-    detail::ConvKernels<T>::conv_bwd(dx, dw, db, dy.data(), x.value().data(), w.value().data(), g);
+    detail::conv_backward_into<T>(x, w, b, dy, [&](T* dx, T* dw, T* db, const T* d, bool acc) {
+      detail::ConvKernels<T>::conv_bwd(dx, dw, db, d, x.value().data(), w.value().data(), g, acc);
+    });
   });
 }
 
@@ -123,10 +145,9 @@ Var<T> conv_transpose3d(const Var<T>& x, const Var<T>& w, const Var<T>& b, ConvT
   detail::ConvKernels<T>::tconv_fwd(y.data(), x.value().data(), w.value().data(),
                                     b.defined() ? b.value().data() : nullptr, g);
   return make_result<T>(std::move(y), "conv_transpose3d", {x, w, b}, [x, w, b, g](const Tensor<T>& dy) {
-    T* dx = needs_grad(x) ? x.grad_buffer().data() : nullptr;
-    T* dw = needs_grad(w) ? w.grad_buffer().data() : nullptr;
-    T* db = needs_grad(b) ? b.grad_buffer().data() : nullptr;
-    detail::ConvKernels<T>::tconv_bwd(dx, dw, db, dy.data(), x.value().data(), w.value().data(), g);
+    detail::conv_backward_into<T>(x, w, b, dy, [&](T* dx, T* dw, T* db, const T* d, bool acc) {
+      detail::ConvKernels<T>::tconv_bwd(dx, dw, db, d, x.value().data(), w.value().data(), g, acc);
+    });
   });
 }
 

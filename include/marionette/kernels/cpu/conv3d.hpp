@@ -341,28 +341,29 @@ void run_tiles(const TileArgs* cls, int ncls, index_t nslots, const SlotOf& slot
   });
 }
 
-// Packs w (Co, Ci, taps) as (ceil(Co/kCB), Ci, taps, kCB), zero for the missing channels of the last block:
-// the kCB weights a tile broadcasts for one (ci, tap) are adjacent.
-inline Tensor<float> pack_out_blocks(const float* w, index_t Co, index_t Ci, index_t taps) {
-  const index_t nb = ceil_div(Co, kCB);
-  Tensor<float> p = Tensor<float>::zeros(Shape{nb * Ci * taps * kCB});
+// Packs w (Co, Ci, taps) into blocks of kCB channels along axis `blocked` (0: output channels, for
+// correlate; 1: input channels, for transposed): (ceil(C/kCB), other channels, taps, kCB), zeros for the
+// missing channels of the last block, so that the kCB weights a tile broadcasts for one tap are adjacent.
+inline Tensor<float> pack_blocks(const float* w, index_t Co, index_t Ci, index_t taps, int blocked) {
+  const index_t C = blocked == 0 ? Co : Ci, O = blocked == 0 ? Ci : Co, nb = ceil_div(C, kCB);
+  Tensor<float> p(Shape{nb * O * taps * kCB});
   float* d = p.data();
-  for (index_t co = 0; co < Co; ++co)
-    for (index_t ci = 0; ci < Ci; ++ci)
-      for (index_t t = 0; t < taps; ++t)
-        d[((co / kCB * Ci + ci) * taps + t) * kCB + co % kCB] = w[(co * Ci + ci) * taps + t];
-  return p;
-}
-// The same for the transposed direction: w (Co, Ci, taps) packed by blocks of *input* channels,
-// (ceil(Ci/kCB), Co, taps, kCB).
-inline Tensor<float> pack_in_blocks(const float* w, index_t Co, index_t Ci, index_t taps) {
-  const index_t nb = ceil_div(Ci, kCB);
-  Tensor<float> p = Tensor<float>::zeros(Shape{nb * Co * taps * kCB});
-  float* d = p.data();
-  for (index_t co = 0; co < Co; ++co)
-    for (index_t ci = 0; ci < Ci; ++ci)
-      for (index_t t = 0; t < taps; ++t)
-        d[((ci / kCB * Co + co) * taps + t) * kCB + ci % kCB] = w[(co * Ci + ci) * taps + t];
+  parallel_for(0, nb * O, 64, [&](index_t b, index_t e) {
+    for (index_t i = b; i < e; ++i) {
+      const index_t blk = i / O, o = i % O;
+      float* di = d + i * taps * kCB;
+      for (int q = 0; q < kCB; ++q) {
+        const index_t c = blk * kCB + q;
+        const index_t co = blocked == 0 ? c : o, ci = blocked == 0 ? o : c;
+        if (c >= C) {
+          for (index_t t = 0; t < taps; ++t) di[t * kCB + q] = 0.f;
+        } else {
+          const float* src = w + (co * Ci + ci) * taps;
+          for (index_t t = 0; t < taps; ++t) di[t * kCB + q] = src[t];
+        }
+      }
+    }
+  });
   return p;
 }
 
@@ -391,7 +392,7 @@ inline void correlate(float* y, const float* x, const float* w, const float* b, 
   const bool direct = g.p == 0 && s == 1 && g.Wo % kLanes == 0;
   Tensor<float> xp = direct ? Tensor<float>() : pad_split(x, g.N * g.Ci, g.D, g.H, g.W, g.p, g.p, g.p, P);
   const float* xpd = direct ? x : xp.data();
-  Tensor<float> wp = pack_out_blocks(w, g.Co, g.Ci, taps);
+  Tensor<float> wp = pack_blocks(w, g.Co, g.Ci, taps, 0);
   std::vector<index_t> ioff(taps), woff(taps);
   for (index_t kd = 0; kd < k; ++kd)
     for (index_t kh = 0; kh < k; ++kh)
@@ -460,7 +461,7 @@ inline void transposed(float* dx, const float* dy, const float* w, const float* 
   const bool direct = lpad == 0 && P.Dp == g.Do && P.Hp == g.Ho && P.Wq == g.Wo && g.Wo % kLanes == 0;
   Tensor<float> yp = direct ? Tensor<float>() : pad_split(dy, g.N * g.Co, g.Do, g.Ho, g.Wo, lpad, lpad, lpad, P);
   const float* ypd = direct ? dy : yp.data();
-  Tensor<float> wp = pack_in_blocks(w, g.Co, g.Ci, taps);
+  Tensor<float> wp = pack_blocks(w, g.Co, g.Ci, taps, 1);
 
   // Per (D phase, H phase) class, the taps of every W phase: (input offset, weight offset) with the input
   // offsets ascending (m descending: the order the forward reads in). s = 2 computes both W phases in one
@@ -828,12 +829,14 @@ inline void conv3d_forward(float* y, const float* x, const float* w, const float
 }
 
 // dx += d/dx, dw += d/dw, db += d/db (any may be null) from dy (N,Co,Do,Ho,Wo) and the saved x, w.
+// With accumulate_dx = false, dx is overwritten instead (it may then be uninitialised memory).
 inline void conv3d_backward(float* dx, float* dw, float* db, const float* dy, const float* x, const float* w,
-                            const Conv3dShape& g) {
+                            const Conv3dShape& g, bool accumulate_dx = true) {
   if (g.s > 2) {
+    if (dx && !accumulate_dx) std::fill(dx, dx + g.N * g.Ci * g.D * g.H * g.W, 0.f);
     conv3d_backward_ref<float>(dx, dw, nullptr, dy, x, w, g);
   } else {
-    if (dx) conv_detail::transposed(dx, dy, w, nullptr, g, true);
+    if (dx) conv_detail::transposed(dx, dy, w, nullptr, g, accumulate_dx);
     if (dw) conv_detail::weight_grad(dw, dy, x, g);
   }
   if (db) conv_detail::bias_grad(db, dy, g.N, g.Co, g.Do * g.Ho * g.Wo);
@@ -847,10 +850,11 @@ inline void conv_transpose3d_forward(float* y, const float* x, const float* w, c
 }
 
 // dx (N,Ci,D,H,W) +=, dw (Ci,Co,k,k,k) +=, db (Co) += from dy (N,Co,Do,Ho,Wo) and the saved x, w.
+// With accumulate_dx = false, dx is overwritten instead.
 inline void conv_transpose3d_backward(float* dx, float* dw, float* db, const float* dy, const float* x,
-                                      const float* w, const Conv3dShape& g) {
+                                      const float* w, const Conv3dShape& g, bool accumulate_dx = true) {
   const Conv3dShape c = conv_detail::adjoint_conv(g);
-  if (dx) conv_detail::correlate(dx, dy, w, nullptr, c, true);
+  if (dx) conv_detail::correlate(dx, dy, w, nullptr, c, accumulate_dx);
   if (dw) {
     if (g.s > 2) conv_transpose3d_backward_ref<float>(nullptr, dw, nullptr, dy, x, w, g);
     else conv_detail::weight_grad(dw, x, dy, c);
