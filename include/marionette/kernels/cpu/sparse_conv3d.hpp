@@ -99,10 +99,7 @@ inline void pair_range(float* dst, index_t ldd, const std::int32_t* drow, const 
   for (; p + R <= n; p += R) pair_tile<NV, R>(dst, ldd, drow + p, src, lds, srow + p, Ak, lda, Cs, tail);
   // The remainder in tiles of 8, 4, 2, 1 (a 1-row tile has only NV accumulator chains: latency bound).
   if constexpr (R > 8)
-    if (p + 8 <= n) {
-      pair_tile<NV, 8>(dst, ldd, drow + p, src, lds, srow + p, Ak, lda, Cs, tail);
-      p += 8;
-    }
+    for (; p + 8 <= n; p += 8) pair_tile<NV, 8>(dst, ldd, drow + p, src, lds, srow + p, Ak, lda, Cs, tail);
   if constexpr (R > 4)
     if (p + 4 <= n) {
       pair_tile<NV, 4>(dst, ldd, drow + p, src, lds, srow + p, Ak, lda, Cs, tail);
