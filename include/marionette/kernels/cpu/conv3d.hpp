@@ -7,25 +7,28 @@
 //               positions along W, so y is written in place in NCDHW. The input is first copied into a
 //               zero-padded buffer whose rows are split into s phases along W (phase q holds the padded
 //               columns q, q+s, ...), so that a stride-s output vector reads one contiguous input vector
-//               per tap. A tile holds CB output channels x R vectors in registers; each (ci, tap) step
-//               loads R input vectors, broadcasts CB weights and issues CB*R FMAs.
+//               per tap (x itself when there is nothing to pad or split). A tile holds kCB output channels
+//               x kR vectors in registers; each (ci, tap) step loads kR input vectors, broadcasts kCB
+//               weights and issues kCB*kR FMAs.
 //   transposed  dx (+)= conv^T(dy, w), the adjoint of correlate in its input (conv3d's backward-data and
 //               conv_transpose3d's forward). Polyphase: for dx index i = s*j + e on an axis, only taps
 //               t = (e+p) mod s + s*m contribute, reading dy[j + (e+p) div s - m], so every phase is a
-//               stride-1 correlation of zero-padded dy with a sub-kernel. D and H phases pick the tap list
-//               per dx row; for s = 2 both W phases of a vector of j are computed in one tile and
-//               interleaved on the store, so dx is again written in place.
+//               stride-1 correlation of zero-padded dy with a sub-kernel. The D and H phases of a dx row
+//               pick its tap list (all four classes run inside one tile, sharing its dy rows); for s = 2
+//               both W phases of a vector of j are computed in one tile, each dy vector loaded once for
+//               the taps of both, and interleaved on the store (zip), so dx is again written in place.
 //   weight_grad dw += sum over output positions of dy (x) x, an outer product per position: dy is
 //               transposed to channels-last (N,Do,Ho,Wo,Co rounded up to whole vectors), a vector holds
 //               kLanes output channels, and a tile of CIB input channels x KW W-taps x CV vectors stays in
-//               registers over a group of output rows. Threads take contiguous ranges of rows and add into
-//               their own partial buffer; the partials are summed in chunk order (deterministic for a
-//               fixed thread count).
+//               registers over a group of output rows, broadcasting single floats of the zero-padded x.
+//               Threads take contiguous ranges of rows and add into their own partial buffer; the partials
+//               are summed in chunk order (deterministic for a fixed thread count). Pointwise convs with
+//               few output channels use dot products over positions instead.
 //
 // conv3d backward-data and conv_transpose3d forward use `transposed`; conv_transpose3d backward-data uses
 // `correlate`; both ops' weight gradients use `weight_grad` with the roles of x and dy swapped.
 // Scratch (padded copies, transposes, partials) are Tensor<float>s, so the caching allocator reuses them
-// across steps. Strides other than 1 and 2 fall back to the reference kernels.
+// across steps. `transposed` and `weight_grad` handle strides 1 and 2; larger strides use the reference.
 #pragma once
 #include <algorithm>
 #include <cstring>
@@ -146,8 +149,8 @@ struct Slot {
   int n0, n1;
 };
 
-// What is the same for every tile of one call. Taps are (input offset, weight offset) pairs, one list per
-// W phase; the weights of one reduction channel sit at w + c*wstride, kCB consecutive floats per tap.
+// What is the same for every tile of one class of slots: the taps, as offsets from a slot's input pointer and
+// into the packed weights of one reduction channel (at w + c*wstride, kCB consecutive floats per tap).
 struct TileArgs {
   index_t Cred = 0;        // reduction channels
   index_t in_cstride = 0;  // between reduction channels in the padded input
