@@ -218,11 +218,18 @@ inline KernelMap build_submanifold_map(const std::int32_t* coords, index_t n, co
   pl.K = K;
   pl.n_dst = pl.n_src = n;
   if (keys) {
-    std::vector<cvector<std::int32_t>> lists(static_cast<std::size_t>(K));  // (dst, src) interleaved
+    // Per offset, room for n pairs (an offset pairs each output row at most once), (dst, src) interleaved.
+    std::vector<cvector<std::int32_t>> lists(static_cast<std::size_t>(K));
+    std::vector<index_t> cnt(static_cast<std::size_t>(K), 0);
     parallel_for(0, index_t(ks) * ks, 1, [&](index_t p0, index_t p1) {
       for (index_t pass = p0; pass < p1; ++pass) {
         const index_t dx = pass / ks - pad, dy = pass % ks - pad, kbase = pass * ks;
-        for (index_t dz = 0; dz < ks; ++dz) lists[std::size_t(kbase + dz)].reserve(std::size_t(n));
+        std::int32_t* out[16];
+        index_t* c = cnt.data() + kbase;
+        for (index_t dz = 0; dz < ks; ++dz) {
+          lists[std::size_t(kbase + dz)].resize(std::size_t(2 * n));
+          out[dz] = lists[std::size_t(kbase + dz)].data();
+        }
         index_t cur = 0;
         for (index_t o = 0; o < n; ++o) {
           const std::int32_t* p = coords + 4 * o;
@@ -232,21 +239,22 @@ inline KernelMap build_submanifold_map(const std::int32_t* coords, index_t n, co
           const std::int64_t lo = base + std::max<index_t>(0, z - pad), hi = base + std::min<index_t>(g.W - 1, z + pad);
           while (cur < n && keys[cur] < lo) ++cur;
           for (index_t r = cur; r < n && keys[r] <= hi; ++r) {
-            auto& l = lists[std::size_t(kbase + (keys[r] - base) - z + pad)];
-            l.push_back(std::int32_t(o));
-            l.push_back(std::int32_t(r));
+            const index_t dz = index_t(keys[r] - base) - z + pad;
+            std::int32_t* q = out[dz] + 2 * c[dz]++;
+            q[0] = std::int32_t(o);
+            q[1] = std::int32_t(r);
           }
         }
       }
     });
     pl.off.assign(std::size_t(K + 1), 0);
-    for (index_t k = 0; k < K; ++k) pl.off[k + 1] = pl.off[k] + index_t(lists[std::size_t(k)].size() / 2);
+    for (index_t k = 0; k < K; ++k) pl.off[k + 1] = pl.off[k] + cnt[std::size_t(k)];
     pl.dst.resize(std::size_t(pl.pairs()));
     pl.src.resize(std::size_t(pl.pairs()));
     parallel_for(0, K, 1, [&](index_t k0, index_t k1) {
       for (index_t k = k0; k < k1; ++k) {
         const auto& l = lists[std::size_t(k)];
-        for (std::size_t j = 0, q = std::size_t(pl.off[k]); j < l.size(); j += 2, ++q) {
+        for (std::size_t j = 0, q = std::size_t(pl.off[k]); j < std::size_t(2 * cnt[std::size_t(k)]); j += 2, ++q) {
           pl.dst[q] = l[j];
           pl.src[q] = l[j + 1];
         }

@@ -47,16 +47,50 @@ inline index_t round_up(index_t n, index_t m) { return (n + m - 1) / m * m; }
 
 // A (K, Cs, ld), zero-padded: forward (Cs = Ci): A[k][ci][co] = w(k, ci, co); transposed (Cs = Co):
 // A[k][co][ci] = w(k, ci, co).
-inline void pack_weight(float* A, index_t ld, const float* w, const SparseConvShape& s, bool transpose) {
-  const index_t Cs = transpose ? s.Co : s.Ci;
-  std::memset(A, 0, sizeof(float) * std::size_t(s.K * Cs * ld));
-  for (index_t k = 0; k < s.K; ++k)
-    for (index_t ci = 0; ci < s.Ci; ++ci)
-      for (index_t co = 0; co < s.Co; ++co) {
-        const float v = w[s.w_index(k, ci, co)];
-        if (transpose) A[(k * Cs + co) * ld + ci] = v;
-        else A[(k * Cs + ci) * ld + co] = v;
+// The stride between the K slabs (Cs, ld) of a packed weight: one vector more than Cs*ld, so that the
+// K lines a pack writes for one channel pair are not all in one L1 set (Cs*ld floats is often a
+// multiple of 4 KiB).
+inline index_t slab_stride(index_t Cs, index_t ld) { return Cs * ld + kLanes; }
+
+// Offset in w of the K taps of (source channel si, destination channel d).
+inline index_t w_row(const SparseConvShape& s, bool transpose, index_t si, index_t d) {
+  const index_t ci = transpose ? d : si, co = transpose ? si : d;
+  return s.weight_in_out ? (ci * s.Co + co) * s.K : (co * s.Ci + ci) * s.K;
+}
+
+// A (K slabs of (Cs, ld), slab stride `slab`), zero-padded: forward (Cs = Ci): A[k][ci][co] =
+// w(k, ci, co); transposed (Cs = Co): A[k][co][ci] = w(k, ci, co). A blocked transpose: for a block of
+// 16 destination channels and one source channel, the K taps of each weight row are read in order
+// (k is w's innermost axis) and one line of A is filled per slab, all in L1. (Walking A in order
+// instead reads every weight a cache line, for 128 channels a page, apart: at the hourglass's few
+// sites that cost more than the convolution.)
+inline void pack_weight(float* A, index_t ld, index_t slab, const float* w, const SparseConvShape& s, bool transpose) {
+  const index_t Cs = transpose ? s.Co : s.Ci, Cd = transpose ? s.Ci : s.Co;
+  if (ld != Cd) std::memset(A, 0, sizeof(float) * std::size_t(s.K * slab));
+  constexpr index_t kB = 16;
+  for (index_t d0 = 0; d0 < Cd; d0 += kB) {
+    const index_t d1 = std::min(Cd, d0 + kB);
+    for (index_t si = 0; si < Cs; ++si)
+      for (index_t d = d0; d < d1; ++d) {
+        const float* wr = w + w_row(s, transpose, si, d);
+        float* a = A + si * ld + d;
+        for (index_t k = 0; k < s.K; ++k) a[k * slab] = wr[k];
       }
+  }
+}
+
+// dw (+)= dA, dA packed as the forward A, with the same blocking as pack_weight.
+inline void unpack_weight_grad(float* dw, const float* dA, index_t ld, index_t slab, const SparseConvShape& s) {
+  constexpr index_t kB = 16;
+  for (index_t c0 = 0; c0 < s.Co; c0 += kB) {
+    const index_t c1 = std::min(s.Co, c0 + kB);
+    for (index_t ci = 0; ci < s.Ci; ++ci)
+      for (index_t co = c0; co < c1; ++co) {
+        float* d = dw + w_row(s, false, ci, co);
+        const float* a = dA + ci * ld + co;
+        for (index_t k = 0; k < s.K; ++k) d[k] += a[k * slab];
+      }
+  }
 }
 
 // R pairs: dst[drow[r]][0 .. NV vectors) += src[srow[r]][0 .. Cs) · Ak (Cs rows of lda floats, aligned).
@@ -166,7 +200,7 @@ inline void for_column_chunks(index_t Cd, const F& fn) {
 // overwrite: every destination row is first set to `init` (Cd floats, or zeros if null); otherwise the
 // kernel accumulates into dst.
 inline void sparse_apply_pairs(float* dst, index_t Cd, const float* src, index_t Cs, const float* A, index_t lda,
-                               const sparse::PairView& pl, const float* init, bool overwrite) {
+                               index_t slab, const sparse::PairView& pl, const float* init, bool overwrite) {
   using namespace sparse_detail;
   const index_t nb = pl.blocks(), K = pl.K(), n_dst = pl.n_dst();
   const bool any_work = Cs > 0 && Cd > 0;  // the tiles need Cs >= 1
@@ -183,7 +217,7 @@ inline void sparse_apply_pairs(float* dst, index_t Cd, const float* src, index_t
       for (index_t k = 0; k < K && any_work; ++k) {
         const index_t s = pl.block_begin(k, b), e = pl.block_end(k, b);
         if (s == e) continue;
-        const float* Ak = A + k * Cs * lda;
+        const float* Ak = A + k * slab;
         const std::int32_t* dr = pl.dst() + s;
         const std::int32_t* sr = pl.src() + s;
         for_column_chunks(Cd, [&](index_t c0, int nv, int tail) {
@@ -205,9 +239,10 @@ inline void sparse_conv3d_forward(float* y, const float* x, const float* w, cons
                                   const sparse::PairView& fwd, const SparseConvShape& s) {
   using namespace sparse_detail;
   const index_t ld = round_up(s.Co, kLanes);
-  Tensor<float> A({std::max<index_t>(1, s.K * s.Ci * ld)});
-  pack_weight(A.data(), ld, w, s, false);
-  sparse_apply_pairs(y, s.Co, x, s.Ci, A.data(), ld, fwd, b, true);
+  const index_t slab = slab_stride(s.Ci, ld);
+  Tensor<float> A({s.K * slab});
+  pack_weight(A.data(), ld, slab, w, s, false);
+  sparse_apply_pairs(y, s.Co, x, s.Ci, A.data(), ld, slab, fwd, b, true);
 }
 
 // dx (n_in, Ci) += over bwd: dy · A_kᵀ;  dw += over fwd: x[i]ᵀ dy[o];  db += sum dy. Null pointers skip.
@@ -217,13 +252,15 @@ inline void sparse_conv3d_backward(float* dx, float* dw, float* db, const float*
   using namespace sparse_detail;
   if (dx) {
     const index_t ld = round_up(s.Ci, kLanes);
-    Tensor<float> At({std::max<index_t>(1, s.K * s.Co * ld)});
-    pack_weight(At.data(), ld, w, s, true);
-    sparse_apply_pairs(dx, s.Ci, dy, s.Co, At.data(), ld, bwd, nullptr, false);
+    const index_t slab = slab_stride(s.Co, ld);
+    Tensor<float> At({s.K * slab});
+    pack_weight(At.data(), ld, slab, w, s, true);
+    sparse_apply_pairs(dx, s.Ci, dy, s.Co, At.data(), ld, slab, bwd, nullptr, false);
   }
   if (dw) {
     const index_t ld = round_up(s.Co, kLanes);
-    Tensor<float> dA = Tensor<float>::zeros({std::max<index_t>(1, s.K * s.Ci * ld)});
+    const index_t slab = slab_stride(s.Ci, ld);
+    Tensor<float> dA = Tensor<float>::zeros({s.K * slab});
     // Contiguous groups of offsets, about equal in pairs, one per thread.
     const double macs = double(fwd.pairs()) * double(s.Ci) * double(s.Co);
     const int T = macs < kParallelMinMacs || in_parallel() ? 1 : std::max(1, std::min<int>(num_threads(), int(s.K)));
@@ -246,7 +283,7 @@ inline void sparse_conv3d_backward(float* dx, float* dw, float* db, const float*
           if (n == 0) continue;
           const std::int32_t* orow = fwd.dst() + p0;
           const std::int32_t* irow = fwd.src() + p0;
-          float* dAk = dA.data() + k * s.Ci * ld;
+          float* dAk = dA.data() + k * slab;
           for_column_chunks(s.Co, [&](index_t c0, int nv, int tail) {
             switch (nv) {
               case 1: wgrad_range<1>(dAk + c0, ld, s.Ci, x, irow, dy + c0, s.Co, orow, n, tail); break;
@@ -258,11 +295,7 @@ inline void sparse_conv3d_backward(float* dx, float* dw, float* db, const float*
           });
         }
     });
-    for (index_t k = 0; k < s.K; ++k)
-      for (index_t ci = 0; ci < s.Ci; ++ci) {
-        const float* a = dA.data() + (k * s.Ci + ci) * ld;
-        for (index_t co = 0; co < s.Co; ++co) dw[s.w_index(k, ci, co)] += a[co];
-      }
+    unpack_weight_grad(dw, dA.data(), ld, slab, s);
   }
   if (db) {
     for (index_t o = 0; o < s.n_out; ++o) {
