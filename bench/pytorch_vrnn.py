@@ -2,7 +2,7 @@
 """PyTorch's time for one stage-2 training step of the dynamics module (spec 5) and for one keyframe segment
 of interpolation (spec 7), on the vrnn_* cases of bench/cases.json, beside marionette's bench/bench_vrnn.cpp.
 
-    /usr/bin/python3 bench/pytorch_vrnn.py [--threads 2] [--out torch_vrnn.json] [--mode both]
+    /usr/bin/python3 bench/pytorch_vrnn.py [--threads 2] [--out torch_vrnn.json] [--mode both] [--only SUBSTR]
 
 The script re-executes itself once with jemalloc and OpenBLAS preloaded and MALLOC_CONF set (as bench/run.sh
 does for bench/pytorch_baseline.py) unless they are already there, sets torch.set_num_threads, prints which
@@ -182,6 +182,7 @@ def main():
     ap.add_argument("--mode", choices=["code", "select", "both"], default="both",
                     help="best-of-S as the authors' code or as marionette (default both; --out gets 'select')")
     ap.add_argument("--out", default="", help="JSON to write (pytorch_baseline.py's format)")
+    ap.add_argument("--only", default="", help="only cases whose name contains this substring")
     ap.add_argument("--budget-ms", type=float, default=300.0)
     args = ap.parse_args()
 
@@ -193,7 +194,7 @@ def main():
     print(f"  BLAS:      {blas}")
     print(f"  allocator: {alloc}")
     with open(args.cases) as f:
-        cases = [c for c in json.load(f) if c["op"] in ("vrnn_step", "vrnn_interpolate")]
+        cases = [c for c in json.load(f) if c["op"] in ("vrnn_step", "vrnn_interpolate") and args.only in c["name"]]
     modes = ["code", "select"] if args.mode == "both" else [args.mode]
     results = {}
     g = torch.Generator().manual_seed(1)
