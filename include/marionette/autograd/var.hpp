@@ -9,6 +9,7 @@
 #include <functional>
 #include <memory>
 #include <string>
+#include <type_traits>
 #include <vector>
 
 #include "../core/tensor.hpp"
@@ -125,6 +126,30 @@ Var<T> make_result(Tensor<T> out, const char* op, std::initializer_list<Var<T>> 
   n->backward_fn = std::forward<F>(backward);
   return r;
 }
+
+namespace detail {
+// For fused kernels that can either accumulate into a gradient or, when nothing has flowed into v yet,
+// write it without reading: `fresh` is set and the buffer is left uninitialised, which saves the zero
+// fill and a read of the whole buffer (the memory-bound ops use it).
+template <class T>
+T* grad_for_overwrite(const Var<T>& v, bool& fresh) {
+  Node<T>* n = v.node();
+  fresh = !n->grad.defined();
+  if (fresh) n->grad = Tensor<T>(n->value.shape());
+  return n->grad.data();
+}
+
+// Fast kernels are float-only; double (and any type under MARIONETTE_FORCE_REFERENCE) uses the
+// reference kernels.
+template <class T>
+constexpr bool use_fast_kernels() {
+#ifdef MARIONETTE_FORCE_REFERENCE
+  return false;
+#else
+  return std::is_same_v<T, float>;
+#endif
+}
+}  // namespace detail
 
 // Inside a backward closure: true if gradient must flow to v.
 template <class T>

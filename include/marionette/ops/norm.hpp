@@ -17,31 +17,6 @@
 
 namespace marionette {
 
-namespace detail {
-// Shared by ops/norm.hpp, ops/upsample.hpp and ops/gru.hpp (defined once, whichever comes first).
-#ifndef MARIONETTE_DETAIL_FUSED_OP_HELPERS
-#define MARIONETTE_DETAIL_FUSED_OP_HELPERS
-// The gradient buffer of v for a kernel that can either accumulate into it or, when nothing has flowed
-// into v yet, write it without reading: `fresh` is set and the buffer is left uninitialised, which saves
-// the zero fill and a read of the whole buffer (these ops are memory bound).
-template <class T>
-T* grad_for_overwrite(const Var<T>& v, bool& fresh) {
-  Node<T>* n = v.node();
-  fresh = !n->grad.defined();
-  if (fresh) n->grad = Tensor<T>(n->value.shape());
-  return n->grad.data();
-}
-
-template <class T>
-constexpr bool use_fast_kernels() {
-#ifdef MARIONETTE_FORCE_REFERENCE
-  return false;
-#else
-  return std::is_same_v<T, float>;
-#endif
-}
-#endif  // MARIONETTE_DETAIL_FUSED_OP_HELPERS
-}  // namespace detail
 
 template <class T>
 Var<T> group_norm(const Var<T>& x, int groups, const Var<T>& gamma, const Var<T>& beta, T eps = T(1e-5)) {
