@@ -273,7 +273,7 @@ int main(int argc, char** argv) {
       TrainArgs t;
       t.data = {s.out};
       t.preset = body == Body::Robot ? "panda" : body == Body::Hand ? "hanco" : body == Body::Quadruped ? "animals" : "aist";
-      t.opt.steps = dsteps > 0 ? dsteps : 1500;
+      t.opt.steps = dsteps > 0 ? dsteps : 600;  // ~5-10 min on 2 cores; see the README on quality
       t.out = dout + "/run";
       run_train(t);
       SkeletonArgs k;
