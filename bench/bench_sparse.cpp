@@ -6,10 +6,10 @@
 //   sparse_conv_transpose3d  k2 s2 from the downsampled sites back onto the sites of the `size` grid
 //   sparse_encoder           the whole f_feat(W) encoder, sparse (model/sparse_encoder.hpp), with our
 //                            dense encoder on the same voxels beside it (no PyTorch number)
-// Occupancy ("occupancy" in a case): "humanoid" = a frame of the synthetic humanoid walk, normalized
-// (spec 1.4) and voxelized (spec 1.5) at `size`; a number f = that humanoid shell dilated (6-neighbour
-// layers) until exactly a fraction f of the grid is active (the last layer is thinned at random), so the
-// structure stays surface-like (~15-25 active neighbours per site) rather than random scatter.
+// Occupancy ("occupancy" in a case): absent = a frame of the synthetic humanoid walk, normalized
+// (spec 1.4) and voxelized (spec 1.5) at `size` (1.25% of 64^3, 2.6% of 32^3); a number f = exactly a
+// fraction f of the grid: the humanoid shell dilated, or the body shrunk and then dilated, to f, so the
+// structure stays surface-like (13-25 active neighbours per site) rather than a random scatter.
 // batch > 1 takes consecutive frames of the walk.
 //
 // Timing as bench_conv3d.cpp: forward with the tape recording; forward + backward seeded with a fixed
@@ -43,23 +43,45 @@ namespace {
 
 constexpr int kPointsPerFrame = 40000;  // dense enough that the 64^3 surface has no holes
 
-// (B, 1, G, G, G) occupancy: B frames of the humanoid walk, each normalized on its own (a clip of one
-// frame, so the body fills the grid as a detector input does), dilated to `fraction` of the grid if > 0.
+// One frame normalized on its own (spec 1.4, body scale `scale`: 1 fills the grid along its longest
+// axis) and voxelized (spec 1.5) at G.
+Tensor<float> voxelize_frame(const Points& p, int G, double scale) {
+  Sequence one;
+  one.frames = {p};
+  return voxelize(ClipNormalization::fit(one, scale).to_normalized(one), G);
+}
+
+// (B, 1, G, G, G) occupancy: B frames of the humanoid walk, each normalized on its own (so the body
+// fills the grid as a detector input does). With fraction > 0 each frame gets exactly that fraction of
+// the grid: above the body's own occupancy by dilating its shell (6-neighbour layers, the last one
+// thinned at random), below it by shrinking the body (the largest scale whose voxels fit, then dilated
+// up to the fraction). Either way the sites stay a surface-like shell, not a random scatter.
 Tensor<float> humanoid_voxels(int G, index_t B, double fraction) {
   SynthClip clip = synthesize(Body::Humanoid, "walk", int(B), kPointsPerFrame, 1);
   const index_t G3 = index_t(G) * G * G;
   Tensor<float> v = Tensor<float>::zeros({B, 1, G, G, G});
   Rng rng(7);
+  auto count = [&](const Tensor<float>& f) {
+    index_t n = 0;
+    for (index_t i = 0; i < G3; ++i) n += f[i] != 0;
+    return n;
+  };
   for (index_t t = 0; t < B; ++t) {
-    Sequence one;
-    one.frames = {clip.seq.frames[std::size_t(t)]};
-    Tensor<float> f = voxelize(ClipNormalization::fit(one).to_normalized(one), G);
+    const Points& pts = clip.seq.frames[std::size_t(t)];
+    Tensor<float> f = voxelize_frame(pts, G, 1.0);
+    const index_t target = index_t(fraction * double(G3) + 0.5);
+    if (fraction > 0 && count(f) > target) {  // bisect the body scale
+      double lo = 0.05, hi = 1.0;
+      for (int it = 0; it < 20; ++it) {
+        const double mid = 0.5 * (lo + hi);
+        (count(voxelize_frame(pts, G, mid)) > target ? hi : lo) = mid;
+      }
+      f = voxelize_frame(pts, G, lo);
+    }
     float* d = v.data() + t * G3;
     std::copy(f.begin(), f.end(), d);
     if (fraction <= 0) continue;
-    const index_t target = index_t(fraction * double(G3) + 0.5);
-    index_t active = 0;
-    for (index_t i = 0; i < G3; ++i) active += d[i] != 0;
+    index_t active = count(f);
     while (active < target) {
       std::vector<index_t> layer;  // empty cells with an active 6-neighbour
       for (index_t x = 0; x < G; ++x)

@@ -21,7 +21,7 @@
 namespace marionette::sparse {
 
 namespace detail {
-constexpr index_t kSiteGrain = 2048;  // sites per chunk below which a gather/scatter runs on one thread
+constexpr index_t kSiteGrain = 8192;  // sites per chunk below which a gather/scatter runs on one thread
 
 inline void check_dense_grid(const char* op, const Shape& s, const Grid& g) {
   MARIONETTE_CHECK(s.rank() == 5 && s[0] == g.B && s[2] == g.D && s[3] == g.H && s[4] == g.W, op, ": dense shape ", s,

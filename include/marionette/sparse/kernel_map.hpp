@@ -149,6 +149,9 @@ struct KernelMap {
 
 namespace map_detail {
 
+// Map builds below this many candidate neighbours (sites x offsets) run on the calling thread.
+constexpr index_t kParallelMinProbes = index_t(1) << 16;
+
 inline double ms_since(std::chrono::steady_clock::time_point t0) {
   return std::chrono::duration<double, std::milli>(std::chrono::steady_clock::now() - t0).count();
 }
@@ -178,7 +181,8 @@ inline void join_chunks(PairList& pl, std::vector<ChunkPairs>& ch) {
   }
   pl.dst.resize(std::size_t(pl.pairs()));
   pl.src.resize(std::size_t(pl.pairs()));
-  parallel_for(0, index_t(ch.size()), 1, [&](index_t c0, index_t c1) {
+  parallel_for(0, index_t(ch.size()), pl.pairs() < map_detail::kParallelMinProbes ? index_t(ch.size()) : 1,
+               [&](index_t c0, index_t c1) {
     for (index_t c = c0; c < c1; ++c) {
       const ChunkPairs& cp = ch[std::size_t(c)];
       std::vector<index_t>& cc = cur[std::size_t(c)];
@@ -221,7 +225,8 @@ inline KernelMap build_submanifold_map(const std::int32_t* coords, index_t n, co
     // Per offset, room for n pairs (an offset pairs each output row at most once), (dst, src) interleaved.
     std::vector<cvector<std::int32_t>> lists(static_cast<std::size_t>(K));
     std::vector<index_t> cnt(static_cast<std::size_t>(K), 0);
-    parallel_for(0, index_t(ks) * ks, 1, [&](index_t p0, index_t p1) {
+    const index_t passes = index_t(ks) * ks;
+    parallel_for(0, passes, n * K < map_detail::kParallelMinProbes ? passes : 1, [&](index_t p0, index_t p1) {
       for (index_t pass = p0; pass < p1; ++pass) {
         const index_t dx = pass / ks - pad, dy = pass % ks - pad, kbase = pass * ks;
         std::int32_t* out[16];
@@ -251,7 +256,7 @@ inline KernelMap build_submanifold_map(const std::int32_t* coords, index_t n, co
     for (index_t k = 0; k < K; ++k) pl.off[k + 1] = pl.off[k] + cnt[std::size_t(k)];
     pl.dst.resize(std::size_t(pl.pairs()));
     pl.src.resize(std::size_t(pl.pairs()));
-    parallel_for(0, K, 1, [&](index_t k0, index_t k1) {
+    parallel_for(0, K, pl.pairs() < map_detail::kParallelMinProbes ? K : 1, [&](index_t k0, index_t k1) {
       for (index_t k = k0; k < k1; ++k) {
         const auto& l = lists[std::size_t(k)];
         for (std::size_t j = 0, q = std::size_t(pl.off[k]); j < std::size_t(2 * cnt[std::size_t(k)]); j += 2, ++q) {
@@ -264,7 +269,7 @@ inline KernelMap build_submanifold_map(const std::int32_t* coords, index_t n, co
     m.build_ms = map_detail::ms_since(t0);
     return m;
   }
-  constexpr index_t kGrain = 256;
+  const index_t kGrain = std::max<index_t>(256, map_detail::kParallelMinProbes / K);
   std::vector<map_detail::ChunkPairs> ch(std::size_t(std::max(1, parallel_chunks(n, kGrain))));
   for (auto& c : ch) c.count.assign(std::size_t(K), 0);
   parallel_for_chunks(0, n, kGrain, [&](index_t b, index_t e, int ci) {
@@ -315,7 +320,7 @@ inline KernelMap build_stride2_map(const std::int32_t* fine, index_t n_fine, ind
   // One pass over the fine rows finds every pair: per fine row its coarse row (or -1) and parity.
   cvector<std::int32_t> parent(static_cast<std::size_t>(n_fine));
   cvector<std::uint8_t> parity(static_cast<std::size_t>(n_fine));
-  parallel_for(0, n_fine, 4096, [&](index_t b, index_t e) {
+  parallel_for(0, n_fine, 16384, [&](index_t b, index_t e) {
     for (index_t i = b; i < e; ++i) {
       const std::int32_t* p = fine + 4 * i;
       parent[std::size_t(i)] = coarse_hash.find(coarse_grid.key(p[0], p[1] >> 1, p[2] >> 1, p[3] >> 1));
@@ -346,7 +351,7 @@ inline KernelMap build_stride2_map(const std::int32_t* fine, index_t n_fine, ind
   m.out_sorted.off = m.in_sorted.off;
   m.out_sorted.dst.resize(m.in_sorted.dst.size());
   m.out_sorted.src.resize(m.in_sorted.src.size());
-  parallel_for(0, K, 1, [&](index_t k0, index_t k1) {
+  parallel_for(0, K, n_fine < 16384 ? K : 1, [&](index_t k0, index_t k1) {
     cvector<std::int32_t> slot(static_cast<std::size_t>(n_coarse));
     for (index_t k = k0; k < k1; ++k) {
       std::fill(slot.begin(), slot.end(), -1);

@@ -40,8 +40,10 @@ using namespace simd;
 // Accumulator registers per tile (AVX-512 has 32 vector registers, AVX2 16) and the widest tile in vectors.
 constexpr int kAccRegs = kLanes == 8 ? 12 : 24;
 constexpr int kMaxNV = kLanes == 8 ? 2 : 4;
-// Below this many multiply-adds a kernel runs on the calling thread (a fork/join costs ~5 us here).
-constexpr double kParallelMinMacs = 256.0 * 1024;
+// Below this many multiply-adds (~10 us on one core) a kernel runs on the calling thread: a fork/join
+// costs ~5 us on an idle machine and a scheduler slice (~10 ms) when other jobs hold the cores, and
+// the hourglass has dozens of layers with only a few hundred sites.
+constexpr double kParallelMinMacs = 1024.0 * 1024;
 
 inline index_t round_up(index_t n, index_t m) { return (n + m - 1) / m * m; }
 
