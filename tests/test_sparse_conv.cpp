@@ -331,24 +331,41 @@ TEST_CASE("sparse: float convs against the dense float conv at realistic sizes")
         stol::kDenseEquivFloat);
 }
 
-TEST_CASE("sparse: results do not depend on the thread count") {
-  const Grid g{2, 16, 16, 16};
-  auto cs = CoordSet::make(make_sites(g, {"r", 0.2}, 71), g);
-  auto run = [&](int threads) {
-    const int prev = num_threads();
-    set_num_threads(threads);
-    cs->clear_cache();
+TEST_CASE("sparse: the parallel paths give the same bits on 1 and 2 threads, and the reference's values") {
+  // Big enough that the map builders (sorted: merge join; shuffled: hashing), the stride-2 map, the
+  // pair kernels and the weight gradient all split across threads.
+  const Grid g{2, 32, 32, 32};
+  for (bool sorted : {true, false}) {
+    INFO("sorted " << sorted);
+    auto cs = sorted ? sorted_set(g, {"r", 0.3}, 71) : CoordSet::make(make_sites(g, {"r", 0.3}, 71), g);
+    REQUIRE(cs->size() > 16384);
+    auto run = [&](int threads) {
+      const int prev = num_threads();
+      set_num_threads(threads);
+      cs->clear_cache();
+      auto x = rand_sparse<float>(cs, 32, 72);
+      auto w = rand_param<float>({32, 32, 3, 3, 3}, 73);
+      auto wd = rand_param<float>({32, 32, 2, 2, 2}, 74);
+      auto wt = rand_param<float>({32, 16, 2, 2, 2}, 75);
+      auto h = sparse::submanifold_conv3d(x, w);
+      auto y = sparse::conv_transpose3d(sparse::downsample_conv3d(h, wd), wt, Var<float>(), cs);
+      Rng rng(76);
+      y.feats.backward(Tensor<float>::uniform(y.feats.shape(), rng, -1, 1));
+      set_num_threads(prev);
+      return std::vector<Tensor<float>>{h.feats.value(), y.feats.value(), x.feats.grad(), w.grad(), wd.grad(), wt.grad()};
+    };
+    auto a = run(1), b = run(2);
+    for (std::size_t i = 0; i < a.size(); ++i) CHECK(max_abs_diff(a[i], b[i]) == 0);
+    // ... and the submanifold forward agrees with the reference kernel.
     auto x = rand_sparse<float>(cs, 32, 72);
     auto w = rand_param<float>({32, 32, 3, 3, 3}, 73);
-    auto wd = rand_param<float>({32, 32, 2, 2, 2}, 74);
-    auto y = sparse::downsample_conv3d(sparse::submanifold_conv3d(x, w), wd);
-    Rng rng(75);
-    y.feats.backward(Tensor<float>::uniform(y.feats.shape(), rng, -1, 1));
-    set_num_threads(prev);
-    return std::vector<Tensor<float>>{y.feats.value(), x.feats.grad(), w.grad(), wd.grad()};
-  };
-  auto a = run(1), b = run(2);
-  for (std::size_t i = 0; i < a.size(); ++i) CHECK(max_abs_diff(a[i], b[i]) == 0);
+    kernels::ref::SparseConvShape s;
+    s.n_in = s.n_out = cs->size(), s.Ci = s.Co = 32, s.K = 27;
+    Tensor<float> ref({cs->size(), 32});
+    kernels::ref::sparse_conv3d_forward<float>(ref.data(), x.feats.value().data(), w.value().data(), nullptr,
+                                               cs->kernel_map(3, 1)->forward_view(), s);
+    CHECK(rel_diff(a[0], ref) <= tol::kFastVsRefFloat);
+  }
 }
 
 TEST_CASE("sparse: fast group norm matches the reference, with batches of different sizes and an empty one") {
