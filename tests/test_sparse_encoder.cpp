@@ -180,3 +180,37 @@ TEST_CASE("sparse encoder: the detector on a voxelized humanoid, forward and bac
       CHECK(g > 0);
     }
 }
+
+TEST_CASE("sparse encoder: ConfiguredEncoder picks the encoder from the config, with DenseEncoder's names") {
+  DetectorConfig c = tiny_config();
+  Var<float> vox(ball_voxels<float>(1, c.grid, 41, 6, 1.f));
+  for (const std::string kind : {"dense", "sparse"}) {
+    INFO(kind);
+    c.encoder = kind;
+    Rng r1(42), r2(42);
+    ConfiguredEncoder<float> any(r1, c, c.width);
+    CHECK(any.is_sparse() == (kind == "sparse"));
+    Tensor<float> ref;
+    std::vector<std::string> names;
+    if (kind == "dense") {
+      DenseEncoder<float> e(r2, c, c.width);
+      ref = e(vox).value();
+      for (auto& [n, p] : e.named_parameters()) names.push_back(n);
+    } else {
+      SparseEncoder<float> e(r2, c, c.width);
+      ref = e(vox).value();
+      for (auto& [n, p] : e.named_parameters()) names.push_back(n);
+    }
+    CHECK(max_abs_diff(any(vox).value(), ref) == 0);
+    auto np = any.named_parameters();
+    REQUIRE(np.size() == names.size());
+    for (std::size_t i = 0; i < np.size(); ++i) CHECK(np[i].first == names[i]);
+  }
+  c.encoder = "sparse";
+  Rng rng(43);
+  KeypointDetector<float, ConfiguredEncoder<float>> det(rng, c);
+  Var<float> clip(ball_voxels<float>(2, c.grid, 44, 6, 1.f).reshape(std::vector<index_t>{1, 2, 1, c.grid, c.grid, c.grid}));
+  CHECK(det.forward(clip, false).keypoints.shape() == Shape{1, 2, 3, 4});
+  c.encoder = "nope";
+  CHECK(error_message([&] { ConfiguredEncoder<float> e(rng, c, c.width); }).find("dense or sparse") != std::string::npos);
+}

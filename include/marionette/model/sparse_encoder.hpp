@@ -23,10 +23,15 @@
 // into the empty interior of the body at G/4 (joints lie inside it), and at G/4 the dense cost is
 // moderate; SparseTail::Sparse removes it where speed matters more (docs/SPARSE.md has both timings).
 //
+// ConfiguredEncoder<T> (at the end) picks DenseEncoder or SparseEncoder from DetectorConfig::encoder at
+// run time.
+//
 // The member modules are the dense blocks themselves (Basic, Pool, Res, Hourglass of vox_blocks.hpp,
 // built in the same order from the same Rng), so a SparseEncoder and a DenseEncoder made from one seed
 // have identical parameters, with identical names: a checkpoint of either loads into the other.
 #pragma once
+#include <memory>
+
 #include "../ops/sparse.hpp"
 #include "../ops/sparse_conv3d.hpp"
 #include "../ops/sparse_norm.hpp"
@@ -143,6 +148,30 @@ class SparseEncoder : public nn::Module<T> {
 
  private:
   int grid_;
+};
+
+// The encoder that DetectorConfig::encoder names ("dense" or "sparse"), chosen at run time, for code
+// that picks it from a config file: KeypointDetector<T, ConfiguredEncoder<T>>. The chosen encoder's
+// blocks are registered as this module's own children, so the parameter names are DenseEncoder's
+// ("enc.b1.conv.weight", ...) either way, and checkpoints of the two kinds load into each other.
+template <class T>
+class ConfiguredEncoder : public nn::Module<T> {
+ public:
+  ConfiguredEncoder(Rng& rng, const DetectorConfig& c, index_t W)
+      : nn::Module<T>(c.encoder == "sparse" ? "SparseEncoder" : "DenseEncoder") {
+    MARIONETTE_CHECK(c.encoder == "dense" || c.encoder == "sparse", "ConfiguredEncoder: encoder must be dense or sparse, got '",
+                     c.encoder, "'");
+    if (c.encoder == "sparse") sparse_ = std::make_unique<SparseEncoder<T>>(rng, c, W);
+    else dense_ = std::make_unique<DenseEncoder<T>>(rng, c, W);
+    const nn::Module<T>& impl = sparse_ ? static_cast<const nn::Module<T>&>(*sparse_) : *dense_;
+    for (const auto& [name, child] : impl.children()) this->register_module(name, *child);
+  }
+  Var<T> operator()(const Var<T>& vox) const { return sparse_ ? (*sparse_)(vox) : (*dense_)(vox); }
+  bool is_sparse() const { return sparse_ != nullptr; }
+
+ private:
+  std::unique_ptr<DenseEncoder<T>> dense_;
+  std::unique_ptr<SparseEncoder<T>> sparse_;
 };
 
 }  // namespace marionette::model
