@@ -156,6 +156,27 @@ TEST_CASE("conv_transpose3d fast float kernels match the reference") {
   for (const Case& c : cases) fast_vs_reference(c, true);
 }
 
+TEST_CASE("conv3d and conv_transpose3d give the same results on one and two threads") {
+  // Shapes big enough that every parallel loop of the fast kernels splits (small ones run serially).
+  const int prev = num_threads();
+  for (int s : {1, 2}) {
+    for (bool transposed : {false, true}) {
+      INFO("stride " << s << (transposed ? " transposed" : " conv"));
+      std::vector<Tensor<float>> res[2];
+      for (int t = 0; t < 2; ++t) {
+        set_num_threads(t + 1);
+        Var<float> x = rand_fvar({2, 16, 8, 8, 32}, 21), w = rand_fvar({16, 16, 3, 3, 3}, 22), b = rand_fvar({16}, 23);
+        Var<float> y = transposed ? conv_transpose3d(x, w, b, {s, 1, s - 1}) : conv3d(x, w, b, {s, 1});
+        Rng rng(5);
+        y.backward(Tensor<float>::uniform(y.shape(), rng, -1, 1));
+        res[t] = {y.value(), x.grad(), w.grad(), b.grad()};
+      }
+      for (std::size_t i = 0; i < res[0].size(); ++i) CHECK(rel_max_diff(res[1][i], res[0][i]) <= tol::kFastVsRefFloat);
+    }
+  }
+  set_num_threads(prev);
+}
+
 TEST_CASE("conv3d backward computes only the gradients that are needed") {
   Var<float> x = rand_fvar({1, 3, 4, 4, 4}, 1), w = rand_fvar({2, 3, 3, 3, 3}, 2), b = rand_fvar({2}, 3);
   x.set_requires_grad(false);

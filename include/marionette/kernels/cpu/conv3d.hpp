@@ -55,6 +55,12 @@ constexpr index_t kSlack = 4 * 64;             // floats after every padded buff
 
 inline index_t ceil_div(index_t a, index_t b) { return (a + b - 1) / b; }
 
+// parallel_for grain for items of `per_item` units of work each (a unit ~ one vector FMA or a few floats
+// moved): a chunk gets at least kParallelWork units (some 10 us), below which fork and join cost more than
+// the second thread saves (the hourglass layers at 2^3..8^3 are all small).
+constexpr index_t kParallelWork = index_t(1) << 16;
+inline index_t grain_for(index_t per_item) { return std::max<index_t>(1, kParallelWork / std::max<index_t>(1, per_item)); }
+
 // ---- zero-padded, W-phase-split copies ----------------------------------------------------------------
 // A (NC, D, H, W) tensor as (NC, Dp, Hp, s, Wq): element (dp, hp, q, j) is src[dp - ld][hp - lh][s*j + q - lw]
 // or 0 outside the source. Row pitch s*Wq, so phase q of a row starts at q*Wq.
@@ -100,7 +106,7 @@ inline Tensor<float> pad_split(const float* src, index_t NC, index_t D, index_t 
   Tensor<float> buf(Shape{NC * P.chan() + kSlack});
   float* dst = buf.data();
   const index_t row = P.row();
-  parallel_for(0, NC * P.Dp, 4, [&](index_t b, index_t e) {
+  parallel_for(0, NC * P.Dp, grain_for(P.plane() / 4), [&](index_t b, index_t e) {
     for (index_t cd = b; cd < e; ++cd) {
       const index_t c = cd / P.Dp, dp = cd % P.Dp, d = dp - ld;
       float* dpl = dst + c * P.chan() + dp * P.plane();
@@ -321,7 +327,9 @@ void run_tiles(const TileArgs* cls, int ncls, index_t nslots, const SlotOf& slot
   constexpr int kMaxClasses = 4;
   const index_t ntiles = ceil_div(nslots, R), nblk = ceil_div(nout, kCB), Cred = cls[0].Cred;
   const index_t wstride = cls[0].wstride, out_cstride = cls[0].out_cstride;
-  parallel_for(0, ntiles, 1, [&](index_t tb, index_t te) {
+  index_t taps = 0;
+  for (int c = 0; c < ncls; ++c) taps += cls[c].ntaps + cls[c].ngroups + cls[c].nrows * 2;
+  parallel_for(0, ntiles, grain_for(nblk * Cred * taps * kCB * R / ncls), [&](index_t tb, index_t te) {
     Slot sl[kMaxClasses][R], sc[R];
     int nsl[kMaxClasses];
     for (index_t tile = tb; tile < te; ++tile) {
@@ -351,7 +359,7 @@ inline Tensor<float> pack_blocks(const float* w, index_t Co, index_t Ci, index_t
   const index_t C = blocked == 0 ? Co : Ci, O = blocked == 0 ? Ci : Co, nb = ceil_div(C, kCB);
   Tensor<float> p(Shape{nb * O * taps * kCB});
   float* d = p.data();
-  parallel_for(0, nb * O, 64, [&](index_t b, index_t e) {
+  parallel_for(0, nb * O, grain_for(taps * kCB), [&](index_t b, index_t e) {
     for (index_t i = b; i < e; ++i) {
       const index_t blk = i / O, o = i % O;
       float* di = d + i * taps * kCB;
@@ -587,7 +595,7 @@ inline Tensor<float> channels_last(const float* src, index_t N, index_t C, index
   float* dst = t.data();
   constexpr index_t kSpan = 4 * kLanes;  // positions per task: 4 consecutive vectors of every channel row
   const index_t nblk = ceil_div(vol, kSpan);
-  parallel_for(0, N * nblk, 4, [&](index_t b, index_t e) {
+  parallel_for(0, N * nblk, grain_for(kSpan * Cp / 4), [&](index_t b, index_t e) {
     for (index_t i = b; i < e; ++i) {
       const index_t n = i / nblk, pb = i % nblk * kSpan, pe = std::min(vol, pb + kSpan);
       for (index_t c0 = 0; c0 < Cp; c0 += kLanes)
@@ -688,9 +696,10 @@ WgradFn wgrad_pick(int cv, int kw) {
 inline void weight_grad_pointwise(float* dw, const float* dy, const float* x, const Conv3dShape& g) {
   const index_t Ci = g.Ci, Co = g.Co, vol = g.D * g.H * g.W;
   constexpr int kCoB = 2, kCiB = kAccBudget / 2 / kCoB;  // accumulators: kCoB x kCiB
-  const int nchunks = parallel_chunks(vol, 4096);
+  const index_t grain = std::max<index_t>(4096, grain_for(g.N * Co * Ci / kLanes));
+  const int nchunks = parallel_chunks(vol, grain);
   std::vector<double> parts(std::size_t(nchunks) * Co * Ci, 0.0);
-  parallel_for_chunks(0, vol, 4096, [&](index_t pb, index_t pe, int chunk) {
+  parallel_for_chunks(0, vol, grain, [&](index_t pb, index_t pe, int chunk) {
     double* part = parts.data() + std::size_t(chunk) * Co * Ci;
     for (index_t n = 0; n < g.N; ++n)
       for (index_t co0 = 0; co0 < Co; co0 += kCoB)
@@ -753,11 +762,12 @@ inline void weight_grad(float* dw, const float* dy, const float* x, const Conv3d
   for (index_t kw0 = 0; kw0 < k; kw0 += (k <= 5 ? k : 4)) kw_groups.push_back({kw0, int(std::min<index_t>(k <= 5 ? k : 4, k - kw0))});
 
   const index_t nrows = g.N * g.Do * g.Ho, psize = k * k * Ci * k * Cp;
-  const int nchunks = parallel_chunks(nrows, 1);
+  const index_t grain = grain_for(g.Wo * k * k * k * Ci * nv);
+  const int nchunks = parallel_chunks(nrows, grain);
   Tensor<float> parts = Tensor<float>::zeros(Shape{index_t(nchunks) * psize});
   const index_t group = std::max<index_t>(1, 256 / std::max<index_t>(1, g.Wo));  // rows per pass over the taps
   const float* dyd = dyt.data();
-  parallel_for_chunks(0, nrows, 1, [&](index_t rb, index_t re, int chunk) {
+  parallel_for_chunks(0, nrows, grain, [&](index_t rb, index_t re, int chunk) {
     float* part = parts.data() + chunk * psize;
     std::vector<const float*> xrow0(group), dyrow(group);
     for (index_t r0 = rb; r0 < re; r0 += group) {
@@ -780,7 +790,7 @@ inline void weight_grad(float* dw, const float* dy, const float* x, const Conv3d
   });
   // dw[co][ci][kd][kh][kw] += sum over chunks, in chunk order.
   const float* pd = parts.data();
-  parallel_for(0, k * k * Ci, 8, [&](index_t b, index_t e) {
+  parallel_for(0, k * k * Ci, grain_for(k * Co * nchunks), [&](index_t b, index_t e) {
     for (index_t i = b; i < e; ++i) {
       const index_t kd = i / (k * Ci), kh = i / Ci % k, ci = i % Ci;
       for (index_t kw = 0; kw < k; ++kw) {
@@ -797,7 +807,7 @@ inline void weight_grad(float* dw, const float* dy, const float* x, const Conv3d
 
 // db (C) += sum over n and positions of dy (N, C, vol); one channel per task, a fixed order within it.
 inline void bias_grad(float* db, const float* dy, index_t N, index_t C, index_t vol) {
-  parallel_for(0, C, 1, [&](index_t b, index_t e) {
+  parallel_for(0, C, grain_for(N * vol / kLanes), [&](index_t b, index_t e) {
     for (index_t c = b; c < e; ++c) {
       double acc = 0;
       for (index_t n = 0; n < N; ++n) {
