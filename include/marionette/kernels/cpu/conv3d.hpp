@@ -788,18 +788,28 @@ inline void weight_grad(float* dw, const float* dy, const float* x, const Conv3d
         }
     }
   });
-  // dw[co][ci][kd][kh][kw] += sum over chunks, in chunk order.
+  // dw[co][u] += sum over chunks (in chunk order) of part[kd][kh][ci][kw][co], u = ci*k^3 + t: blocks of
+  // kLanes output channels x kLanes consecutive u, one vector of partials per u, transposed in registers so
+  // that every output channel gets a contiguous run of dw.
   const float* pd = parts.data();
-  parallel_for(0, k * k * Ci, grain_for(k * Co * nchunks), [&](index_t b, index_t e) {
+  const index_t taps = k * k * k, nu = Ci * taps, nub = ceil_div(nu, kLanes);
+  parallel_for(0, nv * nub, grain_for(kLanes * kLanes * nchunks), [&](index_t b, index_t e) {
     for (index_t i = b; i < e; ++i) {
-      const index_t kd = i / (k * Ci), kh = i / Ci % k, ci = i % Ci;
-      for (index_t kw = 0; kw < k; ++kw) {
-        const index_t t = (kd * k + kh) * k + kw;
-        for (index_t co = 0; co < Co; ++co) {
-          float acc = 0;
-          for (int c = 0; c < nchunks; ++c) acc += pd[c * psize + (i * k + kw) * Cp + co];
-          dw[(co * Ci + ci) * k * k * k + t] += acc;
-        }
+      const index_t co0 = i / nub * kLanes, u0 = i % nub * kLanes;
+      const int nuv = int(std::min<index_t>(kLanes, nu - u0)), ncv = int(std::min<index_t>(kLanes, Co - co0));
+      VecF r[kLanes];
+      for (int q = 0; q < kLanes; ++q) {
+        r[q] = zero();
+        if (q >= nuv) continue;
+        const index_t u = u0 + q, ci = u / taps, t = u % taps;
+        const index_t src = ((t / k) * Ci + ci) * k * Cp + (t % k) * Cp + co0;
+        for (int c = 0; c < nchunks; ++c) r[q] = add(r[q], load(pd + c * psize + src));
+      }
+      transpose_block(r);
+      for (int j = 0; j < ncv; ++j) {
+        float* d = dw + (co0 + j) * nu + u0;
+        if (nuv == kLanes) storeu(d, add(r[j], loadu(d)));
+        else store_partial(d, add(r[j], load_partial(d, nuv)), nuv);
       }
     }
   });
