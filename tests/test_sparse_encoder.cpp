@@ -152,6 +152,11 @@ TEST_CASE("sparse encoder: empty frames, soft occupancy, bad shapes") {
   double m = 0;
   for (index_t i = per; i < 2 * per; ++i) m = std::max(m, double(std::abs(z.value()[i])));
   CHECK(m == 0);
+  // A batch with no active site at all.
+  Var<float> none(Tensor<float>::zeros({2, 1, c.grid, c.grid, c.grid}), true);
+  Var<float> zn = f(none);
+  for (float a : zn.value()) CHECK(a == 0);
+  CHECK(e(none).shape() == Shape{2, c.width, 8, 8, 8});
   CHECK(error_message([&] { e(Var<float>(Tensor<float>::zeros({1, 1, 16, 16, 16}))); }).find("SparseEncoder") !=
         std::string::npos);
 }
