@@ -47,7 +47,7 @@ using namespace simd;
 
 // Register tile of `correlate`/`transposed`: kCB output channels x kR vectors (AVX2 has 16 registers,
 // AVX-512 32). 4 x 6 measured best on Zen 5 among 4x6, 6x4, 8x3, 3x8, 5x5; kCB = 4 also divides every
-// channel count of the model (24, 32, 48, 72, ...).
+// channel count of the model (24, 32, 48, 72, ...). Outputs with fewer than 4 channels use 1 x 2kR tiles.
 constexpr int kCB = 4;
 constexpr int kR = kLanes == 8 ? 3 : 6;
 constexpr int kAccBudget = kLanes == 8 ? 12 : 24;  // accumulators for the weight-gradient tile
@@ -156,11 +156,11 @@ struct Slot {
 };
 
 // What is the same for every tile of one class of slots: the taps, as offsets from a slot's input pointer and
-// into the packed weights of one reduction channel (at w + c*wstride, kCB consecutive floats per tap).
+// as tap indices into the packed weights of one reduction channel (CB consecutive floats per tap, where CB
+// is the tile's channel count).
 struct TileArgs {
   index_t Cred = 0;        // reduction channels
   index_t in_cstride = 0;  // between reduction channels in the padded input
-  index_t wstride = 0;     // between reduction channels in the packed weights
   index_t out_cstride = 0;
   // One W phase (NPH = 1): taps (ioff[t], woff[t]).
   const index_t* ioff = nullptr;
@@ -173,7 +173,7 @@ struct TileArgs {
   const index_t* gw = nullptr;
   int ngroups = 0;
   // Two W phases with a compile-time W program (WProg2): rows at input offset roff[i] whose W taps have
-  // their weights at rw[i] + kw*kCB.
+  // their weights at tap rw[i] + kw.
   const index_t* roff = nullptr;
   const index_t* rw = nullptr;
   int nrows = 0;
@@ -189,26 +189,26 @@ inline void put(float* o, VecF v, int n, bool accumulate) {
 }
 
 // acc[b][r] += w[t][b] * in_r[t] over the taps of one reduction channel.
-template <int R>
-inline void tap_loop(VecF (&acc)[kCB][R], const float* const (&in)[R], const float* wc, const index_t* io,
+template <int R, int CB>
+inline void tap_loop(VecF (&acc)[CB][R], const float* const (&in)[R], const float* wc, const index_t* io,
                      const index_t* wo, int nt) {
   for (int t = 0; t < nt; ++t) {
     const index_t off = io[t];
-    const float* wt = wc + wo[t];
+    const float* wt = wc + wo[t] * CB;
     VecF v[R];
     for (int r = 0; r < R; ++r) v[r] = loadu(in[r] + off);
-    for (int b = 0; b < kCB; ++b) {
+    for (int b = 0; b < CB; ++b) {
       const VecF wb = set1(wt[b]);
       for (int r = 0; r < R; ++r) acc[b][r] = fma(wb, v[r], acc[b][r]);
     }
   }
 }
 
-template <int R>
-inline void fma_taps(VecF (&acc)[kCB][R], const VecF (&v)[R], const float* wc, const index_t*& wo, int n) {
+template <int R, int CB>
+inline void fma_taps(VecF (&acc)[CB][R], const VecF (&v)[R], const float* wc, const index_t*& wo, int n) {
   for (int i = 0; i < n; ++i, ++wo) {
-    const float* wt = wc + *wo;
-    for (int b = 0; b < kCB; ++b) {
+    const float* wt = wc + *wo * CB;
+    for (int b = 0; b < CB; ++b) {
       const VecF wb = set1(wt[b]);
       for (int r = 0; r < R; ++r) acc[b][r] = fma(wb, v[r], acc[b][r]);
     }
@@ -216,15 +216,15 @@ inline void fma_taps(VecF (&acc)[kCB][R], const VecF (&v)[R], const float* wc, c
 }
 
 // The same for two W phases: each input vector is loaded once and feeds the taps of both phases that read it.
-template <int R>
-inline void group_loop(VecF (&acc)[2][kCB][R], const float* const (&in)[R], const float* wc, const TileArgs& a) {
+template <int R, int CB>
+inline void group_loop(VecF (&acc)[2][CB][R], const float* const (&in)[R], const float* wc, const TileArgs& a) {
   const index_t* wo = a.gw;
   for (int g = 0; g < a.ngroups; ++g) {
     const index_t off = a.goff[g];
     VecF v[R];
     for (int r = 0; r < R; ++r) v[r] = loadu(in[r] + off);
-    fma_taps<R>(acc[0], v, wc, wo, a.gn[2 * g]);
-    fma_taps<R>(acc[1], v, wc, wo, a.gn[2 * g + 1]);
+    fma_taps<R, CB>(acc[0], v, wc, wo, a.gn[2 * g]);
+    fma_taps<R, CB>(acc[1], v, wc, wo, a.gn[2 * g + 1]);
   }
 }
 
@@ -241,50 +241,51 @@ struct WProg2 {
   static constexpr int uhi = std::max(c(0), c(1));
 };
 
-template <class Prog, int U, int R>
-inline void wprog_step(VecF (&acc)[2][kCB][R], const float* const (&in)[R], index_t off, const float* wr) {
+template <class Prog, int U, int R, int CB>
+inline void wprog_step(VecF (&acc)[2][CB][R], const float* const (&in)[R], index_t off, const float* wr) {
   constexpr int t0 = Prog::tap(0, U), t1 = Prog::tap(1, U);
   if constexpr (t0 >= 0 || t1 >= 0) {
     VecF v[R];
     for (int r = 0; r < R; ++r) v[r] = loadu(in[r] + off + U);
-    for (int b = 0; b < kCB; ++b) {
+    for (int b = 0; b < CB; ++b) {
       if constexpr (t0 >= 0) {
-        const VecF wb = set1(wr[t0 * kCB + b]);
+        const VecF wb = set1(wr[t0 * CB + b]);
         for (int r = 0; r < R; ++r) acc[0][b][r] = fma(wb, v[r], acc[0][b][r]);
       }
       if constexpr (t1 >= 0) {
-        const VecF wb = set1(wr[t1 * kCB + b]);
+        const VecF wb = set1(wr[t1 * CB + b]);
         for (int r = 0; r < R; ++r) acc[1][b][r] = fma(wb, v[r], acc[1][b][r]);
       }
     }
   }
-  if constexpr (U < Prog::uhi) wprog_step<Prog, U + 1, R>(acc, in, off, wr);
+  if constexpr (U < Prog::uhi) wprog_step<Prog, U + 1, R, CB>(acc, in, off, wr);
 }
 
 // The taps of one reduction channel for both W phases, branch-free: rows from the list, W from Prog.
-template <class Prog, int R>
-inline void wprog_loop(VecF (&acc)[2][kCB][R], const float* const (&in)[R], const float* wc, const TileArgs& a) {
-  for (int i = 0; i < a.nrows; ++i) wprog_step<Prog, Prog::ulo, R>(acc, in, a.roff[i], wc + a.rw[i]);
+template <class Prog, int R, int CB>
+inline void wprog_loop(VecF (&acc)[2][CB][R], const float* const (&in)[R], const float* wc, const TileArgs& a) {
+  for (int i = 0; i < a.nrows; ++i) wprog_step<Prog, Prog::ulo, R, CB>(acc, in, a.roff[i], wc + a.rw[i] * CB);
 }
 
-// One register tile over all reduction channels: kCB output channels (ncb of them real; the packed
-// weights of the others are zero) x R vectors x NPH W phases. accumulate: out += result, else
-// out = result + bias (bias may be null).
-template <int R, int NPH, class Prog>
-void corr_tile(const TileArgs& a, const Slot* sl, const float* w, const float* bias, int ncb, bool accumulate) {
-  VecF acc[NPH][kCB][R];
+// One register tile over all reduction channels: CB output channels (ncb of them real; the packed
+// weights of the others are zero) x R vectors x NPH W phases, weights w (Cred, taps, CB). accumulate:
+// out += result, else out = result + bias (bias may be null).
+template <int R, int NPH, class Prog, int CB>
+void corr_tile(const TileArgs& a, const Slot* sl, const float* w, index_t wstride, const float* bias, int ncb,
+               bool accumulate) {
+  VecF acc[NPH][CB][R];
   for (int ph = 0; ph < NPH; ++ph)
-    for (int b = 0; b < kCB; ++b) {
+    for (int b = 0; b < CB; ++b) {
       const VecF init = (!accumulate && bias && b < ncb) ? set1(bias[b]) : zero();
       for (int r = 0; r < R; ++r) acc[ph][b][r] = init;
     }
   const float* in[R];
   for (int r = 0; r < R; ++r) in[r] = sl[r].in;
   for (index_t c = 0; c < a.Cred; ++c) {
-    const float* wc = w + c * a.wstride;
-    if constexpr (NPH == 1) tap_loop<R>(acc[0], in, wc, a.ioff, a.woff, a.ntaps);
-    else if constexpr (std::is_void_v<Prog>) group_loop<R>(acc, in, wc, a);
-    else wprog_loop<Prog, R>(acc, in, wc, a);
+    const float* wc = w + c * wstride;
+    if constexpr (NPH == 1) tap_loop<R, CB>(acc[0], in, wc, a.ioff, a.woff, a.ntaps);
+    else if constexpr (std::is_void_v<Prog>) group_loop<R, CB>(acc, in, wc, a);
+    else wprog_loop<Prog, R, CB>(acc, in, wc, a);
     for (int r = 0; r < R; ++r) in[r] += a.in_cstride;
   }
   for (int b = 0; b < ncb; ++b)
@@ -299,37 +300,69 @@ void corr_tile(const TileArgs& a, const Slot* sl, const float* w, const float* b
     }
 }
 
-// Vectors per tile: kR for one W phase; two phases hold two accumulators per vector.
-template <int NPH>
+// Vectors per tile: kR for kCB channels and one W phase; 2kR for one channel; two phases hold two
+// accumulators per vector.
+template <int NPH, int CB>
 constexpr int tile_vectors() {
-  return NPH == 1 ? kR : kR / 2;
+  return (CB == 1 ? 2 * kR : kR) / NPH;
 }
 
-template <int NPH, class Prog, int R = tile_vectors<NPH>()>
-void corr_tile_n(int n, const TileArgs& a, const Slot* sl, const float* w, const float* bias, int ncb,
-                 bool accumulate) {
+template <int NPH, class Prog, int CB, int R = tile_vectors<NPH, CB>()>
+void corr_tile_n(int n, const TileArgs& a, const Slot* sl, const float* w, index_t wstride, const float* bias,
+                 int ncb, bool accumulate) {
   if constexpr (R > 1) {
-    if (n < R) return corr_tile_n<NPH, Prog, R - 1>(n, a, sl, w, bias, ncb, accumulate);
+    if (n < R) return corr_tile_n<NPH, Prog, CB, R - 1>(n, a, sl, w, wstride, bias, ncb, accumulate);
   }
-  corr_tile<R, NPH, Prog>(a, sl, w, bias, ncb, accumulate);
+  corr_tile<R, NPH, Prog, CB>(a, sl, w, wstride, bias, ncb, accumulate);
 }
 
-// Every tile of one call: tiles of tile_vectors<NPH>() consecutive slots run in parallel. A call may have
+// Packs w (Co, Ci, taps) into blocks of CB channels along axis `blocked` (0: output channels, for
+// correlate; 1: input channels, for transposed): (ceil(C/CB), other channels, taps, CB), zeros for the
+// missing channels of the last block, so that the CB weights a tile broadcasts for one tap are adjacent.
+template <int CB>
+Tensor<float> pack_blocks(const float* w, index_t Co, index_t Ci, index_t taps, int blocked) {
+  const index_t C = blocked == 0 ? Co : Ci, O = blocked == 0 ? Ci : Co, nb = ceil_div(C, CB);
+  Tensor<float> p(Shape{nb * O * taps * CB});
+  float* d = p.data();
+  parallel_for(0, nb * O, grain_for(taps * CB), [&](index_t b, index_t e) {
+    for (index_t i = b; i < e; ++i) {
+      const index_t blk = i / O, o = i % O;
+      float* di = d + i * taps * CB;
+      for (int q = 0; q < CB; ++q) {
+        const index_t c = blk * CB + q;
+        const index_t co = blocked == 0 ? c : o, ci = blocked == 0 ? o : c;
+        if (c >= C) {
+          for (index_t t = 0; t < taps; ++t) di[t * CB + q] = 0.f;
+        } else {
+          const float* src = w + (co * Ci + ci) * taps;
+          for (index_t t = 0; t < taps; ++t) di[t * CB + q] = src[t];
+        }
+      }
+    }
+  });
+  return p;
+}
+
+// Every tile of one call: tiles of tile_vectors() consecutive slots run in parallel. A call may have
 // several classes of output rows (the D and H phases of `transposed`) that read the same input rows with
 // different taps: slot_of(cls, i, slot) fills slot i of class cls and says whether it exists. Each tile runs
-// every class and every block of kCB output channels, so that they reuse the tile's input rows from cache
+// every class and every block of CB output channels, so that they reuse the tile's input rows from cache
 // (splitting the reduction into L1-sized channel groups measured slower: the accumulators are then loaded
-// and stored once per group). w is packed as (blocks, Cred, wstride); bias (nout) may be null.
-template <int NPH, class Prog, class SlotOf>
-void run_tiles(const TileArgs* cls, int ncls, index_t nslots, const SlotOf& slot_of, index_t nout,
-               const float* w, const float* bias, bool accumulate) {
-  constexpr int R = tile_vectors<NPH>();
+// and stored once per group). w (Co, Ci, taps) is packed here, blocked along axis `blocked` (the output
+// channels of the call, nout of them); bias (nout) may be null.
+template <int NPH, class Prog, int CB, class SlotOf>
+void run_tiles_cb(const TileArgs* cls, int ncls, index_t nslots, const SlotOf& slot_of, index_t nout,
+                  const float* w, index_t Co, index_t Ci, index_t taps, int blocked, const float* bias,
+                  bool accumulate) {
+  constexpr int R = tile_vectors<NPH, CB>();
   constexpr int kMaxClasses = 4;
-  const index_t ntiles = ceil_div(nslots, R), nblk = ceil_div(nout, kCB), Cred = cls[0].Cred;
-  const index_t wstride = cls[0].wstride, out_cstride = cls[0].out_cstride;
-  index_t taps = 0;
-  for (int c = 0; c < ncls; ++c) taps += cls[c].ntaps + cls[c].ngroups + cls[c].nrows * 2;
-  parallel_for(0, ntiles, grain_for(nblk * Cred * taps * kCB * R / ncls), [&](index_t tb, index_t te) {
+  const Tensor<float> packed = pack_blocks<CB>(w, Co, Ci, taps, blocked);
+  const float* wp = packed.data();
+  const index_t ntiles = ceil_div(nslots, R), nblk = ceil_div(nout, CB), Cred = cls[0].Cred;
+  const index_t wstride = taps * CB, out_cstride = cls[0].out_cstride;
+  index_t ctaps = 0;
+  for (int c = 0; c < ncls; ++c) ctaps += cls[c].ntaps + cls[c].ngroups + cls[c].nrows * 2;
+  parallel_for(0, ntiles, grain_for(nblk * Cred * ctaps * CB * R / ncls), [&](index_t tb, index_t te) {
     Slot sl[kMaxClasses][R], sc[R];
     int nsl[kMaxClasses];
     for (index_t tile = tb; tile < te; ++tile) {
@@ -342,40 +375,24 @@ void run_tiles(const TileArgs* cls, int ncls, index_t nslots, const SlotOf& slot
       for (int c = 0; c < ncls; ++c) {
         if (nsl[c] == 0) continue;
         for (index_t blk = 0; blk < nblk; ++blk) {
-          for (int r = 0; r < nsl[c]; ++r) sc[r] = sl[c][r], sc[r].out += blk * kCB * out_cstride;
-          const int nc = int(std::min<index_t>(kCB, nout - blk * kCB));
-          corr_tile_n<NPH, Prog>(nsl[c], cls[c], sc, w + blk * Cred * wstride, bias ? bias + blk * kCB : nullptr,
-                                 nc, accumulate);
+          for (int r = 0; r < nsl[c]; ++r) sc[r] = sl[c][r], sc[r].out += blk * CB * out_cstride;
+          const int nc = int(std::min<index_t>(CB, nout - blk * CB));
+          corr_tile_n<NPH, Prog, CB>(nsl[c], cls[c], sc, wp + blk * Cred * wstride, wstride,
+                                     bias ? bias + blk * CB : nullptr, nc, accumulate);
         }
       }
     }
   });
 }
 
-// Packs w (Co, Ci, taps) into blocks of kCB channels along axis `blocked` (0: output channels, for
-// correlate; 1: input channels, for transposed): (ceil(C/kCB), other channels, taps, kCB), zeros for the
-// missing channels of the last block, so that the kCB weights a tile broadcasts for one tap are adjacent.
-inline Tensor<float> pack_blocks(const float* w, index_t Co, index_t Ci, index_t taps, int blocked) {
-  const index_t C = blocked == 0 ? Co : Ci, O = blocked == 0 ? Ci : Co, nb = ceil_div(C, kCB);
-  Tensor<float> p(Shape{nb * O * taps * kCB});
-  float* d = p.data();
-  parallel_for(0, nb * O, grain_for(taps * kCB), [&](index_t b, index_t e) {
-    for (index_t i = b; i < e; ++i) {
-      const index_t blk = i / O, o = i % O;
-      float* di = d + i * taps * kCB;
-      for (int q = 0; q < kCB; ++q) {
-        const index_t c = blk * kCB + q;
-        const index_t co = blocked == 0 ? c : o, ci = blocked == 0 ? o : c;
-        if (c >= C) {
-          for (index_t t = 0; t < taps; ++t) di[t * kCB + q] = 0.f;
-        } else {
-          const float* src = w + (co * Ci + ci) * taps;
-          for (index_t t = 0; t < taps; ++t) di[t * kCB + q] = src[t];
-        }
-      }
-    }
-  });
-  return p;
+template <int NPH, class Prog, class SlotOf>
+void run_tiles(const TileArgs* cls, int ncls, index_t nslots, const SlotOf& slot_of, index_t nout,
+               const float* w, index_t Co, index_t Ci, index_t taps, int blocked, const float* bias,
+               bool accumulate) {
+  if (nout < kCB)
+    run_tiles_cb<NPH, Prog, 1>(cls, ncls, nslots, slot_of, nout, w, Co, Ci, taps, blocked, bias, accumulate);
+  else
+    run_tiles_cb<NPH, Prog, kCB>(cls, ncls, nslots, slot_of, nout, w, Co, Ci, taps, blocked, bias, accumulate);
 }
 
 // A pointwise conv (k = 1, s = 1, p = 0) seen as one over a single row holding the whole volume: longer
@@ -403,19 +420,17 @@ inline void correlate(float* y, const float* x, const float* w, const float* b, 
   const bool direct = g.p == 0 && s == 1 && g.Wo % kLanes == 0;
   Tensor<float> xp = direct ? Tensor<float>() : pad_split(x, g.N * g.Ci, g.D, g.H, g.W, g.p, g.p, g.p, P);
   const float* xpd = direct ? x : xp.data();
-  Tensor<float> wp = pack_blocks(w, g.Co, g.Ci, taps, 0);
   std::vector<index_t> ioff(taps), woff(taps);
   for (index_t kd = 0; kd < k; ++kd)
     for (index_t kh = 0; kh < k; ++kh)
       for (index_t kw = 0; kw < k; ++kw) {
         const index_t t = (kd * k + kh) * k + kw;
         ioff[t] = kd * P.plane() + kh * P.row() + (kw % s) * P.Wq + kw / s;
-        woff[t] = t * kCB;
+        woff[t] = t;
       }
   TileArgs a;
   a.Cred = g.Ci;
   a.in_cstride = P.chan();
-  a.wstride = taps * kCB;
   a.out_cstride = g.Do * g.Ho * g.Wo;
   a.ioff = ioff.data();
   a.woff = woff.data();
@@ -431,7 +446,7 @@ inline void correlate(float* y, const float* x, const float* w, const float* b, 
     sl.n1 = 0;
     return true;
   };
-  run_tiles<1, void>(&a, 1, g.N * per_n, slot_of, g.Co, wp.data(), b, accumulate);
+  run_tiles<1, void>(&a, 1, g.N * per_n, slot_of, g.Co, w, g.Co, g.Ci, taps, 0, b, accumulate);
 }
 
 // ---- transposed: dx (=|+=) conv3d^T(dy, w) (+ b) ---------------------------------------------------------
@@ -472,7 +487,6 @@ inline void transposed(float* dx, const float* dy, const float* w, const float* 
   const bool direct = lpad == 0 && P.Dp == g.Do && P.Hp == g.Ho && P.Wq == g.Wo && g.Wo % kLanes == 0;
   Tensor<float> yp = direct ? Tensor<float>() : pad_split(dy, g.N * g.Co, g.Do, g.Ho, g.Wo, lpad, lpad, lpad, P);
   const float* ypd = direct ? dy : yp.data();
-  Tensor<float> wp = pack_blocks(w, g.Co, g.Ci, taps, 1);
 
   // Per (D phase, H phase) class, the taps of every W phase: (input offset, weight offset) with the input
   // offsets ascending (m descending: the order the forward reads in). s = 2 computes both W phases in one
@@ -493,7 +507,7 @@ inline void transposed(float* dx, const float* dy, const float* w, const float* 
           const index_t row_off = (pd.c - md) * P.plane() + (ph.c - mh) * P.row();
           const index_t wrow = ((pd.r + s * md) * k + (ph.r + s * mh)) * k;
           ct.roff.push_back(row_off);
-          ct.rw.push_back(wrow * kCB);
+          ct.rw.push_back(wrow);
           // u = c - m per W phase; group the taps of all phases by u.
           index_t ulo = 0, uhi = -1;
           for (index_t e = 0; e < s; ++e) {
@@ -509,7 +523,7 @@ inline void transposed(float* dx, const float* dy, const float* w, const float* 
               const AxisPhase pw = axis_phase(e, g);
               const index_t mw = pw.c - u;
               if (mw < 0 || mw >= pw.M) continue;
-              const index_t wo = (wrow + pw.r + s * mw) * kCB;
+              const index_t wo = wrow + pw.r + s * mw;
               if (s == 1) {
                 ct.ioff.push_back(row_off + u);
                 ct.woff.push_back(wo);
@@ -537,7 +551,6 @@ inline void transposed(float* dx, const float* dy, const float* w, const float* 
     TileArgs& a = args[c];
     a.Cred = g.Co;
     a.in_cstride = P.chan();
-    a.wstride = taps * kCB;
     a.out_cstride = in_vol;
     const ClassTaps& ct = cls[c];
     a.ioff = ct.ioff.data();
@@ -565,9 +578,9 @@ inline void transposed(float* dx, const float* dy, const float* w, const float* 
   };
   auto run = [&](auto prog) {
     using Prog = typename decltype(prog)::type;
-    run_tiles<2, Prog>(args, 4, g.N * per_n, slot_of, g.Ci, wp.data(), b, accumulate);
+    run_tiles<2, Prog>(args, 4, g.N * per_n, slot_of, g.Ci, w, g.Co, g.Ci, taps, 1, b, accumulate);
   };
-  if (s == 1) run_tiles<1, void>(args, 1, g.N * per_n, slot_of, g.Ci, wp.data(), b, accumulate);
+  if (s == 1) run_tiles<1, void>(args, 1, g.N * per_n, slot_of, g.Ci, w, g.Co, g.Ci, taps, 1, b, accumulate);
   else if (k == 2 && g.p == 0) run(std::common_type<WProg2<2, 0>>{});
   else if (k == 3 && g.p == 1) run(std::common_type<WProg2<3, 1>>{});
   else if (k == 4 && g.p == 1) run(std::common_type<WProg2<4, 1>>{});
@@ -618,25 +631,33 @@ inline Tensor<float> channels_last(const float* src, index_t N, index_t C, index
 
 struct WgradArgs {
   index_t Wo = 0, Cp = 0;  // output row length, padded channel count of dyT (whole vectors)
-  index_t xc = 0;          // channel stride of the padded x
-  index_t k = 0;
+  index_t xc = 0, xrow = 0;  // channel and row strides of the padded x
+  index_t Ci = 0, k = 0;
 };
 
-// One register tile: acc[i][q][v] += x[ci0 + i][row, tap (kd, kh, kw0 + q)] * dyT[row][ow][c0 + v*kLanes ...]
-// summed over every output position of a group of rows. part points at the partial gradient
-// (k, k, Ci, k, Cp) at [kd][kh][ci0][0][0]; xrow0[r] + xoff is the zero-padded x row of (ci0, kd, kh) for
-// output row r, read at column S*ow + kw (one float, broadcast).
+// One register tile: acc[i][q][v] += x[ci][row + kh, column s*ow + kw0 + q] * dyT[row][ow][c0 + v*kLanes ...]
+// summed over every output position of a group of rows, for the CIB (kh, ci) pairs f = f0 + i with
+// f = kh*Ci + ci (blocking over pairs rather than channels keeps the tile full when Ci is small).
+// part points at the partial gradient (k, k, Ci, k, Cp) at [kd][0][0][0][0], where pair f's entries start
+// at f*k*Cp; xrow0[r] + xoff is the zero-padded x of output row r at (ci 0, kd, kh 0).
 template <int CV, int CIB, int KW, int S>
-void wgrad_tile(const WgradArgs& a, float* part, const float* const* xrow0, index_t xoff,
+void wgrad_tile(const WgradArgs& a, float* part, const float* const* xrow0, index_t xoff, index_t f0,
                 const float* const* dyrow, int nrows, index_t kw0, index_t c0) {
+  index_t xo[CIB];
+  float* pp[CIB];
+  for (int i = 0; i < CIB; ++i) {
+    const index_t f = f0 + i;
+    xo[i] = xoff + (f % a.Ci) * a.xc + (f / a.Ci) * a.xrow + kw0;
+    pp[i] = part + (f * a.k + kw0) * a.Cp + c0;
+  }
   VecF acc[CIB][KW][CV];
   for (int i = 0; i < CIB; ++i)
     for (int q = 0; q < KW; ++q)
-      for (int v = 0; v < CV; ++v) acc[i][q][v] = loadu(part + (i * a.k + kw0 + q) * a.Cp + c0 + v * kLanes);
+      for (int v = 0; v < CV; ++v) acc[i][q][v] = loadu(pp[i] + q * a.Cp + v * kLanes);
   for (int rr = 0; rr < nrows; ++rr) {
     const float* d = dyrow[rr] + c0;
     const float* xs[CIB];
-    for (int i = 0; i < CIB; ++i) xs[i] = xrow0[rr] + xoff + i * a.xc + kw0;
+    for (int i = 0; i < CIB; ++i) xs[i] = xrow0[rr] + xo[i];
     for (index_t ow = 0; ow < a.Wo; ++ow) {
       VecF dv[CV];
       for (int v = 0; v < CV; ++v) dv[v] = load(d + ow * a.Cp + v * kLanes);
@@ -649,35 +670,34 @@ void wgrad_tile(const WgradArgs& a, float* part, const float* const* xrow0, inde
   }
   for (int i = 0; i < CIB; ++i)
     for (int q = 0; q < KW; ++q)
-      for (int v = 0; v < CV; ++v) storeu(part + (i * a.k + kw0 + q) * a.Cp + c0 + v * kLanes, acc[i][q][v]);
+      for (int v = 0; v < CV; ++v) storeu(pp[i] + q * a.Cp + v * kLanes, acc[i][q][v]);
 }
 
-// All tiles of one (kd, kh, W-tap group) over a group of rows: blocks of CIB input channels (then single
-// channels for the remainder), and within each, every block of CV vectors of output channels.
-template <int CV, int KW, int S>
-void wgrad_taps(const WgradArgs& a, index_t Ci, float* part_kk, const float* const* xrow0, index_t xoff,
-                const float* const* dyrow, int nrows, index_t kw0) {
-  constexpr int CIB = std::max(1, kAccBudget / (CV * KW));
-  const index_t nv = a.Cp / kLanes, cstep = a.k * a.Cp;
-  index_t ci = 0;
-  for (; ci + CIB <= Ci; ci += CIB)
+// All tiles of one (kd, W-tap group) over a group of rows: the (kh, ci) pairs [f, k*Ci) in blocks of CIB,
+// the remainder in blocks of CIB/2, CIB/4, ..., and within each block every block of CV vectors of output
+// channels.
+template <int CV, int KW, int S, int CIB = std::max(1, kAccBudget / (CV * KW))>
+void wgrad_pairs(const WgradArgs& a, float* part_kd, const float* const* xrow0, index_t xoff,
+                 const float* const* dyrow, int nrows, index_t kw0, index_t f = 0) {
+  const index_t nv = a.Cp / kLanes, npairs = a.k * a.Ci;
+  for (; f + CIB <= npairs; f += CIB)
     for (index_t v0 = 0; v0 < nv; v0 += CV)
-      wgrad_tile<CV, CIB, KW, S>(a, part_kk + ci * cstep, xrow0, xoff + ci * a.xc, dyrow, nrows, kw0, v0 * kLanes);
-  for (; ci < Ci; ++ci)
-    for (index_t v0 = 0; v0 < nv; v0 += CV)
-      wgrad_tile<CV, 1, KW, S>(a, part_kk + ci * cstep, xrow0, xoff + ci * a.xc, dyrow, nrows, kw0, v0 * kLanes);
+      wgrad_tile<CV, CIB, KW, S>(a, part_kd, xrow0, xoff, f, dyrow, nrows, kw0, v0 * kLanes);
+  if constexpr (CIB > 1) {
+    if (f < npairs) wgrad_pairs<CV, KW, S, CIB / 2>(a, part_kd, xrow0, xoff, dyrow, nrows, kw0, f);
+  }
 }
 
-using WgradFn = void (*)(const WgradArgs&, index_t, float*, const float* const*, index_t, const float* const*,
-                         int, index_t);
+using WgradFn = void (*)(const WgradArgs&, float*, const float* const*, index_t, const float* const*, int, index_t,
+                         index_t);
 template <int CV, int S>
 WgradFn wgrad_pick_kw(int kw) {
   switch (kw) {
-    case 1: return &wgrad_taps<CV, 1, S>;
-    case 2: return &wgrad_taps<CV, 2, S>;
-    case 3: return &wgrad_taps<CV, 3, S>;
-    case 4: return &wgrad_taps<CV, 4, S>;
-    default: return &wgrad_taps<CV, 5, S>;
+    case 1: return &wgrad_pairs<CV, 1, S>;
+    case 2: return &wgrad_pairs<CV, 2, S>;
+    case 3: return &wgrad_pairs<CV, 3, S>;
+    case 4: return &wgrad_pairs<CV, 4, S>;
+    default: return &wgrad_pairs<CV, 5, S>;
   }
 }
 template <int S>
@@ -754,6 +774,8 @@ inline void weight_grad(float* dw, const float* dy, const float* x, const Conv3d
   a.Wo = g.Wo;
   a.Cp = Cp;
   a.xc = P.chan();
+  a.xrow = P.row();
+  a.Ci = Ci;
   a.k = k;
   const index_t nv = Cp / kLanes;
   const int cv = nv % 4 == 0 ? 4 : nv % 3 == 0 ? 3 : nv % 2 == 0 ? 2 : 1;
@@ -778,13 +800,9 @@ inline void weight_grad(float* dw, const float* dy, const float* x, const Conv3d
         dyrow[rr] = dyd + row * g.Wo * Cp;
       }
       for (index_t kd = 0; kd < k; ++kd)
-        for (index_t kh = 0; kh < k; ++kh) {
-          float* part_kk = part + (kd * k + kh) * Ci * k * Cp;
-          const index_t xoff = kd * P.plane() + kh * P.row();
-          for (const auto& [kw0, kw] : kw_groups) {
-            WgradFn fn = s == 1 ? wgrad_pick<1>(cv, kw) : wgrad_pick<2>(cv, kw);
-            fn(a, Ci, part_kk, xrow0.data(), xoff, dyrow.data(), nr, kw0);
-          }
+        for (const auto& [kw0, kw] : kw_groups) {
+          WgradFn fn = s == 1 ? wgrad_pick<1>(cv, kw) : wgrad_pick<2>(cv, kw);
+          fn(a, part + kd * k * Ci * k * Cp, xrow0.data(), kd * P.plane(), dyrow.data(), nr, kw0, 0);
         }
     }
   });
