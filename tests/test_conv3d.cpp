@@ -124,6 +124,7 @@ TEST_CASE("conv3d fast float kernels match the reference") {
       {1, 5, 6, 8, 6, 34, 3, 2, 1, true},    // stride 2, W/2 = 17
       {2, 3, 4, 7, 8, 17, 2, 2, 0, true},    // k2 s2 with odd sizes (last row unused)
       {1, 16, 16, 8, 8, 32, 2, 2, 0, false}, // k2 s2 aligned
+      {2, 5, 6, 4, 6, 10, 2, 2, 0, true},    // k2 s2 on a small volume: the channels-last path
       {1, 4, 6, 7, 5, 17, 5, 1, 2, true},    // the 5^3 first conv, small
       {1, 3, 5, 6, 6, 21, 5, 2, 2, true},    // k5 s2
       {2, 17, 9, 3, 5, 7, 1, 1, 0, true},    // k1
@@ -151,6 +152,7 @@ TEST_CASE("conv_transpose3d fast float kernels match the reference") {
       {1, 3, 2, 4, 3, 6, 4, 2, 1, true},       // k4 s2 p1 (PERF.md's upsample shape)
       {1, 3, 4, 5, 4, 7, 3, 1, 1, true},       // stride 1
       {2, 1, 1, 2, 2, 2, 2, 2, 0, true},       // 1 channel in and out
+      {2, 32, 17, 8, 8, 8, 2, 2, 0, true},     // channels-last k2 s2 path, big enough to run in parallel
       {1, 2, 3, 3, 3, 4, 3, 3, 0, true, 2},    // stride 3: reference fallback
   };
   for (const Case& c : cases) fast_vs_reference(c, true);

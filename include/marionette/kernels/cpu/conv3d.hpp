@@ -395,6 +395,156 @@ void run_tiles(const TileArgs* cls, int ncls, index_t nslots, const SlotOf& slot
     run_tiles_cb<NPH, Prog, kCB>(cls, ncls, nslots, slot_of, nout, w, Co, Ci, taps, blocked, bias, accumulate);
 }
 
+// ---- k2 s2 p0 on small volumes, channels-last ---------------------------------------------------------
+// Pool (conv k2 s2) and Up (conv_transpose k2 s2) layers of the hourglass run at 2^3..16^3, where a vector of
+// output W positions would be mostly empty. A k2 s2 p0 conv is a GEMM over (input channel, tap) pairs,
+// j = ci*8 + (td*4 + th*2 + tw), and the weights (Co, Ci*8) are already its matrix: so the vectors here run
+// along j (or along output channels), the volume is gathered position-major, and nothing is padded or
+// packed. Used when the big side is exactly twice the small side and the small side's rows are shorter
+// than a vector.
+inline bool k2_small(const Conv3dShape& c) {
+  return c.k == 2 && c.s == 2 && c.p == 0 && c.D == 2 * c.Do && c.H == 2 * c.Ho && c.W == 2 * c.Wo &&
+         c.Wo < kLanes;
+}
+
+// Offset of tap t = td*4 + th*2 + tw of output position o = (od, oh, ow) in one (D, H, W) channel.
+inline index_t k2_offset(const Conv3dShape& c, index_t o, int t) {
+  const index_t od = o / (c.Ho * c.Wo), oh = o / c.Wo % c.Ho, ow = o % c.Wo;
+  return ((2 * od + t / 4) * c.H + 2 * oh + t / 2 % 2) * c.W + 2 * ow + t % 2;
+}
+
+// G[n*vs + o][ci*8 + t] = x[n][ci][2o + t] for x (N, Ci, D, H, W), vs = Do*Ho*Wo.
+inline Tensor<float> k2_gather(const float* x, const Conv3dShape& c) {
+  const index_t vs = c.Do * c.Ho * c.Wo, J = c.Ci * 8, vb = c.D * c.H * c.W;
+  Tensor<float> G(Shape{c.N * vs * J});
+  float* gd = G.data();
+  parallel_for(0, c.N * c.Ci, grain_for(8 * vs), [&](index_t b, index_t e) {
+    for (index_t nc = b; nc < e; ++nc) {
+      const index_t n = nc / c.Ci, ci = nc % c.Ci;
+      const float* src = x + nc * vb;
+      for (index_t o = 0; o < vs; ++o)
+        for (int t = 0; t < 8; ++t) gd[(n * vs + o) * J + ci * 8 + t] = src[k2_offset(c, o, t)];
+    }
+  });
+  return G;
+}
+
+// y[n][co][o] (=|+=) b[co] + sum_j w[co][j] G[n*vs + o][j]: tiles of kCB channels x kR positions, vectors
+// along j, one horizontal sum per output. Rows beyond the last channel or position repeat the last one and
+// are not stored.
+inline void k2_dot(float* y, const float* w, const float* G, const float* b, const Conv3dShape& c, bool accumulate) {
+  const index_t vs = c.Do * c.Ho * c.Wo, J = c.Ci * 8, npos = c.N * vs;
+  const index_t ncb = ceil_div(c.Co, kCB), npb = ceil_div(npos, kR);
+  parallel_for(0, ncb * npb, grain_for(kCB * kR * J / kLanes), [&](index_t tb, index_t te) {
+    for (index_t tile = tb; tile < te; ++tile) {
+      const index_t co0 = tile / npb * kCB, p0 = tile % npb * kR;
+      const float* wr[kCB];
+      const float* gr[kR];
+      for (int q = 0; q < kCB; ++q) wr[q] = w + std::min(co0 + q, c.Co - 1) * J;
+      for (int r = 0; r < kR; ++r) gr[r] = G + std::min(p0 + r, npos - 1) * J;
+      VecF acc[kCB][kR];
+      for (auto& row : acc)
+        for (auto& v : row) v = zero();
+      for (index_t j = 0; j < J; j += kLanes) {
+        const int n = int(std::min<index_t>(kLanes, J - j));
+        VecF wv[kCB];
+        for (int q = 0; q < kCB; ++q) wv[q] = n == kLanes ? loadu(wr[q] + j) : load_partial(wr[q] + j, n);
+        for (int r = 0; r < kR; ++r) {
+          const VecF gv = n == kLanes ? loadu(gr[r] + j) : load_partial(gr[r] + j, n);
+          for (int q = 0; q < kCB; ++q) acc[q][r] = fma(wv[q], gv, acc[q][r]);
+        }
+      }
+      for (int q = 0; q < kCB && co0 + q < c.Co; ++q)
+        for (int r = 0; r < kR && p0 + r < npos; ++r) {
+          const index_t pos = p0 + r, n = pos / vs, o = pos % vs;
+          float& out = y[(n * c.Co + co0 + q) * vs + o];
+          const float v = hsum(acc[q][r]);
+          out = accumulate ? out + v : v + (b ? b[co0 + q] : 0.f);
+        }
+    }
+  });
+}
+
+// dx[n][ci][2o + t] (=|+=) b[ci] + sum_co dy[n][co][o] w[co][ci*8 + t]: tiles of kCB positions x kR vectors
+// along j, reduced over co, then scattered to the 8 taps of each position.
+inline void k2_scatter(float* dx, const float* w, const float* dy, const float* b, const Conv3dShape& c,
+                       bool accumulate) {
+  constexpr int kP = kCB, kV = kR;
+  const index_t vs = c.Do * c.Ho * c.Wo, J = c.Ci * 8, npos = c.N * vs, vb = c.D * c.H * c.W;
+  const index_t npb = ceil_div(npos, kP), njb = ceil_div(J, kV * kLanes);
+  parallel_for(0, npb * njb, grain_for(kP * kV * c.Co), [&](index_t tb, index_t te) {
+    alignas(64) float tmp[kP][kV * kLanes];
+    for (index_t tile = tb; tile < te; ++tile) {
+      const index_t p0 = tile / njb * kP, j0 = tile % njb * kV * kLanes;
+      const float* dr[kP];
+      for (int q = 0; q < kP; ++q) {
+        const index_t pos = std::min(p0 + q, npos - 1);
+        dr[q] = dy + (pos / vs * c.Co) * vs + pos % vs;
+      }
+      VecF acc[kP][kV];
+      for (auto& row : acc)
+        for (auto& v : row) v = zero();
+      for (index_t co = 0; co < c.Co; ++co) {
+        VecF wv[kV];
+        for (int v = 0; v < kV; ++v) {
+          const index_t j = j0 + v * kLanes;
+          const int n = int(std::clamp<index_t>(J - j, 0, kLanes));
+          wv[v] = n == kLanes ? loadu(w + co * J + j) : load_partial(w + co * J + j, n);
+        }
+        for (int q = 0; q < kP; ++q) {
+          const VecF xv = set1(dr[q][co * vs]);
+          for (int v = 0; v < kV; ++v) acc[q][v] = fma(xv, wv[v], acc[q][v]);
+        }
+      }
+      for (int q = 0; q < kP; ++q)
+        for (int v = 0; v < kV; ++v) store(tmp[q] + v * kLanes, acc[q][v]);
+      for (int q = 0; q < kP && p0 + q < npos; ++q) {
+        const index_t pos = p0 + q, n = pos / vs, o = pos % vs;
+        for (index_t jj = j0; jj < std::min(J, j0 + kV * kLanes); ++jj) {
+          const index_t ci = jj / 8;
+          float& out = dx[(n * c.Ci + ci) * vb + k2_offset(c, o, int(jj % 8))];
+          const float v = tmp[q][jj - j0];
+          out = accumulate ? out + v : v + (b ? b[ci] : 0.f);
+        }
+      }
+    }
+  });
+}
+
+// dw[co][j] += sum_{n,o} dy[n][co][o] G[n*vs + o][j]: tiles of kCB output channels x kR vectors along j,
+// each owned by one thread (no partials), positions in order.
+inline void k2_wgrad(float* dw, const float* dy, const float* G, const Conv3dShape& c) {
+  const index_t vs = c.Do * c.Ho * c.Wo, J = c.Ci * 8, npos = c.N * vs;
+  const index_t ncb = ceil_div(c.Co, kCB), njb = ceil_div(J, kR * kLanes);
+  parallel_for(0, ncb * njb, grain_for(kCB * kR * npos), [&](index_t tb, index_t te) {
+    for (index_t tile = tb; tile < te; ++tile) {
+      const index_t co0 = tile / njb * kCB, j0 = tile % njb * kR * kLanes;
+      int nj[kR];
+      for (int v = 0; v < kR; ++v) nj[v] = int(std::clamp<index_t>(J - j0 - v * kLanes, 0, kLanes));
+      VecF acc[kCB][kR];
+      for (auto& row : acc)
+        for (auto& v : row) v = zero();
+      for (index_t pos = 0; pos < npos; ++pos) {
+        const index_t n = pos / vs, o = pos % vs;
+        const float* g = G + pos * J + j0;
+        VecF gv[kR];
+        for (int v = 0; v < kR; ++v) gv[v] = nj[v] == kLanes ? loadu(g + v * kLanes) : load_partial(g + v * kLanes, nj[v]);
+        for (int q = 0; q < kCB; ++q) {
+          const VecF xv = set1(dy[(n * c.Co + std::min(co0 + q, c.Co - 1)) * vs + o]);
+          for (int v = 0; v < kR; ++v) acc[q][v] = fma(xv, gv[v], acc[q][v]);
+        }
+      }
+      for (int q = 0; q < kCB && co0 + q < c.Co; ++q)
+        for (int v = 0; v < kR; ++v) {
+          if (nj[v] == 0) continue;
+          float* d = dw + (co0 + q) * J + j0 + v * kLanes;
+          if (nj[v] == kLanes) storeu(d, add(acc[q][v], loadu(d)));
+          else store_partial(d, add(acc[q][v], load_partial(d, nj[v])), nj[v]);
+        }
+    }
+  });
+}
+
 // A pointwise conv (k = 1, s = 1, p = 0) seen as one over a single row holding the whole volume: longer
 // rows, fewer partial vectors.
 inline Conv3dShape flatten_pointwise(const Conv3dShape& g) {
@@ -408,6 +558,7 @@ inline Conv3dShape flatten_pointwise(const Conv3dShape& g) {
 // ---- correlate: y (=|+=) conv3d(x, w) (+ b) -------------------------------------------------------------
 inline void correlate(float* y, const float* x, const float* w, const float* b, const Conv3dShape& g0,
                       bool accumulate) {
+  if (k2_small(g0)) return k2_dot(y, w, k2_gather(x, g0).data(), b, g0, accumulate);
   const Conv3dShape g = flatten_pointwise(g0);
   const index_t k = g.k, s = g.s, taps = k * k * k;
   Padded P;
@@ -465,6 +616,7 @@ inline AxisPhase axis_phase(index_t e, const Conv3dShape& g) {
 
 inline void transposed(float* dx, const float* dy, const float* w, const float* b, const Conv3dShape& g0,
                        bool accumulate) {
+  if (k2_small(g0)) return k2_scatter(dx, w, dy, b, g0, accumulate);
   const Conv3dShape g = flatten_pointwise(g0);
   const index_t k = g.k, s = g.s, taps = k * k * k;
   // dy is read at j + c - m for j < ceil(size/s): pad it so that every such read is in the buffer.
@@ -757,6 +909,7 @@ inline void weight_grad_pointwise(float* dw, const float* dy, const float* x, co
 
 // dw (Co, Ci, k, k, k) += the weight gradient of correlate(x, w) given dy. Needs s in {1, 2}.
 inline void weight_grad(float* dw, const float* dy, const float* x, const Conv3dShape& g) {
+  if (k2_small(g)) return k2_wgrad(dw, dy, k2_gather(x, g).data(), g);
   if (g.k == 1 && g.s == 1 && g.p == 0 && g.Co < kLanes) return weight_grad_pointwise(dw, dy, x, g);
   const index_t k = g.k, s = g.s, Ci = g.Ci, Co = g.Co;
   // x zero-padded but not phase-split (the tile broadcasts single floats at column s*ow + kw); without
