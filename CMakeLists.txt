@@ -52,6 +52,11 @@ else()
   message(FATAL_ERROR "MARIONETTE_SIMD must be native, avx512, avx2 or none (got '${MARIONETTE_SIMD}')")
 endif()
 target_compile_options(marionette_build_flags INTERFACE -Wall -Wextra)
+# GCC 12 reports false -Wmaybe-uninitialized from its own AVX-512 headers (the _mm512_undefined_* idiom inlined
+# into our hsum); they made the CI log megabytes long and hid real warnings.
+if(CMAKE_CXX_COMPILER_ID STREQUAL "GNU")
+  target_compile_options(marionette_build_flags INTERFACE -Wno-maybe-uninitialized)
+endif()
 target_link_libraries(marionette_build_flags INTERFACE marionette::marionette)
 
 # ---- subprojects ---------------------------------------------------------------------------------

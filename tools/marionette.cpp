@@ -17,6 +17,7 @@
 #include <filesystem>
 #include <fstream>
 #include <iostream>
+#include <optional>
 
 using namespace marionette;
 namespace fs = std::filesystem;
@@ -100,6 +101,7 @@ struct TrainArgs {
   int keypoints = 0;         // > 0 overrides the preset
   double fusion_init = -1;   // >= 0 overrides the config
   double heat_init_std = -1; // > 0 overrides the config
+  std::optional<double> fusion_bias;  // overrides the config
   std::vector<std::string> data;
   std::string preset = "panda", config = "fast", out;
   pipeline::Stage1Options opt;
@@ -110,6 +112,7 @@ pipeline::Stage1Result run_train(TrainArgs a) {
   a.opt.preset = a.preset;
   if (a.fusion_init >= 0) a.opt.detector.fusion_init = a.fusion_init;
   if (a.heat_init_std > 0) a.opt.detector.heat_init_std = a.heat_init_std;
+  if (a.fusion_bias) a.opt.detector.fusion_bias = *a.fusion_bias;
   a.opt.keypoints_override = a.keypoints;
   std::vector<Sequence> seqs;
   for (const auto& p : a.data) seqs.push_back(load_data(p));
@@ -217,6 +220,7 @@ int main(int argc, char** argv) {
   train->add_option("--keypoints", keypoints_override, "override the preset's K");
   train->add_option("--fusion-init", fusion_init, "fusion weights init (0 = the paper's N(0, 0.02^2))");
   train->add_option("--heat-init-std", heat_init_std, "std of the heat heads' init (paper 0.02)");
+  train->add_option("--fusion-bias", ta.fusion_bias, "init of the fusion's bias c (paper 0)");
   train->add_option("--vol-reverse", ta.opt.vol_reverse, "weight of the keypoint-to-voxel term (default: 0 paper, 1 fast)");
   train->add_option("--checkpoint-every", ta.opt.checkpoint_every, "steps between checkpoints")->capture_default_str();
   train->add_option("--seed", ta.opt.seed, "random seed (init and data order)")->capture_default_str();

@@ -40,6 +40,10 @@ struct DetectorConfig {
   // starts at the grid centre, and Adam (steps of ~lr) needs thousands of steps to grow a to O(1)
   // before the keypoints separate; the fast configuration starts at a = b = 1 instead.
   double fusion_init = 0;
+  // Init of the fusion's bias c (spec 2.6: 0). The map's floor is softplus(c) wherever the heads are <= 0
+  // (they pass a leaky ReLU first), so with c = 0 half the cells hold ~0.69 and every marginal expectation
+  // sits near the grid centre; reaching c ~ -4 (floor 0.018) takes Adam ~10^4 steps of lr 4e-4.
+  double fusion_bias = 0;
   // Std of the 1x1 heat heads' init (spec 2.6: 0.02). The CPU-fast configuration uses 0.3, so that the K
   // heatmaps differ from the first step and the keypoints start apart: with 0.02 they all start at the
   // same point, receive the same gradients, and move as one clump for thousands of steps.
@@ -157,6 +161,7 @@ class KeypointDetector : public nn::Module<T> {
     }
     for (auto* m : {&heat, &ctx_heat, &fuse, &adjust, &c2a, &c2b, &c4a, &c4b, &out}) init_conv_normal<T>(*m, rng, kHeadInitStd);
     if (c.fusion_init > 0) nn::init::constant_(fuse.weight, c.fusion_init);
+    if (c.fusion_bias != 0) nn::init::constant_(fuse.bias, c.fusion_bias);
     if (c.heat_init_std != kHeadInitStd) {
       nn::init::normal_(heat.weight, rng, 0.0, c.heat_init_std);
       nn::init::normal_(ctx_heat.weight, rng, 0.0, c.heat_init_std);

@@ -69,6 +69,7 @@ inline json detector_to_json(const model::DetectorConfig& c) {
           {"sigma_g", c.sigma_g},
           {"encoder", c.encoder},
           {"fusion_init", c.fusion_init},
+          {"fusion_bias", c.fusion_bias},
           {"heat_init_std", c.heat_init_std}};
 }
 inline model::DetectorConfig detector_from_json(const json& j, const std::string& who) {
@@ -86,6 +87,7 @@ inline model::DetectorConfig detector_from_json(const json& j, const std::string
     c.sigma_g = j.at("sigma_g");
     c.encoder = j.at("encoder");
     c.fusion_init = j.at("fusion_init");
+    c.fusion_bias = j.value("fusion_bias", 0.0);  // absent in runs written before it existed
     c.heat_init_std = j.at("heat_init_std");
     c.validate();
     return c;
