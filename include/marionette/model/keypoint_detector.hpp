@@ -222,8 +222,42 @@ class KeypointDetector : public nn::Module<T> {
 
     // Decoder (spec 2.5): [g_t, c_1, g_1, CoordConv] -> 1x1 -> up -> 2 convs -> up -> 2 convs -> 1x1.
     Var<T> gt = gaussian_render(ro.mu, alpha, g, T(cfg.sigma_std()));  // (N, K, g, g, g)
-    Var<T> c1 = index_select(c, 0, first_of), g1 = index_select(gt, 0, first_of);
-    Var<T> coords(coord_channels<T>(N, g));
+    Var<T> vhat = decoder(gt, index_select(c, 0, first_of), index_select(gt, 0, first_of),
+                          index_select(frames, 0, first_of).detach());  // frame 1 of each clip, a residual prior
+    o.recon = reshape(vhat, {B, T_, 1, G, G, G});
+    return o;
+  }
+
+  // f_dec alone on given keypoints (spec 5 "Generate", spec 7: generated or interpolated keypoints are
+  // rendered to voxels through the frozen decoder with c_1 and v_1 of the clip). kp: (B, T, K, 4) mu in
+  // the linspace frame and alpha; first_vox: (B, 1, G, G, G) the voxels of each clip's frame 1, whose
+  // features give c_1; g_1 is the Gaussian maps of kp's frame 0. Returns v_hat (B, T, 1, G, G, G).
+  // decode(forward(v).keypoints, v[:, 0]) is forward(v).recon.
+  Var<T> decode(const Var<T>& kp, const Var<T>& first_vox) const {
+    const int G = cfg.grid, g = cfg.heat_grid(), K = cfg.keypoints;
+    MARIONETTE_CHECK(kp.rank() == 4 && kp.dim(2) == K && kp.dim(3) == 4 && kp.dim(1) >= 1,
+                     "KeypointDetector::decode: keypoints must be (B, T, ", K, ", 4), got ", kp.shape());
+    const index_t B = kp.dim(0), T_ = kp.dim(1), N = B * T_;
+    MARIONETTE_CHECK(first_vox.shape() == Shape({B, 1, G, G, G}), "KeypointDetector::decode: first-frame voxels must be (",
+                     B, ", 1, ", G, ", ", G, ", ", G, "), got ", first_vox.shape());
+    std::vector<index_t> clip_of(N), first_of(N);
+    for (index_t n = 0; n < N; ++n) {
+      clip_of[n] = n / T_;
+      first_of[n] = (n / T_) * T_;
+    }
+    Var<T> flat = reshape(kp, {N, index_t(K), 4});
+    Var<T> gt = gaussian_render(slice(flat, 2, 0, 3), reshape(slice(flat, 2, 3, 4), {N, index_t(K)}), g,
+                                T(cfg.sigma_std()));                   // (N, K, g, g, g)
+    Var<T> c1 = index_select(enc(first_vox), 0, clip_of);              // (N, W, g, g, g)
+    Var<T> vhat = decoder(gt, c1, index_select(gt, 0, first_of), index_select(first_vox, 0, clip_of).detach());
+    return reshape(vhat, {B, T_, 1, G, G, G});
+  }
+
+ private:
+  // f_dec (spec 2.5) for N frames: gt, g1 (N, K, g, g, g) maps of the frame and of its clip's frame 1, c1
+  // (N, W, g, g, g) the features of frame 1, v1 (N, 1, G, G, G) its voxels -> v_hat (N, 1, G, G, G).
+  Var<T> decoder(const Var<T>& gt, const Var<T>& c1, const Var<T>& g1, const Var<T>& v1) const {
+    Var<T> coords(coord_channels<T>(gt.dim(0), cfg.heat_grid()));
     Var<T> y = leaky_relu(adjust(concat<T>({gt, c1, g1, coords}, 1)), T(0.01));
     y = upsample_trilinear2x(y);
     y = leaky_relu(g2a(c2a(y)), T(0.01));
@@ -232,10 +266,7 @@ class KeypointDetector : public nn::Module<T> {
     y = leaky_relu(g4a(c4a(y)), T(0.01));
     y = leaky_relu(g4b(c4b(y)), T(0.01));
     Var<T> o_ = out(y);                                          // (N, 1, G, G, G)
-    Var<T> v1 = index_select(frames, 0, first_of).detach();      // frame 1 of each clip, a residual prior
-    Var<T> vhat = sigmoid(scale(add_scalar(tanh(o_) + v1, T(-0.5)), T(10)));
-    o.recon = reshape(vhat, {B, T_, 1, G, G, G});
-    return o;
+    return sigmoid(scale(add_scalar(tanh(o_) + v1, T(-0.5)), T(10)));
   }
 };
 
