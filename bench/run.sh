@@ -110,6 +110,16 @@ if [[ $run_torch -eq 1 ]]; then
     echo "== PyTorch baseline ($python, $threads threads, LD_PRELOAD=${preload[*]:-none}, MALLOC_CONF=$malloc_conf)"
     MALLOC_CONF="$malloc_conf" LD_PRELOAD="${preload[*]:-}" "$python" "$root/bench/pytorch_baseline.py" --threads "$threads" \
       --out "$torch_json" "${only_args[@]}"
+    # The stage-2 replica (bench/pytorch_vrnn.py, the vrnn_* cases) writes its own file; merge it in.
+    if [[ -z "$only" || "vrnn" == *"$only"* || "$only" == *vrnn* ]]; then
+      echo "== PyTorch stage-2 replica (bench/pytorch_vrnn.py)"
+      "$python" "$root/bench/pytorch_vrnn.py" --threads "$threads" --mode select --out "$torch_json.vrnn" "${only_args[@]}"
+      "$python" - "$torch_json" "$torch_json.vrnn" <<'PY'
+import json, sys
+a = json.load(open(sys.argv[1])); a.update(json.load(open(sys.argv[2])))
+json.dump(a, open(sys.argv[1], "w"), indent=1)
+PY
+    fi
     torch_args=(--torch "$torch_json")
   else
     echo "== $python cannot import torch: skipping the PyTorch comparison (apt-get install python3-torch)"

@@ -35,6 +35,7 @@
 #include "../model/keypoint_detector.hpp"
 #include "../model/losses.hpp"
 #include "../model/skeleton.hpp"
+#include "../model/sparse_encoder.hpp"
 #include "../optim/adam.hpp"
 #include "../optim/schedule.hpp"
 
@@ -47,7 +48,9 @@ template <class T>
 class SkeletonModel : public nn::Module<T> {
  public:
   model::DetectorConfig cfg;
-  model::KeypointDetector<T> detector;
+  // The encoder is picked by cfg.encoder at run time ("dense": spec 2.2; "sparse": docs/SPARSE.md), with the
+  // same parameter names either way.
+  model::KeypointDetector<T, model::ConfiguredEncoder<T>> detector;
   model::Affinity<T> affinity;
   SkeletonModel(Rng& rng, const model::DetectorConfig& c)
       : nn::Module<T>("SkeletonModel"), cfg(c), detector(rng, c), affinity(c.keypoints) {
@@ -114,6 +117,9 @@ struct Stage1Options {
   bool quiet = false;
   int keypoints_override = 0;     // > 0: use this K instead of the preset's
   double vol_reverse = -1;        // >= 0 overrides the default (0 for paper, 1 for fast; docs/DESIGN.md)
+  // Loss weights set after the preset ("recon", "sparse", "sep", "vol", "local", "time", "complex", "traj",
+  // "vol_reverse"), for ablations: {{"recon", 0}} trains the keypoints on the volume and graph losses alone.
+  std::vector<std::pair<std::string, double>> weight_overrides;
 
   // Applies the preset's K, sigma_g and weights to the detector config and the weights.
   void resolve() {
@@ -122,6 +128,22 @@ struct Stage1Options {
     detector.sigma_g = p.sigma_g;
     weights = p.w;
     weights.vol_reverse = vol_reverse >= 0 ? vol_reverse : (detector.name == "paper" ? 0.0 : 1.0);
+    for (const auto& [name, value] : weight_overrides) {
+      double* w = name == "recon"     ? &weights.recon
+                : name == "sparse"    ? &weights.sparse
+                : name == "sep"       ? &weights.sep
+                : name == "vol"       ? &weights.vol
+                : name == "local"     ? &weights.local
+                : name == "time"      ? &weights.time
+                : name == "complex"   ? &weights.complex
+                : name == "traj"      ? &weights.traj
+                : name == "vol_reverse" ? &weights.vol_reverse
+                                      : nullptr;
+      MARIONETTE_CHECK(w != nullptr, "Stage1Options: unknown loss weight '", name,
+                       "' (recon, sparse, sep, vol, local, time, complex, traj, vol_reverse)");
+      MARIONETTE_CHECK(std::isfinite(value) && value >= 0, "Stage1Options: loss weight '", name, "' must be finite and >= 0, got ", value);
+      *w = value;
+    }
   }
   json to_json() const {
     return {{"stage", 1},
