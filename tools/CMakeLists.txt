@@ -2,7 +2,8 @@
 # parses the arguments: subcommands with --help, typed options and clear errors, header-only.
 find_package(CLI11 REQUIRED)
 find_package(nlohmann_json REQUIRED)
-add_executable(marionette_cli marionette.cpp)
+# marionette.cpp: main and the stage-1 subcommands; cli_dynamics.cpp: the stage-2 ones (compiled in parallel).
+add_executable(marionette_cli marionette.cpp cli_dynamics.cpp)
 set_target_properties(marionette_cli PROPERTIES OUTPUT_NAME marionette)
 target_link_libraries(marionette_cli PRIVATE marionette_build_flags CLI11::CLI11 nlohmann_json::nlohmann_json)
 install(TARGETS marionette_cli RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})

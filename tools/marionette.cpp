@@ -5,6 +5,9 @@
 //   marionette train-skeleton --data data/arm --preset panda --out runs/arm
 //   marionette skeleton --model runs/arm --input data/arm/points.npy --out out/arm
 //   marionette eval --pred out/arm --gt data/arm
+//   marionette train-dynamics --model runs/arm --data data/arm --out runs/arm-dyn   (cli_dynamics.cpp)
+//   marionette generate --model runs/arm-dyn --input data/arm --out out/arm-gen
+//   marionette interpolate --model runs/arm-dyn --input data/arm --out out/arm-interp
 //   marionette demo
 #include <CLI/CLI.hpp>
 #include <marionette/data/synth.hpp>
@@ -19,10 +22,18 @@
 #include <iostream>
 #include <optional>
 
+#include "cli_common.hpp"
+
 using namespace marionette;
 namespace fs = std::filesystem;
 
 namespace {
+
+// The demo's stage 2 (docs/DYNAMICS.md has the timings): the paper's VRNN with a narrower GRU, a short run.
+constexpr long long kDemoDynamicsSteps = 150;
+constexpr int kDemoDynamicsBatch = 8;
+constexpr long long kDemoDynamicsHidden = 256;
+constexpr int kDemoTrajectories = 1000;
 
 // ---- synth ------------------------------------------------------------------------------------------
 struct SynthArgs {
@@ -31,16 +42,9 @@ struct SynthArgs {
   std::uint64_t seed = 0;
 };
 
-void write_text_atomic(const std::string& path, const std::string& text) {
-  const std::string tmp = path + ".tmp." + std::to_string(::getpid());
-  {
-    std::ofstream f(tmp, std::ios::binary);
-    MARIONETTE_CHECK(f.good(), path, ": cannot create file");
-    f << text;
-    MARIONETTE_CHECK(f.good(), path, ": write failed");
-  }
-  fs::rename(tmp, path);
-}
+using cli::frame_time_of;
+using cli::load_data;
+using cli::write_text_atomic;
 
 std::string default_motion(Body b) {
   switch (b) {
@@ -78,22 +82,6 @@ void run_synth(const SynthArgs& a) {
   });
   std::printf("synth: %s/%s, %d frames x %d points, %lld ground-truth joints -> %s\n", a.body.c_str(), motion.c_str(),
               a.frames, a.points, (long long)c.gt.joints.dim(1), a.out.c_str());
-}
-
-// A data path: a file (.npy, .anime, ...), a folder of per-frame files, or a synth folder (points.npy or frames/).
-Sequence load_data(const std::string& path) {
-  if (fs::is_directory(path)) {
-    if (fs::exists(path + "/points.npy")) return load_sequence(path + "/points.npy");
-    if (fs::is_directory(path + "/frames")) return load_sequence(path + "/frames");
-  }
-  return load_sequence(path);
-}
-double frame_time_of(const std::string& path, double fallback) {
-  const std::string meta = (fs::is_directory(path) ? path : fs::path(path).parent_path().string()) + "/gt_parents.json";
-  if (!fs::exists(meta)) return fallback;
-  std::ifstream f(meta);
-  nlohmann::json j = nlohmann::json::parse(f, nullptr, false);
-  return j.is_discarded() ? fallback : j.value("frame_time", fallback);
 }
 
 // ---- train-skeleton ---------------------------------------------------------------------------------
@@ -247,11 +235,18 @@ int main(int argc, char** argv) {
   ev->add_option("--json", ej, "also write the report as JSON");
 
   std::string dout = "out/demo", dbody = "robot";
-  long long dsteps = 0;
-  auto* demo = app.add_subcommand("demo", "synth -> train-skeleton (fast) -> skeleton -> eval on a built-in body");
+  long long dsteps = 0, ddyn_steps = kDemoDynamicsSteps;
+  int dtraj = kDemoTrajectories;
+  auto* demo = app.add_subcommand("demo", "synth -> train-skeleton (fast) -> skeleton -> eval -> train-dynamics -> generate "
+                                          "-> interpolate on a built-in body");
   demo->add_option("--out", dout, "output folder")->capture_default_str();
   demo->add_option("--body", dbody, "robot | humanoid | hand | quadruped")->capture_default_str();
-  demo->add_option("--steps", dsteps, "training steps (default: per body)");
+  demo->add_option("--steps", dsteps, "stage-1 training steps (default: per body)");
+  demo->add_option("--dynamics-steps", ddyn_steps, "stage-2 training steps (0: stop after the skeleton)")->capture_default_str()
+      ->check(CLI::NonNegativeNumber);
+  demo->add_option("--trajectories", dtraj, "interpolation trajectories")->capture_default_str()->check(CLI::PositiveNumber);
+
+  const std::function<bool()> run_dynamics = cli::add_dynamics_commands(app);
 
   CLI11_PARSE(app, argc, argv);
   if (threads > 0) set_num_threads(threads);
@@ -286,9 +281,41 @@ int main(int argc, char** argv) {
       k.out = dout + "/skeleton";
       run_skeleton(k);
       run_eval(k.out, s.out, dout + "/eval.json");
-      std::printf("demo: done in %.0f s; outputs in %s (skeleton.json, skeleton.bvh, keypoints.npy, preview.png, eval.json)\n",
-                  std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count(), dout.c_str());
+      const double stage1_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+      if (ddyn_steps > 0) {
+        // The paper's second half on the same sequence: the dynamics on the frozen detector, then a
+        // generation from its first frames and an interpolation between keyframes (docs/DYNAMICS.md).
+        cli::TrainDynamicsArgs d;
+        d.model = t.out;
+        d.data = {s.out};
+        d.out = dout + "/dynamics";
+        d.steps = ddyn_steps;
+        d.batch = kDemoDynamicsBatch;
+        d.hidden = kDemoDynamicsHidden;
+        d.checkpoint_every = std::max<long long>(1, ddyn_steps / 4);
+        cli::run_train_dynamics(d);
+        cli::GenerateArgs g;
+        g.model = d.out;
+        g.input = s.out;
+        g.out = dout + "/generate";
+        cli::run_generate(g);
+        cli::InterpolateArgs i;
+        i.model = d.out;
+        i.input = s.out;
+        i.out = dout + "/interpolate";
+        i.start = s.frames / 2;
+        i.trajectories = dtraj;
+        cli::run_interpolate(i);
+      }
+      const double total_s = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+      std::printf("demo: done in %.0f s (skeleton %.0f s, dynamics %.0f s); outputs in %s: skeleton/ (skeleton.json, "
+                  "skeleton.bvh, keypoints.npy, preview.png), eval.json%s\n",
+                  total_s, stage1_s, total_s - stage1_s, dout.c_str(),
+                  ddyn_steps > 0 ? ", generate/ (keypoints.npy, sample_*.bvh, preview.png), interpolate/ (model/lerp/slerp "
+                                   ".bvh, interpolation.json with M-CD, preview.png)"
+                                 : "");
     }
+    run_dynamics();
   } catch (const std::exception& e) {
     std::fprintf(stderr, "marionette: error: %s\n", e.what());
     return 1;
