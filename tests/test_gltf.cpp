@@ -3,6 +3,7 @@
 // glTF's own skinning evaluated from the file against geometry/skinning.hpp's LBS; the keypoint-motion
 // proxy (boxes follow the bones, only the root translates); points; weight normalization; failed writes
 // leave nothing behind. Set MARIONETTE_GLTF_TEST_OUT=DIR to keep the files (tools/validate_gltf.sh DIR/*.gltf).
+#include <marionette/data/synth.hpp>
 #include <marionette/io/gltf.hpp>
 
 #include <unistd.h>
@@ -390,6 +391,37 @@ TEST_CASE("write_keypoint_motion_gltf: a box per bone follows the keypoints; onl
   const Gltf g1(dir.path + "/one_frame.gltf");
   check_structure(g1, dir.path + "/one_frame.bin");
   CHECK(g1.doc["nodes"][0]["name"] == "joint0");
+}
+
+TEST_CASE("write_keypoint_motion_gltf: a branching humanoid's ground-truth motion; every proxy bone follows its joints") {
+  OutDir dir("humanoid");
+  // Rigid offsets in each parent's frame, so the Kabsch rotations at the branching joints are exact too.
+  const SynthClip c = synthesize(Body::Humanoid, "dance", 8, 10, 3);
+  const Tensor<float>& kp = c.gt.joints;  // (T, J, 3)
+  const index_t T = kp.dim(0), J = kp.dim(1);
+  const std::string path = dir.path + "/humanoid.gltf";
+  write_keypoint_motion_gltf(path, kp, c.gt.parents, c.gt.names, 0, c.seq.frame_time);
+  const Gltf g(path);
+  check_structure(g, dir.path + "/humanoid.bin");
+  std::vector<std::pair<int, int>> bones;  // (parent, child) in proxy_bone_mesh's order
+  for (index_t j = 0; j < J; ++j)
+    if (c.gt.parents[std::size_t(j)] >= 0) bones.push_back({c.gt.parents[std::size_t(j)], int(j)});
+  REQUIRE(g.doc["accessors"][std::size_t(g.attribute("POSITION"))]["count"] == 8 * bones.size());
+  auto joint = [&](index_t t, int j) { return Eigen::Vector3d(kp[(t * J + j) * 3], kp[(t * J + j) * 3 + 1], kp[(t * J + j) * 3 + 2]); };
+  for (index_t t = 0; t < T; ++t) {
+    const std::vector<Eigen::Vector3d> x = g.skinned(t);
+    double err = 0;
+    for (std::size_t b = 0; b < bones.size(); ++b) {
+      Eigen::Vector3d lo = Eigen::Vector3d::Zero(), hi = Eigen::Vector3d::Zero();
+      for (int i = 0; i < 4; ++i) {
+        lo += x[8 * b + std::size_t(i)] / 4;
+        hi += x[8 * b + 4 + std::size_t(i)] / 4;
+      }
+      err = std::max({err, (lo - joint(t, bones[b].first)).norm(), (hi - joint(t, bones[b].second)).norm()});
+    }
+    INFO("frame " << t << ": max bone-end error " << err);
+    CHECK(err < kSkinning);
+  }
 }
 
 TEST_CASE("write_gltf: points, weight normalization and merging, URI encoding") {
