@@ -65,7 +65,8 @@ run(TRUE ${CLI} train-dynamics --model ${WORK}/run --data ${WORK}/data --out ${W
 expect_in("${last_output}" "resumed at 2")
 run(TRUE ${CLI} generate --model ${WORK}/dyn --input ${WORK}/data --out ${WORK}/gen --cond-frames 3 --frames 4 --samples 2)
 expect_in("${last_output}" "bone-length drift")
-foreach(f keypoints.npy generation.json sample_00.bvh sample_01.bvh frames/sample_01/frame_0006.ply preview.png decoded.npy)
+foreach(f keypoints.npy generation.json sample_00.bvh sample_01.bvh sample_01.gltf sample_01.bin frames/sample_01/frame_0006.ply
+          preview.png decoded.npy)
   if(NOT EXISTS ${WORK}/gen/${f})
     message(FATAL_ERROR "generate did not write ${f}")
   endif()
@@ -74,7 +75,7 @@ run(TRUE ${CLI} interpolate --model ${WORK}/dyn --input ${WORK}/data --out ${WOR
     --trajectories 8)
 expect_in("${last_output}" "slerp")
 foreach(f interpolation.json keypoints_model.npy keypoints_lerp.npy keypoints_slerp.npy keypoints_detected.npy model.bvh
-          lerp.bvh slerp.bvh frames/model/frame_0008.ply preview.png decoded.npy voxels.npy)
+          lerp.bvh slerp.bvh model.gltf model.bin slerp.gltf frames/model/frame_0008.ply preview.png decoded.npy voxels.npy)
   if(NOT EXISTS ${WORK}/interp/${f})
     message(FATAL_ERROR "interpolate did not write ${f}")
   endif()

@@ -8,6 +8,10 @@ set_target_properties(marionette_cli PROPERTIES OUTPUT_NAME marionette)
 target_link_libraries(marionette_cli PRIVATE marionette_build_flags CLI11::CLI11 nlohmann_json::nlohmann_json)
 install(TARGETS marionette_cli RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 
+# The dynamics module's quality run (a long run, not a test; docs/DYNAMICS.md): not installed.
+add_executable(marionette_dynamics_quality dynamics_quality.cpp)
+target_link_libraries(marionette_dynamics_quality PRIVATE marionette_build_flags CLI11::CLI11 nlohmann_json::nlohmann_json)
+
 # The marionette command end to end on a tiny run: synth -> train-skeleton -> skeleton -> eval, plus the
 # bad-input paths (each must fail with a message naming the file, and leave no output folder).
 if(MARIONETTE_BUILD_TESTS)

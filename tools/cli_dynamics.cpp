@@ -233,6 +233,7 @@ GenerateSummary run_generate(const GenerateArgs& a) {
       std::snprintf(name, sizeof name, "sample_%02lld", (long long)m);
       const Tensor<float> km = row(g.full, m);
       pipeline::write_motion_bvh(dir + "/" + name + ".bvh", km, ps, 0, ft);
+      pipeline::write_motion_gltf(dir + "/" + name + ".gltf", km, ps, 0, ft);
       pipeline::write_motion_ply_frames(dir + "/frames/" + name, km, ps);
       if (m < 4)
         for (index_t f : cols) {
@@ -337,6 +338,7 @@ InterpolateSummary run_interpolate(const InterpolateArgs& a) {
       write_npy(dir + "/keypoints_" + m.name + ".npy", m.input);
       if (std::string(m.name) != "detected") {
         pipeline::write_motion_bvh(dir + "/" + m.name + ".bvh", m.input, ps, 0, ft);
+        pipeline::write_motion_gltf(dir + "/" + m.name + ".gltf", m.input, ps, 0, ft);
         pipeline::write_motion_ply_frames(dir + "/frames/" + m.name, m.input, ps);
       }
       for (index_t f : cols) {

@@ -21,6 +21,8 @@
 // not blow the ratio up). With the rotation_fk decoder it is float rounding by construction.
 // Diversity: the mean over frames and over sample pairs i < j of the mean joint distance |x_i - x_j|
 // (the "average pairwise distance" of motion-generation papers), input units; 0 for M = 1.
+// Files: write_motion_bvh / write_motion_gltf / write_motion_ply_frames export a keypoint motion over a
+// pruned skeleton (dim keypoints dropped as `marionette skeleton` does), rest pose an observed frame.
 #pragma once
 #include <algorithm>
 #include <cmath>
@@ -30,6 +32,7 @@
 #include <vector>
 
 #include "../eval/metrics.hpp"
+#include "../io/gltf.hpp"
 #include "export.hpp"
 #include "stage1.hpp"
 
@@ -238,6 +241,18 @@ inline void write_motion_bvh(const std::string& path, const Tensor<float>& kp, c
     for (int j = 0; j < named.skeleton.size(); ++j) named.skeleton.names.push_back("joint" + std::to_string(ps.kept[std::size_t(j)]));
   }
   write_bvh(path, keypoints_to_bvh(kp, named, rest_frame, frame_time));
+}
+
+// The same motion as a glTF 2.0 skinned proxy (a box per bone) with its animation (io/gltf.hpp): path.gltf
+// and its .bin; rest pose = frame rest_frame, joint rotations in BVH's convention.
+inline void write_motion_gltf(const std::string& path, const Tensor<float>& kp, const PrunedSkeleton& ps, int rest_frame,
+                              double frame_time) {
+  std::vector<std::string> names = ps.skeleton.names;
+  if (names.size() != std::size_t(ps.skeleton.size())) {
+    names.clear();
+    for (int j = 0; j < ps.skeleton.size(); ++j) names.push_back("joint" + std::to_string(ps.kept[std::size_t(j)]));
+  }
+  write_keypoint_motion_gltf(path, kp, ps.skeleton.parents, names, rest_frame, frame_time, ps.kept);
 }
 
 // One preview tile: points (N, 3) and the kept joints of frame f of kp (L, K, 4).
