@@ -1,0 +1,78 @@
+#!/usr/bin/env bash
+# tools/skeleton_quality.sh: the skeleton module's quality on the built-in bodies (issue 4), from real runs.
+# For each body: synthesize a sequence with ground truth, train stage 1 on it, extract the skeleton, evaluate
+# (SC-score, joint-to-keypoint distance as a fraction of body size, Chamfer x1e4 of the reconstruction), and
+# write one markdown table + the JSON reports. A long run (minutes per body), not a test.
+set -euo pipefail
+
+usage() {
+  cat <<'EOF'
+usage: tools/skeleton_quality.sh [options] [-- extra train-skeleton flags]
+
+  --bodies LIST     comma-separated bodies (default: robot,humanoid,hand,quadruped)
+  --steps N         training steps per body (default: 1200)
+  --frames N        frames per synthesized sequence (default: 80)
+  --out DIR         where runs, outputs and the table go (default: out/quality)
+  --bin PATH        the marionette binary (default: build/release/tools/marionette)
+  --threads N       OpenMP threads (default: all cores)
+  --seed N          seed of synthesis and training (default: 0)
+  -h, --help        this text
+
+Everything after -- goes to every `marionette train-skeleton` call (e.g. -- --config paper --encoder sparse).
+Writes DIR/quality.md (the table) and DIR/<body>/eval.json.
+EOF
+}
+
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+bodies="robot,humanoid,hand,quadruped"; steps=1200; frames=80; out="out/quality"; seed=0
+bin="$root/build/release/tools/marionette"; threads=""
+extra=()
+while [[ $# -gt 0 ]]; do
+  case "$1" in
+    --bodies) bodies="$2"; shift 2 ;;
+    --steps) steps="$2"; shift 2 ;;
+    --frames) frames="$2"; shift 2 ;;
+    --out) out="$2"; shift 2 ;;
+    --bin) bin="$2"; shift 2 ;;
+    --threads) threads="$2"; shift 2 ;;
+    --seed) seed="$2"; shift 2 ;;
+    -h|--help) usage; exit 0 ;;
+    --) shift; extra=("$@"); break ;;
+    *) echo "skeleton_quality.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
+  esac
+done
+[[ -x "$bin" ]] || { echo "skeleton_quality.sh: $bin not found: build first (bash scripts/test.sh) or pass --bin" >&2; exit 1; }
+mk=("$bin"); [[ -n "$threads" ]] && mk+=(--threads "$threads")
+mkdir -p "$out"
+table="$out/quality.md"
+{
+  echo "| body | preset | steps | SC-score | target | joint distance / body size | Chamfer x1e4 | train s |"
+  echo "|---|---|---|---|---|---|---|---|"
+} > "$table.tmp"
+IFS=, read -ra list <<< "$bodies"
+for body in "${list[@]}"; do
+  case "$body" in
+    robot) preset=panda; target=0.95 ;;
+    humanoid) preset=aist; target=0.85 ;;
+    hand) preset=hanco; target=0.90 ;;
+    quadruped) preset=animals; target=0.85 ;;
+    *) echo "skeleton_quality.sh: unknown body '$body'" >&2; exit 2 ;;
+  esac
+  d="$out/$body"
+  rm -rf "$d"; mkdir -p "$d"
+  echo "== $body: synth ($frames frames), train $steps steps (preset $preset) ${extra[*]:-}"
+  "${mk[@]}" synth --body "$body" --frames "$frames" --points 3000 --seed "$seed" --out "$d/data" > "$d/log.txt" 2>&1
+  t0=$(date +%s)
+  "${mk[@]}" train-skeleton --data "$d/data" --preset "$preset" --steps "$steps" --seed "$seed" --out "$d/run" \
+    "${extra[@]}" >> "$d/log.txt" 2>&1
+  t1=$(date +%s)
+  "${mk[@]}" skeleton --model "$d/run" --input "$d/data" --out "$d/skeleton" >> "$d/log.txt" 2>&1
+  "${mk[@]}" eval --pred "$d/skeleton" --gt "$d/data" --json "$d/eval.json" | tee -a "$d/log.txt"
+  sc=$(grep -o '"sc_score": *[0-9.eE+-]*' "$d/eval.json" | awk -F: '{printf "%.3f", $2}')
+  fr=$(grep -o '"mean_joint_distance_fraction": *[0-9.eE+-]*' "$d/eval.json" | awk -F: '{printf "%.1f%%", 100*$2}')
+  ch=$(grep -o '"chamfer_x1e4": *[0-9.eE+-]*' "$d/eval.json" | awk -F: '{printf "%.1f", $2}')
+  echo "| $body | $preset | $steps | $sc | $target | $fr | $ch | $((t1 - t0)) |" >> "$table.tmp"
+done
+mv "$table.tmp" "$table"
+echo "== $table"
+cat "$table"
