@@ -90,6 +90,8 @@ struct TrainArgs {
   double fusion_init = -1;   // >= 0 overrides the config
   double heat_init_std = -1; // > 0 overrides the config
   std::optional<double> fusion_bias;  // overrides the config
+  std::string encoder;                // non-empty overrides the config
+  std::vector<std::string> weight_args;  // NAME=VALUE loss-weight overrides
   std::vector<std::string> data;
   std::string preset = "panda", config = "fast", out;
   pipeline::Stage1Options opt;
@@ -101,6 +103,18 @@ pipeline::Stage1Result run_train(TrainArgs a) {
   if (a.fusion_init >= 0) a.opt.detector.fusion_init = a.fusion_init;
   if (a.heat_init_std > 0) a.opt.detector.heat_init_std = a.heat_init_std;
   if (a.fusion_bias) a.opt.detector.fusion_bias = *a.fusion_bias;
+  if (!a.encoder.empty()) a.opt.detector.encoder = a.encoder;
+  for (const auto& w : a.weight_args) {
+    const auto eq = w.find('=');
+    MARIONETTE_CHECK(eq != std::string::npos && eq > 0, "train-skeleton: --weight expects NAME=VALUE, got '", w, "'");
+    double v = 0;
+    try {
+      v = std::stod(w.substr(eq + 1));
+    } catch (const std::exception&) {
+      fail("train-skeleton: --weight ", w, ": the value is not a number");
+    }
+    a.opt.weight_overrides.emplace_back(w.substr(0, eq), v);
+  }
   a.opt.keypoints_override = a.keypoints;
   std::vector<Sequence> seqs;
   for (const auto& p : a.data) seqs.push_back(load_data(p));
@@ -205,10 +219,17 @@ int main(int argc, char** argv) {
   train->add_option("--clip-len", ta.opt.clip_len, "frames per clip (T)")->capture_default_str()->check(CLI::Range(3, 1000));
   train->add_option("--sample-rate", ta.opt.sample_rate, "take every n-th frame")->capture_default_str()->check(CLI::PositiveNumber);
   train->add_option("--lr", ta.opt.lr, "Adam learning rate")->capture_default_str();
+  train->add_option("--first-decay", ta.opt.first_decay, "fraction of the run after which the LR is divided by 4 (spec 6.2)")
+      ->capture_default_str()->check(CLI::Range(0.0, 1.0));
+  train->add_option("--second-decay", ta.opt.second_decay, "fraction of the run after which the LR is divided by 10")
+      ->capture_default_str()->check(CLI::Range(0.0, 1.0));
   train->add_option("--keypoints", keypoints_override, "override the preset's K");
   train->add_option("--fusion-init", fusion_init, "fusion weights init (0 = the paper's N(0, 0.02^2))");
   train->add_option("--heat-init-std", heat_init_std, "std of the heat heads' init (paper 0.02)");
   train->add_option("--fusion-bias", ta.fusion_bias, "init of the fusion's bias c (paper 0)");
+  train->add_option("--weight", ta.weight_args, "override a loss weight, NAME=VALUE (recon, sparse, sep, vol, local, time, complex, traj, vol_reverse); repeatable");
+  train->add_option("--encoder", ta.encoder, "dense (spec 2.2) or sparse (submanifold convs on occupied voxels, docs/SPARSE.md)")
+      ->check(CLI::IsMember({"dense", "sparse"}));
   train->add_option("--vol-reverse", ta.opt.vol_reverse, "weight of the keypoint-to-voxel term (default: 0 paper, 1 fast)");
   train->add_option("--checkpoint-every", ta.opt.checkpoint_every, "steps between checkpoints")->capture_default_str();
   train->add_option("--seed", ta.opt.seed, "random seed (init and data order)")->capture_default_str();
