@@ -27,6 +27,11 @@ struct Result {
   double flop_fwd = 0;    // useful floating-point operations of one forward (2 per multiply-add)
   double flop_fwdbwd = 0; // ... of forward + backward
   double bytes_fwd = 0;   // minimal bytes moved by one forward (for memory-bound ops)
+  // Whole-model runners (bench_stage1.cpp): memory and parameter count, printed beside PyTorch's when its
+  // JSON has "peak_mb" / "params" for the case (0 = not measured).
+  double peak_mb = 0;        // peak RSS growth of the process over the timed steps, MiB (the runner says how)
+  double alloc_peak_mb = 0;  // the caching allocator's peak of live bytes during the timed steps, MiB
+  double params = 0;         // trainable + frozen parameters of the model
   std::string note;
 };
 

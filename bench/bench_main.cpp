@@ -74,11 +74,32 @@ int main(int argc, char** argv) {
     std::printf("%-44s %9.3f %8.1f %5.0f %9.3f %8.1f %5.0f %8s %8s", name.c_str(), r.fwd_ms, gf,
                 100 * gf / peak, r.fwdbwd_ms, gfb, 100 * gfb / peak, rf, rfb);
     if (r.bytes_fwd > 0) std::printf("  fwd %.1f GB/s", r.bytes_fwd / (r.fwd_ms * 1e6));
+    if (r.peak_mb > 0) {
+      const double tm = torch.contains(name) ? torch[name].value("peak_mb", 0.0) : 0.0;
+      std::printf("  peak RSS %.0f MB", r.peak_mb);
+      if (tm > 0) std::printf(" (torch %.0f MB, ours/torch %.2f)", tm, r.peak_mb / tm);
+    }
+    if (r.params > 0) {
+      const double tp = torch.contains(name) ? torch[name].value("params", 0.0) : 0.0;
+      std::printf("  params %.0f", r.params);
+      if (tp > 0) std::printf(" (torch %.0f: %s)", tp, tp == r.params ? "match" : "MISMATCH");
+    }
     if (!r.note.empty()) std::printf("  %s", r.note.c_str());
     std::printf("\n");
     std::fflush(stdout);
     out.push_back({{"name", name}, {"fwd_ms", r.fwd_ms}, {"fwdbwd_ms", r.fwdbwd_ms}, {"fwd_gflops", gf},
                    {"fwdbwd_gflops", gfb}, {"torch_fwd_ms", tf}, {"torch_fwdbwd_ms", tfb}});
+    if (r.peak_mb > 0 || r.params > 0) {
+      auto& o = out.back();
+      o["peak_mb"] = r.peak_mb;
+      o["alloc_peak_mb"] = r.alloc_peak_mb;
+      o["params"] = r.params;
+      o["note"] = r.note;
+      if (torch.contains(name)) {
+        o["torch_peak_mb"] = torch[name].value("peak_mb", 0.0);
+        o["torch_params"] = torch[name].value("params", 0.0);
+      }
+    }
   }
   if (!out_path.empty()) {
     std::ofstream f(out_path);

@@ -10,6 +10,7 @@ usage: bench/run.sh [options]
 Builds marionette_bench (Release, -march=native), runs bench/pytorch_baseline.py on the cases of
 bench/cases.json with PyTorch at its best (torch.set_num_threads, jemalloc and OpenBLAS preloaded,
 jemalloc told to keep freed memory),
+plus bench/pytorch_vrnn.py and bench/pytorch_stage1.py (the whole stage-2 and stage-1 steps),
 then runs marionette_bench on the same cases and prints one table with the speed ratios
 (xTorch > 1 means marionette is faster). Both run in the same invocation, back to back, because
 this machine is shared and noisy: compare ratios from one run, not numbers across runs.
@@ -115,6 +116,17 @@ if [[ $run_torch -eq 1 ]]; then
       echo "== PyTorch stage-2 replica (bench/pytorch_vrnn.py)"
       "$python" "$root/bench/pytorch_vrnn.py" --threads "$threads" --mode select --out "$torch_json.vrnn" "${only_args[@]}"
       "$python" - "$torch_json" "$torch_json.vrnn" <<'PY'
+import json, sys
+a = json.load(open(sys.argv[1])); a.update(json.load(open(sys.argv[2])))
+json.dump(a, open(sys.argv[1], "w"), indent=1)
+PY
+    fi
+    # The stage-1 replica (bench/pytorch_stage1.py, the stage1_step cases: step time, peak RSS, parameter
+    # count) likewise; it filters the cases with --only itself and writes an empty file when none match.
+    if [[ -z "$only" ]] || grep -qF -- "$only" <<<"$(grep -o '"stage1_step [^"]*"' "$root/bench/cases.json")"; then
+      echo "== PyTorch stage-1 replica (bench/pytorch_stage1.py)"
+      "$python" "$root/bench/pytorch_stage1.py" --threads "$threads" --out "$torch_json.stage1" "${only_args[@]}"
+      "$python" - "$torch_json" "$torch_json.stage1" <<'PY'
 import json, sys
 a = json.load(open(sys.argv[1])); a.update(json.load(open(sys.argv[2])))
 json.dump(a, open(sys.argv[1], "w"), indent=1)

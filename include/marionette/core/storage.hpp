@@ -40,6 +40,7 @@ class CachingAllocator {
         it->second.pop_back();
         cached_bytes_ -= sz;
         in_use_bytes_ += sz;
+        if (in_use_bytes_ > peak_bytes_) peak_bytes_ = in_use_bytes_;
         return p;
       }
     }
@@ -77,6 +78,8 @@ class CachingAllocator {
   std::size_t in_use_bytes() const { std::lock_guard<std::mutex> l(mu_); return in_use_bytes_; }
   std::size_t cached_bytes() const { std::lock_guard<std::mutex> l(mu_); return cached_bytes_; }
   std::size_t peak_bytes() const { std::lock_guard<std::mutex> l(mu_); return peak_bytes_; }
+  // Restarts peak_bytes() from the bytes in use now (to measure the peak of one phase, e.g. a step).
+  void reset_peak() { std::lock_guard<std::mutex> l(mu_); peak_bytes_ = in_use_bytes_; }
 
  private:
   // Size classes: multiples of 64 B below 64 KiB, of 4 KiB below 4 MiB, then of 1 MiB. Blocks are only
