@@ -21,7 +21,7 @@ function(expect_in text what)
   endif()
 endfunction()
 
-foreach(sub synth train-skeleton skeleton eval demo train-dynamics generate interpolate)
+foreach(sub synth train-skeleton skeleton eval demo train-dynamics generate interpolate retarget)
   run(TRUE ${CLI} ${sub} --help)
 endforeach()
 run(TRUE ${CLI} synth --body robot --frames 12 --points 800 --out ${WORK}/data)
@@ -89,6 +89,22 @@ run(TRUE ${CLI} train-dynamics --model ${WORK}/run --data ${WORK}/data --out ${W
 run(TRUE ${CLI} generate --model ${WORK}/dynpos --input ${WORK}/data --out ${WORK}/genpos --cond-frames 3 --frames 4)
 expect_in("${last_output}" "position decoder")
 
+# Retargeting onto a box mesh (8 vertices, 12 triangles).
+file(WRITE ${WORK}/box.obj "v -0.1 0 -0.1\nv 0.1 0 -0.1\nv 0.1 0 0.1\nv -0.1 0 0.1\nv -0.1 0.6 -0.1\nv 0.1 0.6 -0.1\n"
+     "v 0.1 0.6 0.1\nv -0.1 0.6 0.1\nf 1 2 3\nf 1 3 4\nf 5 7 6\nf 5 8 7\nf 1 5 6\nf 1 6 2\nf 2 6 7\nf 2 7 3\n"
+     "f 3 7 8\nf 3 8 4\nf 4 8 5\nf 4 5 1\n")
+run(TRUE ${CLI} retarget --model ${WORK}/dyn --source ${WORK}/data --target ${WORK}/box.obj --out ${WORK}/ret --frames 4
+    --target-samples 500)
+foreach(f frames/frame_0003.obj joints.npy target_keypoints.npy retarget.bvh retarget.gltf retarget.bin preview.png
+          retarget.json)
+  if(NOT EXISTS ${WORK}/ret/${f})
+    message(FATAL_ERROR "retarget did not write ${f}")
+  endif()
+endforeach()
+run(TRUE ${CLI} retarget --model ${WORK}/run --rotations keypoints --source ${WORK}/data --target ${WORK}/box.obj
+    --out ${WORK}/ret1 --frames 3 --target-samples 500)
+file(WRITE ${WORK}/empty.obj "# no vertices\n")
+
 # Bad input for stage 2: the other stage's checkpoint either way, a stage-1 folder as --out, keyframes out of
 # range, a detector with another K, frames past the end of the sequence.
 run(FALSE ${CLI} generate --model ${WORK}/run --input ${WORK}/data --out ${WORK}/bad4)
@@ -108,7 +124,14 @@ run(FALSE ${CLI} interpolate --model ${WORK}/dyn --input ${WORK}/data --out ${WO
 expect_in("${last_output}" "has 12 frames")
 run(FALSE ${CLI} generate --model ${WORK}/dyn --input ${WORK}/trunc.npy --out ${WORK}/bad9)
 expect_in("${last_output}" "trunc.npy")
-foreach(d bad4 bad5 bad6 bad7 bad8 bad9)
+run(FALSE ${CLI} retarget --model ${WORK}/dyn --source ${WORK}/data --target ${WORK}/empty.obj --out ${WORK}/bad10)
+expect_in("${last_output}" "empty.obj")
+run(FALSE ${CLI} retarget --model ${WORK}/run --source ${WORK}/data --target ${WORK}/box.obj --out ${WORK}/bad11)
+expect_in("${last_output}" "stage-1")
+run(FALSE ${CLI} retarget --model ${WORK}/dyn --detector ${WORK}/run6 --source ${WORK}/data --target ${WORK}/box.obj
+    --out ${WORK}/bad12)
+expect_in("${last_output}" "K = 6")
+foreach(d bad4 bad5 bad6 bad7 bad8 bad9 bad10 bad11 bad12)
   if(EXISTS ${WORK}/${d})
     message(FATAL_ERROR "a failed command left ${d} behind")
   endif()

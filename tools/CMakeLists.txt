@@ -2,8 +2,9 @@
 # parses the arguments: subcommands with --help, typed options and clear errors, header-only.
 find_package(CLI11 REQUIRED)
 find_package(nlohmann_json REQUIRED)
-# marionette.cpp: main and the stage-1 subcommands; cli_dynamics.cpp: the stage-2 ones (compiled in parallel).
-add_executable(marionette_cli marionette.cpp cli_dynamics.cpp)
+# marionette.cpp: main and the stage-1 subcommands; cli_dynamics.cpp: train-dynamics, generate, interpolate;
+# cli_retarget.cpp: retarget (separate translation units, so that they can compile in parallel).
+add_executable(marionette_cli marionette.cpp cli_dynamics.cpp cli_retarget.cpp)
 set_target_properties(marionette_cli PROPERTIES OUTPUT_NAME marionette)
 target_link_libraries(marionette_cli PRIVATE marionette_build_flags CLI11::CLI11 nlohmann_json::nlohmann_json)
 install(TARGETS marionette_cli RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})

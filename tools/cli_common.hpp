@@ -1,7 +1,7 @@
 // tools/cli_common.hpp: what the translation units of the marionette command share. marionette.cpp
 // holds main and the stage-1 subcommands (synth, train-skeleton, skeleton, eval, demo); cli_dynamics.cpp
-// the stage-2 ones (train-dynamics, generate, interpolate, retarget). They are separate files so that the
-// two cores compile them in parallel; the argument structs are plain (no pipeline types) so that
+// the stage-2 ones (train-dynamics, generate, interpolate); cli_retarget.cpp retarget. They are separate
+// files so that they can compile in parallel; the argument structs are plain (no pipeline types) so that
 // marionette.cpp does not parse the stage-2 headers.
 #pragma once
 #include <unistd.h>
@@ -110,9 +110,23 @@ struct InterpolateSummary {
   nlohmann::json mcd;  // {"model": x1e4, "lerp": ..., "slerp": ..., "detected": ...}
 };
 
+struct RetargetArgs {
+  std::string model, source, target, out, detector;
+  std::string rotations = "vrnn", root = "source";
+  int start = 0, frames = 0, sample_rate = 1, target_samples = 20000;
+  double target_scale = 0.8, threshold = 0.2;
+  std::uint64_t seed = 0;
+};
+struct RetargetSummary {
+  double seconds = 0;
+  index_t frames = 0;
+};
+
 TrainDynamicsSummary run_train_dynamics(const TrainDynamicsArgs& a);
 GenerateSummary run_generate(const GenerateArgs& a);
 InterpolateSummary run_interpolate(const InterpolateArgs& a);
+RetargetSummary run_retarget(const RetargetArgs& a);                 // cli_retarget.cpp
+CLI::App* add_retarget_command(CLI::App& app, RetargetArgs& a);     // cli_retarget.cpp
 
 // Adds train-dynamics, generate, interpolate (and retarget) to `app`; the returned function runs the one
 // that was selected on the command line and says whether one was.

@@ -3,6 +3,7 @@
 //   marionette train-dynamics --model runs/arm --data data/arm --out runs/arm-dyn
 //   marionette generate --model runs/arm-dyn --input data/arm --out out/arm-gen
 //   marionette interpolate --model runs/arm-dyn --input data/arm --out out/arm-interp
+//   (retarget: cli_retarget.cpp)
 //
 // Argument parsing, checks of the command line's own values and printing; the work is in
 // include/marionette/pipeline (stage2.hpp, dynamics_eval.hpp).
@@ -381,6 +382,7 @@ std::function<bool()> add_dynamics_commands(CLI::App& app) {
   auto td = std::make_shared<TrainDynamicsArgs>();
   auto ga = std::make_shared<GenerateArgs>();
   auto ia = std::make_shared<InterpolateArgs>();
+  auto ra = std::make_shared<RetargetArgs>();
 
   auto* train = app.add_subcommand("train-dynamics", "Train stage 2 (the VRNN dynamics module) on the keypoints of a frozen "
                                                      "stage-1 detector");
@@ -445,10 +447,13 @@ std::function<bool()> add_dynamics_commands(CLI::App& app) {
   itp->add_option("--threshold", ia->threshold, "BVH/PLY: drop keypoints with mean intensity below this")->capture_default_str();
   itp->add_flag("!--no-volumes", ia->volumes, "do not write decoded.npy / voxels.npy");
 
+  CLI::App* rt = add_retarget_command(app, *ra);
+
   return [=]() {
     if (*train) run_train_dynamics(*td);
     else if (*gen) run_generate(*ga);
     else if (*itp) run_interpolate(*ia);
+    else if (*rt) run_retarget(*ra);
     else return false;
     return true;
   };
