@@ -145,3 +145,32 @@ TEST_CASE("detect_keypoints: keypoints come back in the input's coordinates") {
   CHECK(s.size() == 12);
   std::filesystem::remove_all(d);
 }
+
+TEST_CASE("Stage1Options: loss-weight overrides apply after the preset; unknown names and bad values are refused") {
+  pipeline::Stage1Options o;
+  o.preset = "hanco";
+  o.weight_overrides = {{"recon", 0.0}, {"vol_reverse", 3.0}};
+  o.resolve();
+  CHECK(o.weights.recon == 0.0);
+  CHECK(o.weights.vol_reverse == 3.0);
+  CHECK(o.weights.vol == 0.1);  // the preset's, untouched
+  CHECK(o.to_json().at("weights").at(0) == 0.0);
+  o.weight_overrides = {{"volume", 1.0}};
+  CHECK(error_message([&] { o.resolve(); }).find("unknown loss weight 'volume'") != std::string::npos);
+  o.weight_overrides = {{"sep", -1.0}};
+  CHECK(error_message([&] { o.resolve(); }).find("'sep' must be finite and >= 0") != std::string::npos);
+}
+
+TEST_CASE("SkeletonModel: the encoder follows DetectorConfig::encoder, with the same parameter names") {
+  model::DetectorConfig c = model::DetectorConfig::fast();
+  c.keypoints = 4;
+  Rng r1(3), r2(3);
+  pipeline::SkeletonModel<float> dense(r1, c);
+  c.encoder = "sparse";
+  pipeline::SkeletonModel<float> sparse(r2, c);
+  const auto a = dense.named_parameters(), b = sparse.named_parameters();
+  REQUIRE(a.size() == b.size());
+  for (std::size_t i = 0; i < a.size(); ++i) CHECK(a[i].first == b[i].first);
+  CHECK(!dense.detector.enc.is_sparse());
+  CHECK(sparse.detector.enc.is_sparse());
+}
