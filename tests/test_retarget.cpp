@@ -209,7 +209,13 @@ TEST_CASE("retarget (VRNN rotations): decoded rotations, target bone lengths alo
   o.seed = 7;
   CHECK(max_abs_diff(pipeline::retarget(dm, detector(), src, tgt, o).vertices, r.vertices) > 0.0f);
 
-  // glTF: a skinned mesh with K joints and the T frames (io/gltf.hpp and test_gltf check the skinning).
+  // The glTF scene animates joint k by the global map x -> rotations_k (x - mu^tgt_k) + mu'_k from an
+  // unrotated bind pose (gltf_lbs_scene, whose skinning test_gltf checks); that is the same LBS.
+  Tensor<float> vin({tgt.vertices.rows(), 3});
+  std::copy_n(tgt.vertices.data(), vin.numel(), vin.data());
+  const Tensor<float> same = linear_blend_skinning(vin, r.weights, r.target_keypoints, identity_rotations(K), r.joints, r.rotations);
+  CHECK(rel_max_diff(same, r.vertices) < kFloatRel);
+  // glTF: a skinned mesh with K joints and the T frames.
   // MARIONETTE_GLTF_TEST_OUT=DIR keeps the file for tools/validate_gltf.sh.
   const char* keep = std::getenv("MARIONETTE_GLTF_TEST_OUT");
   const std::string dir = keep ? std::string(keep) + "/retarget" : temp_dir("gltf");
