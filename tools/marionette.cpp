@@ -29,11 +29,12 @@ namespace fs = std::filesystem;
 
 namespace {
 
-// The demo's stage 2 (docs/DYNAMICS.md has the timings): the paper's VRNN with a narrower GRU, a short run.
-constexpr long long kDemoDynamicsSteps = 150;
-constexpr int kDemoDynamicsBatch = 8;
-constexpr long long kDemoDynamicsHidden = 256;
-constexpr int kDemoTrajectories = 1000;
+// The demo's stage 2: the paper's VRNN (H 512, Z 128, batch 16 clips of 20 frames) for a short run, and an
+// interpolation with 2000 of the paper's 10000 trajectories: ~65 s of one core in all (docs/DYNAMICS.md).
+constexpr long long kDemoDynamicsSteps = 500;
+constexpr int kDemoDynamicsBatch = 16;
+constexpr long long kDemoDynamicsHidden = 512;
+constexpr int kDemoTrajectories = 2000;
 
 // ---- synth ------------------------------------------------------------------------------------------
 struct SynthArgs {
