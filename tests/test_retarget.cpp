@@ -4,6 +4,7 @@
 // file-level entry point on real stage-1 and stage-2 run folders, and every bad-input error.
 // (The LBS and weights themselves are tested on plain tensors in test_skinning.cpp.)
 #include <marionette/data/synth.hpp>
+#include <marionette/pipeline/export.hpp>
 #include <marionette/pipeline/retarget.hpp>
 
 #include <unistd.h>
@@ -232,6 +233,56 @@ TEST_CASE("retarget (VRNN rotations): decoded rotations, target bone lengths alo
   CHECK(g["accessors"][in]["count"] == T);
   CHECK(std::filesystem::file_size(dir + "/r.bin") == g["buffers"][0]["byteLength"].get<std::uintmax_t>());
   if (!keep) std::filesystem::remove_all(dir);
+}
+
+TEST_CASE("detect_source: one normalization over the whole source; windows of the detector only past source_window") {
+  const Sequence src = source();
+  const std::vector<int> frames = {0, 1, 2, 3, 4};
+  const pipeline::DetectedClip whole = pipeline::detect_clip(detector(), src, frames);
+  const pipeline::DetectedClip same = pipeline::detect_source(detector(), src, frames, 5);
+  CHECK(max_abs_diff(same.keypoints, whole.keypoints) == 0.0f);
+  const pipeline::DetectedClip win = pipeline::detect_source(detector(), src, frames, 2);
+  REQUIRE(win.keypoints.shape() == whole.keypoints.shape());
+  CHECK(win.norm.bmin == whole.norm.bmin);
+  CHECK(win.norm.L == whole.norm.L);
+  CHECK(win.frames == frames);
+  for (float v : win.keypoints) CHECK(std::isfinite(v));
+  pipeline::RetargetOptions o;
+  o.rotations = "keypoints";
+  o.source_window = 2;
+  CHECK(pipeline::retarget(detector(), chain(K), src, target_mesh(), o).vertices.dim(0) == 5);
+}
+
+TEST_CASE("joint_motion_from_keypoints (the glTF proxy's rotations) gives skeleton.bvh's local rotations") {
+  // A branching humanoid with noisy keypoints: Kabsch at the hips and the chest, shortest arcs elsewhere.
+  const SynthClip c = synthesize(Body::Humanoid, "jump", 6, 10, 4);
+  const index_t T = c.gt.joints.dim(0), J = c.gt.joints.dim(1);
+  Rng rng(8);
+  Tensor<float> kp({T, J, 4});
+  for (index_t i = 0; i < T * J; ++i) {
+    for (int d = 0; d < 3; ++d) kp[4 * i + d] = c.gt.joints[3 * i + d] + float(rng.uniform(-0.02, 0.02));
+    kp[4 * i + 3] = 1.0f;
+  }
+  PrunedSkeleton ps;
+  ps.skeleton.parents = c.gt.parents;
+  ps.skeleton.order = tree_order(c.gt.parents, "test");
+  ps.skeleton.root = ps.skeleton.order[0];
+  ps.skeleton.names = c.gt.names;
+  for (index_t j = 0; j < J; ++j) ps.kept.push_back(int(j));
+  const int rest = 2;
+  const BvhMotion bvh = pipeline::keypoints_to_bvh(kp, ps, rest, c.seq.frame_time);
+  const JointMotion jm = joint_motion_from_keypoints(kp, c.gt.parents, rest);
+  const std::vector<int> off = bvh_channel_offsets(bvh);
+  for (index_t t = 0; t < T; ++t)
+    for (std::size_t i = 0; i < ps.skeleton.order.size(); ++i) {
+      const int j = ps.skeleton.order[i];  // the BVH file lists joints in FK order
+      std::vector<double> vals;  // frames is column-major: gather the joint's channels
+      for (std::size_t ch = 0; ch < bvh.joints[i].channels.size(); ++ch) vals.push_back(bvh.frames(t, off[i] + int(ch)));
+      const Eigen::Matrix3d B = bvh_local_rotation(bvh.joints[i], vals.data());
+      const float* q = jm.rotations.data() + (t * J + j) * 4;
+      const Eigen::Matrix3d G = Eigen::Quaterniond(q[3], q[0], q[1], q[2]).toRotationMatrix();
+      CHECK((B - G).norm() < kOrthonormal);
+    }
 }
 
 TEST_CASE("retarget: bad input gives clear errors") {

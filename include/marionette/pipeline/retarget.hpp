@@ -14,6 +14,8 @@
 //   1. Source: frames start, start + s, ... of the source sequence are ONE clip: normalized together
 //      (scale 1) and detected in one forward (detect_clip), giving (T, K, 4) in the clip's linspace frame.
 //      Its intensities are replaced by frame 0's in every frame (as the code, "to consistently visualize rigs").
+//      A source longer than source_window (40, the code's T) keeps the one normalization but is detected
+//      in windows of 40 frames (detect_source), so that any length fits in memory.
 //   2. Target: the mesh is normalized with scale 0.8 (spec 1.4) and run through the detector as a 1-frame
 //      clip; its intensities are replaced by the source's frame-0 intensities.
 //   3. Rotations (RetargetOptions::rotations):
@@ -67,6 +69,7 @@ struct RetargetOptions {
   int source_start = 0;
   int source_frames = 0;           // 0: every frame from source_start on, at source_sample_rate
   int source_sample_rate = 1;
+  int source_window = 40;          // detector forward passes of at most this many frames (the code's T = 40)
   double target_scale = 0.8;       // spec 1.4's scale for the target's normalization
   int target_samples = 20000;      // surface samples added to the target's vertices for its voxels (0: vertices only)
   std::uint64_t seed = 0;          // the posterior noise ("vrnn") and the surface samples
@@ -81,6 +84,7 @@ struct RetargetOptions {
     MARIONETTE_CHECK(target_scale > 0 && target_scale <= 1 && std::isfinite(target_scale), "retarget: target_scale ",
                      target_scale, " must be in (0, 1]");
     MARIONETTE_CHECK(target_samples >= 0, "retarget: target_samples ", target_samples, " must be >= 0");
+    MARIONETTE_CHECK(source_window >= 1, "retarget: source_window ", source_window, " must be >= 1");
     MARIONETTE_CHECK(skin.hardness >= 0 && std::isfinite(skin.hardness) && std::isfinite(skin.threshold),
                      "retarget: skin hardness ", skin.hardness, " must be finite and >= 0, threshold ", skin.threshold, " finite");
   }
@@ -132,6 +136,30 @@ inline Mesh read_target_mesh(const std::string& path) {
   }
   MARIONETTE_CHECK(m.vertices.rows() > 0, "retarget: ", path, ": the target mesh has no vertices");
   return m;
+}
+
+// The source's keypoints (T, K, 4) in the linspace frame of ONE normalization over all `frames` (spec 7: the
+// source is one clip, so the root trajectory lives in one frame). The detector runs on windows of at most
+// `window` frames, each seeing its own temporal mean in the context branch: with T <= window this is
+// detect_clip exactly; longer sources stay within memory (a forward pass holds its frames' activations).
+inline DetectedClip detect_source(const SkeletonModel<float>& m, const Sequence& seq, const std::vector<int>& frames, int window) {
+  MARIONETTE_CHECK(!frames.empty() && window >= 1, "retarget: no source frames, or a window of ", window);
+  if (int(frames.size()) <= window) return detect_clip(m, seq, frames);
+  const int G = m.cfg.grid, K = m.cfg.keypoints, T = int(frames.size());
+  DetectedClip d;
+  d.norm = ClipNormalization::fit(select_frames(seq, frames));
+  d.grid = G;
+  d.frames = frames;
+  d.keypoints = Tensor<float>({T, K, 4});
+  NoGrad ng;
+  for (int s = 0; s < T; s += window) {
+    const int n = std::min(window, T - s);
+    const std::vector<int> part(frames.begin() + s, frames.begin() + s + n);
+    const Tensor<float> vox = voxelize(d.norm.to_normalized(select_frames(seq, part)), G);
+    model::DetectorOutput<float> out = m.detector.forward(Var<float>(vox.reshape(std::vector<index_t>{1, n, 1, G, G, G})), false);
+    std::copy_n(out.keypoints.value().data(), index_t(n) * K * 4, d.keypoints.data() + index_t(s) * K * 4);
+  }
+  return d;
 }
 
 // The target's keypoints: (K, 4) in the linspace frame of its own normalization (scale `scale`).
@@ -234,7 +262,8 @@ inline RetargetResult run_retarget(const DynamicsModel* dm, const SkeletonModel<
   const int L = int(source.frames.size());
   MARIONETTE_CHECK(o.source_start < L, "retarget: source_start ", o.source_start, " is out of range for a source of ", L, " frames");
   const int n = o.source_frames > 0 ? o.source_frames : (L - o.source_start + o.source_sample_rate - 1) / o.source_sample_rate;
-  const DetectedClip src = detect_clip(det, source, clip_frames(L, o.source_start, n, o.source_sample_rate, "retarget"));
+  const DetectedClip src =
+      detect_source(det, source, clip_frames(L, o.source_start, n, o.source_sample_rate, "retarget"), o.source_window);
   const index_t T = src.keypoints.dim(0);
   Tensor<float> skp = src.keypoints.clone();  // (T, K, 4) linspace
   for (index_t t = 1; t < T; ++t)
