@@ -142,6 +142,17 @@ TEST_CASE("diversity and joint error: hand-made") {
   CHECK(pipeline::keypoint_extent(q) == doctest::Approx(5.0).epsilon(kHandExact));
 }
 
+TEST_CASE("voxel changes: cells that flip between consecutive frames") {
+  // Three frames of 2x2x2: frame 1 adds a cell, frame 2 moves it (one off, one on) -> 1 + 2 = 3.
+  Tensor<float> v = Tensor<float>::zeros({3, 2, 2, 2});
+  v[0] = 1;
+  v[8 + 0] = 1, v[8 + 3] = 0.7f;
+  v[16 + 0] = 1, v[16 + 5] = 0.9f;
+  CHECK(pipeline::voxel_changes(v) == 3);
+  Tensor<float> still = Tensor<float>::ones({4, 2, 2, 2});
+  CHECK(pipeline::voxel_changes(still) == 0);
+}
+
 TEST_CASE("voxels back to input points: bin centres through the clip normalization") {
   Sequence seq = robot_clip(2);
   const int G = 32;

@@ -85,10 +85,12 @@ json mcd_json(const MotionChamfer& m) {
 // "0.123", "0.123 (3/40 terms skipped)", or "undefined (...)" when no term could be evaluated: a decoded
 // motion without voxel changes against a moving clip (eval/metrics.hpp: a Chamfer term with exactly one
 // empty set is skipped, so 0 there would mean nothing).
-std::string mcd_text(const MotionChamfer& m) {
+std::string mcd_text(const MotionChamfer& m, index_t changes) {
   char b[160];
-  if (m.skipped == m.terms)
-    std::snprintf(b, sizeof b, "undefined (all %d terms skipped: no voxel changes on one side)", m.terms);
+  if (m.skipped == m.terms && changes == 0)
+    std::snprintf(b, sizeof b, "undefined (the decoded motion has no voxel change)");
+  else if (m.skipped == m.terms)
+    std::snprintf(b, sizeof b, "undefined (all %d terms skipped)", m.terms);
   else if (m.skipped > 0)
     std::snprintf(b, sizeof b, "%.3f (%d/%d terms skipped)", m.value * 1e4, m.skipped, m.terms);
   else
@@ -201,7 +203,9 @@ GenerateSummary run_generate(const GenerateArgs& a) {
       model::median_bone_lengths(g.cond.reshape(std::vector<index_t>{1, Tc, index_t(K), 4}), dm.skeleton).reshape(
           std::vector<index_t>{index_t(K)});
   const pipeline::BoneDrift drift = pipeline::bone_length_drift(g.gen, dm.skeleton, ref);
-  const double apd = pipeline::mean_pairwise_distance(g.gen), extent = pipeline::keypoint_extent(g.cond);
+  // Body size: the conditioning clip's largest bounding-box edge (its normalization's L, input units), not
+  // the keypoints' extent, which is ~0 when the stage-1 keypoints collapse.
+  const double apd = pipeline::mean_pairwise_distance(g.gen), extent = g.clip.norm.L;
   const PrunedSkeleton ps = prune_dim(dm.skeleton, pipeline::mean_intensity(g.cond), a.threshold);
   const double ft = seq.frame_time * a.sample_rate;
 
@@ -222,7 +226,7 @@ GenerateSummary run_generate(const GenerateArgs& a) {
                {"skeleton", skeleton_json(dm.skeleton, ps)},
                {"bone_lengths", std::vector<float>(ref.begin(), ref.end())},
                {"bone_length_drift", drift_json(drift)},
-               {"diversity", {{"mean_pairwise_distance", apd}, {"relative", extent > 0 ? apd / extent : 0.0}, {"extent", extent}}}};
+               {"diversity", {{"mean_pairwise_distance", apd}, {"relative", extent > 0 ? apd / extent : 0.0}, {"body_size", extent}}}};
   // The preview's keypoints: the rows of g.full seen as (M * T, K, 4).
   const Tensor<float> flat = g.full.reshape(std::vector<index_t>{M * T, index_t(K), 4});
   pipeline::detail::write_folder_atomically(a.out, [&](const std::string& dir) {
@@ -251,7 +255,7 @@ GenerateSummary run_generate(const GenerateArgs& a) {
   });
   GenerateSummary s{seconds_since(t0), drift.max_rel, apd};
   std::printf("generate: %lld samples x %lld frames (%lld conditioning) -> %s; bone-length drift max %.2e of the mean bone "
-              "(%s), diversity %.4f (%.1f%% of the body extent); %.1f s\n",
+              "(%s), diversity %.4f (%.1f%% of the body size); %.1f s\n",
               (long long)M, (long long)T, (long long)Tc, a.out.c_str(), drift.max_rel,
               dm.options.decoder == "rotation_fk" ? "FK: rounding only" : "position decoder", apd,
               extent > 0 ? 100 * apd / extent : 0.0, s.seconds);
@@ -297,12 +301,13 @@ InterpolateSummary run_interpolate(const InterpolateArgs& a) {
       {"slerp", pipeline::slerp_interpolate(r.clip.keypoints, r.net.keyframes, dm.skeleton, dm.offset_param()), r.slerp, {}, {}, 0}};
   std::vector<char> between(std::size_t(L), 1);
   for (int k : r.net.keyframes) between[std::size_t(k)] = 0;
-  const double extent = pipeline::keypoint_extent(r.detected);
+  const double extent = r.clip.norm.L;  // body size: the clip's largest bounding-box edge, input units
   json methods = json::object(), mcd = json::object();
   for (Method& m : ms) {
     m.mcd = pipeline::keypoint_motion_chamfer(det, real, m.linspace, &m.decoded);
     m.joint_error = pipeline::mean_joint_error(m.input, r.detected, between);
     json j = mcd_json(m.mcd);
+    j["decoded_voxel_changes"] = pipeline::voxel_changes(m.decoded);
     if (std::string(m.name) != "detected") {
       j["joint_error"] = m.joint_error;
       j["joint_error_rel"] = extent > 0 ? m.joint_error / extent : 0.0;
@@ -326,12 +331,14 @@ InterpolateSummary run_interpolate(const InterpolateArgs& a) {
                {"trajectories", a.trajectories},
                {"seed", a.seed},
                {"frame_time", ft},
-               {"extent", extent},
+               {"body_size", extent},
+               {"real_voxel_changes", pipeline::voxel_changes(real)},
                {"skeleton", skeleton_json(dm.skeleton, ps)},
                {"methods", methods},
                {"notes", "mcd_x1e4: M-CD (paper Eq. 22) x 1e4 of the decoded keypoints against the real frames' voxels; "
-                         "'detected' is the decoder's own floor. joint_error: mean keypoint distance to the detections "
-                         "over the in-between frames, input units."}};
+                         "'detected' is the decoder's own floor; null = undefined: every term had exactly one empty "
+                         "set, e.g. decoded_voxel_changes 0 (a stage-1 decoder that only copies frame 1). joint_error: mean keypoint distance to the detections "
+                         "over the in-between frames, input units; joint_error_rel: / body_size (the clip's largest bounding-box edge)."}};
   pipeline::detail::write_folder_atomically(a.out, [&](const std::string& dir) {
     const std::vector<index_t> cols = pipeline::spaced_frames(L, 7);
     std::vector<pipeline::PreviewTile> tiles;
@@ -369,10 +376,12 @@ InterpolateSummary run_interpolate(const InterpolateArgs& a) {
   std::printf("interpolate: %lld frames, keyframes", (long long)L);
   for (int k : r.net.keyframes) std::printf(" %d", k);
   std::printf(" -> %s (%.1f s)\n", a.out.c_str(), s.seconds);
-  std::printf("  %-9s %-60s %s\n", "method", "M-CD x1e4 vs the real frames", "in-between joint error");
+  std::printf("  %-9s %-52s %-14s %s\n", "method", "M-CD x1e4 vs the real frames", "voxel changes", "in-between joint error");
   for (const Method& m : ms)
-    std::printf("  %-9s %-60s %s\n", m.name, mcd_text(m.mcd).c_str(),
+    std::printf("  %-9s %-52s %-14lld %s\n", m.name, mcd_text(m.mcd, pipeline::voxel_changes(m.decoded)).c_str(),
+                (long long)pipeline::voxel_changes(m.decoded),
                 std::string(m.name) == "detected" ? "(the decoder's floor)" : std::to_string(m.joint_error).c_str());
+  std::printf("  %-9s %-52s %-14lld\n", "real", "", (long long)pipeline::voxel_changes(real));
   return s;
 }
 

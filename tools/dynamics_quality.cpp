@@ -13,11 +13,13 @@
 //      the clip's real voxels (pipeline/dynamics_eval.hpp), plus the decoded detections as the decoder's
 //      floor; the in-between keypoint error against the detections;
 //   4. generation from the clip's first T_cond frames by both models: bone-length drift (relative to the
-//      mean conditioning bone length) and diversity (mean pairwise distance of the samples / body extent);
+//      mean conditioning bone length) and diversity (mean pairwise distance of the samples / body size);
 //   5. the stage-1 SC-score of the test clips, for context.
-// Statistics over test clips: mean and a 95% confidence interval (Student t, n - 1 degrees of freedom),
+// Body size = the clip's largest bounding-box edge (its normalization's L), not the keypoints' extent, which
+// is ~0 when the stage-1 keypoints collapse. Statistics over test clips: mean and a 95% confidence interval (Student t, n - 1 degrees of freedom),
 // and for M-CD also the paired difference NM - X per clip. An M-CD whose every term is undefined (a
-// decoded motion without voxel changes, eval/metrics.hpp) is left out and counted.
+// decoded motion without voxel changes, eval/metrics.hpp) is left out and counted; the decoded motion's
+// voxel changes over the real clip's say how much motion the stage-1 decoder expresses at all.
 // Output: <out>/dynamics_quality.json and <out>/dynamics_quality.md (written atomically), run folders under
 // <out>/<body>/.
 #include <CLI/CLI.hpp>
@@ -172,7 +174,7 @@ json run_body(const Args& a, const std::string& body_name, std::ostringstream& m
 
   // 3-5. held-out clips
   const char* methods[] = {"nm", "vrnn", "lerp", "slerp", "detected"};
-  std::map<std::string, std::vector<double>> mcd, err, drift, div;
+  std::map<std::string, std::vector<double>> mcd, err, drift, div, changes;
   std::vector<double> sc;
   pipeline::InterpolateOptions io;
   io.keyframe_every = a.keyframe_every;
@@ -194,9 +196,13 @@ json run_body(const Args& a, const std::string& body_name, std::ostringstream& m
     const Tensor<float>* inp[] = {&in.model, &ib.model, &in.lerp, &in.slerp, &in.detected};
     std::vector<char> between(std::size_t(a.interp_frames), 1);
     for (int k : in.net.keyframes) between[std::size_t(k)] = 0;
-    const double extent = pipeline::keypoint_extent(in.detected);
+    const double extent = in.clip.norm.L;  // body size: the clip's largest bounding-box edge (input units)
+    const double real_changes = double(pipeline::voxel_changes(real));
     for (int m = 0; m < 5; ++m) {
-      mcd[methods[m]].push_back(mcd_value(pipeline::keypoint_motion_chamfer(*det, real, ls[m])));
+      Tensor<float> decoded;
+      mcd[methods[m]].push_back(mcd_value(pipeline::keypoint_motion_chamfer(*det, real, ls[m], &decoded)));
+      changes[methods[m]].push_back(real_changes > 0 ? double(pipeline::voxel_changes(decoded)) / real_changes
+                                                     : std::numeric_limits<double>::quiet_NaN());
       if (m < 4)
         err[methods[m]].push_back(extent > 0 ? pipeline::mean_joint_error(*inp[m], in.detected, between) / extent
                                              : std::numeric_limits<double>::quiet_NaN());
@@ -211,7 +217,7 @@ json run_body(const Args& a, const std::string& body_name, std::ostringstream& m
       const pipeline::BoneDrift bd = pipeline::bone_length_drift(g.gen, dm.skeleton, ref);
       drift[key].push_back(bd.mean_rel);
       drift[key + "_max"].push_back(bd.max_rel);
-      const double e = pipeline::keypoint_extent(g.cond);
+      const double e = g.clip.norm.L;
       div[key].push_back(e > 0 ? pipeline::mean_pairwise_distance(g.gen) / e : 0.0);
     }
     Tensor<float> kp = pipeline::detect_keypoints(*det, seq);
@@ -223,7 +229,7 @@ json run_body(const Args& a, const std::string& body_name, std::ostringstream& m
   json res = {{"training", train_info}, {"test_clips", test.size()}, {"train_sequences", train.size()}, {"motions", motions}};
   json jm = json::object();
   for (const char* m : methods) {
-    json e = {{"mcd_x1e4", stat_of(mcd[m]).to_json()}};
+    json e = {{"mcd_x1e4", stat_of(mcd[m]).to_json()}, {"voxel_changes_vs_real", stat_of(changes[m]).to_json()}};
     if (std::string(m) != "detected") e["inbetween_error_rel"] = stat_of(err[m]).to_json();
     if (std::string(m) != "nm" && std::string(m) != "detected") {
       std::vector<double> d;
@@ -243,16 +249,17 @@ json run_body(const Args& a, const std::string& body_name, std::ostringstream& m
   md << "### " << body_name << "\n\n"
      << train.size() << " training sequences (" << a.frames << " frames), " << test.size()
      << " held-out clips; stage-1 SC-score on them " << stat_of(sc).text() << ". Mean ± 95% CI over the clips.\n\n"
-     << "| method | M-CD x1e4 | NM − method (paired) | in-between error / body extent |\n|---|---|---|---|\n";
+     << "| method | M-CD x1e4 | NM − method (paired) | decoded voxel changes / real | in-between error / body size |\n"
+     << "|---|---|---|---|---|\n";
   const char* label[] = {"Neural Marionette (rotation_fk)", "VRNN baseline (position)", "Lerp", "Slerp", "decoded detections (floor)"};
   for (int m = 0; m < 5; ++m) {
     std::vector<double> d;
     for (std::size_t i = 0; i < mcd["nm"].size(); ++i) d.push_back(mcd["nm"][i] - mcd[methods[m]][i]);
     md << "| " << label[m] << " | " << stat_of(mcd[methods[m]]).text() << " | "
-       << (m == 0 || m == 4 ? std::string("") : stat_of(d).text()) << " | " << (m == 4 ? std::string("") : stat_of(err[methods[m]]).text("%.4f"))
-       << " |\n";
+       << (m == 0 || m == 4 ? std::string("") : stat_of(d).text()) << " | " << stat_of(changes[methods[m]]).text("%.4f") << " | "
+       << (m == 4 ? std::string("") : stat_of(err[methods[m]]).text("%.4f")) << " |\n";
   }
-  md << "\n| generation (" << a.gen_samples << " samples of " << a.gen_frames << " frames) | bone-length drift, mean | drift, max | diversity (APD / extent) |\n|---|---|---|---|\n"
+  md << "\n| generation (" << a.gen_samples << " samples of " << a.gen_frames << " frames) | bone-length drift, mean | drift, max | diversity (APD / body size) |\n|---|---|---|---|\n"
      << "| Neural Marionette | " << stat_of(drift["nm"]).text("%.2e") << " | " << stat_of(drift["nm_max"]).text("%.2e") << " | "
      << stat_of(div["nm"]).text("%.4f") << " |\n"
      << "| VRNN baseline | " << stat_of(drift["vrnn"]).text("%.2e") << " | " << stat_of(drift["vrnn_max"]).text("%.2e") << " | "

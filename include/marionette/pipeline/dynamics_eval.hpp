@@ -87,6 +87,19 @@ inline MotionChamfer keypoint_motion_chamfer(const SkeletonModel<float>& det, co
   return m;
 }
 
+// How many cells change occupancy (>= 0.5) from frame t - 1 to t, summed over t, of volumes (T, ...): the
+// size of all of M-CD's V+ and V- sets together. 0 for a decoded motion means every M-CD term against a
+// moving clip is undefined (a decoder that only copies v_1).
+inline index_t voxel_changes(const Tensor<float>& v) {
+  MARIONETTE_CHECK(v.defined() && v.rank() >= 2 && v.dim(0) >= 1, "voxel_changes: volumes must be (T, ...), got ",
+                   v.defined() ? v.shape().to_string() : std::string("undefined"));
+  const index_t T = v.dim(0), n = v.numel() / T;
+  index_t c = 0;
+  for (index_t t = 1; t < T; ++t)
+    for (index_t i = 0; i < n; ++i) c += (v[t * n + i] >= kVoxelThreshold) != (v[(t - 1) * n + i] >= kVoxelThreshold);
+  return c;
+}
+
 // Occupied cells (>= 0.5) of one (G, G, G) volume of a clip, as points in the input's coordinates
 // (the spec 1.5 bin centres mapped back through the clip's normalization).
 inline Tensor<float> voxels_to_input_points(const float* vol, int G, const ClipNormalization& norm) {
