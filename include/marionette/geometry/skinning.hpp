@@ -138,6 +138,24 @@ inline Eigen::Matrix3d kabsch_rotation(const std::vector<Eigen::Vector3d>& a, co
   return svd.matrixV() * D * svd.matrixU().transpose();
 }
 
+// The global rotation of joint j at frame t from keypoint positions pos(frame, joint), relative to frame
+// `rest`: the bone to its only child turned by the shortest arc, the bones to several children by Kabsch;
+// a leaf (no children) keeps `inherited` (its parent's global rotation, or the identity at the root).
+// Shared by joint_motion_from_keypoints and pipeline/export.hpp's keypoints_to_bvh.
+template <class Pos>
+Eigen::Matrix3d joint_global_rotation(const Pos& pos, index_t rest, index_t t, int j, const std::vector<int>& children,
+                                      const Eigen::Matrix3d& inherited) {
+  if (children.size() == 1)
+    return shortest_arc_rotation(pos(rest, children[0]) - pos(rest, j), pos(t, children[0]) - pos(t, j));
+  if (children.empty()) return inherited;
+  std::vector<Eigen::Vector3d> a, b;
+  for (int c : children) {
+    a.push_back(pos(rest, c) - pos(rest, j));
+    b.push_back(pos(t, c) - pos(t, j));
+  }
+  return kabsch_rotation(a, b);
+}
+
 // (K, 3, 3) identity rotations.
 inline Tensor<float> identity_rotations(index_t K) {
   Tensor<float> R = Tensor<float>::zeros({K, 3, 3});
@@ -399,18 +417,8 @@ inline JointMotion joint_motion_from_keypoints(const Tensor<float>& kp, const st
   for (index_t t = 0; t < T; ++t) {
     for (int j : order) {
       const int p = parents[std::size_t(j)];
-      const auto& ch = children[std::size_t(j)];
-      Eigen::Matrix3d g = p < 0 ? Eigen::Matrix3d::Identity() : G[std::size_t(p)];
-      if (ch.size() == 1) {
-        g = shortest_arc_rotation(pos(rest_frame, ch[0]) - pos(rest_frame, j), pos(t, ch[0]) - pos(t, j));
-      } else if (ch.size() >= 2) {
-        std::vector<Eigen::Vector3d> a, b;
-        for (int c : ch) {
-          a.push_back(pos(rest_frame, c) - pos(rest_frame, j));
-          b.push_back(pos(t, c) - pos(t, j));
-        }
-        g = kabsch_rotation(a, b);
-      }
+      const Eigen::Matrix3d g = joint_global_rotation(pos, rest_frame, t, j, children[std::size_t(j)],
+                                                      p < 0 ? Eigen::Matrix3d::Identity() : G[std::size_t(p)]);
       G[std::size_t(j)] = g;
       const Eigen::Matrix3d local = p < 0 ? g : Eigen::Matrix3d(G[std::size_t(p)].transpose() * g);
       Eigen::Quaterniond q(local);

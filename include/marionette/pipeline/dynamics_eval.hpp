@@ -220,30 +220,6 @@ inline double keypoint_extent(const Tensor<float>& kp) {
 
 // ---- files -------------------------------------------------------------------------------------------
 
-// frames/<name>/frame_XXXX.ply under dir: the kept joints of `ps` over kp (L, K, 4), bones as edges.
-inline void write_motion_ply_frames(const std::string& dir, const Tensor<float>& kp, const PrunedSkeleton& ps) {
-  std::filesystem::create_directories(dir);
-  const int J = ps.skeleton.size();
-  Edges edges(J - 1, 2);
-  int e = 0;
-  for (int j = 0; j < J; ++j)
-    if (ps.skeleton.parents[std::size_t(j)] >= 0) {
-      edges(e, 0) = ps.skeleton.parents[std::size_t(j)];
-      edges(e, 1) = j;
-      ++e;
-    }
-  for (index_t f = 0; f < kp.dim(0); ++f) {
-    Points v(J, 3);
-    for (int j = 0; j < J; ++j) v.row(j) = keypoint(kp, f, ps.kept[std::size_t(j)]).cast<float>().transpose();
-    PlyWriteOptions po;
-    po.binary = false;
-    po.edges = edges;
-    char name[64];
-    std::snprintf(name, sizeof name, "/frame_%04lld.ply", (long long)f);
-    write_ply(dir + name, v, po);
-  }
-}
-
 // The BVH of motion kp (L, K, 4) over the pruned skeleton, names as in `marionette skeleton`; rest pose
 // = frame rest_frame (an observed detection in every caller).
 inline void write_motion_bvh(const std::string& path, const Tensor<float>& kp, const PrunedSkeleton& ps, int rest_frame,

@@ -21,6 +21,7 @@
 #include <string>
 #include <vector>
 
+#include "../geometry/skinning.hpp"
 #include "../io/bvh.hpp"
 #include "../io/npy.hpp"
 #include "../io/ply.hpp"
@@ -42,21 +43,6 @@ inline std::vector<double> mean_intensity(const Tensor<float>& kp) {
 inline Eigen::Vector3d keypoint(const Tensor<float>& kp, index_t f, index_t k) {
   const float* p = kp.data() + (f * kp.dim(1) + k) * 4;
   return Eigen::Vector3d(p[0], p[1], p[2]);
-}
-
-// Shortest-arc rotation taking direction a onto direction b.
-inline Eigen::Matrix3d shortest_arc(const Eigen::Vector3d& a, const Eigen::Vector3d& b) {
-  if (a.norm() < 1e-12 || b.norm() < 1e-12) return Eigen::Matrix3d::Identity();
-  return Eigen::Quaterniond::FromTwoVectors(a, b).toRotationMatrix();
-}
-// argmin_R sum |R a_i - b_i|^2 over rotations (Kabsch, det +1).
-inline Eigen::Matrix3d kabsch(const std::vector<Eigen::Vector3d>& a, const std::vector<Eigen::Vector3d>& b) {
-  Eigen::Matrix3d H = Eigen::Matrix3d::Zero();
-  for (std::size_t i = 0; i < a.size(); ++i) H += a[i] * b[i].transpose();
-  Eigen::JacobiSVD<Eigen::Matrix3d> svd(H, Eigen::ComputeFullU | Eigen::ComputeFullV);
-  Eigen::Matrix3d D = Eigen::Matrix3d::Identity();
-  if ((svd.matrixV() * svd.matrixU().transpose()).determinant() < 0) D(2, 2) = -1;
-  return svd.matrixV() * D * svd.matrixU().transpose();
 }
 
 // BVH of the pruned skeleton over keypoint trajectories kp (L, K, 4); joint i of `ps` is keypoint
@@ -99,18 +85,8 @@ inline BvhMotion keypoints_to_bvh(const Tensor<float>& kp, const PrunedSkeleton&
   for (index_t f = 0; f < L; ++f) {
     for (int j : s.order) {
       const int p = s.parents[std::size_t(j)];
-      const auto& ch = children[std::size_t(j)];
-      Eigen::Matrix3d g = p < 0 ? Eigen::Matrix3d::Identity() : R[std::size_t(p)];
-      if (ch.size() == 1) {
-        g = shortest_arc(pos(rest_frame, ch[0]) - pos(rest_frame, j), pos(f, ch[0]) - pos(f, j));
-      } else if (ch.size() >= 2) {
-        std::vector<Eigen::Vector3d> a, b;
-        for (int c : ch) {
-          a.push_back(pos(rest_frame, c) - pos(rest_frame, j));
-          b.push_back(pos(f, c) - pos(f, j));
-        }
-        g = kabsch(a, b);
-      }
+      const Eigen::Matrix3d g = joint_global_rotation(pos, rest_frame, f, j, children[std::size_t(j)],
+                                                      p < 0 ? Eigen::Matrix3d::Identity() : R[std::size_t(p)]);
       R[std::size_t(j)] = g;
       const Eigen::Matrix3d local = p < 0 ? g : Eigen::Matrix3d(R[std::size_t(p)].transpose() * g);
       bvh_set_local_rotation(m, int(f), file_index[std::size_t(j)], local);
@@ -119,6 +95,30 @@ inline BvhMotion keypoints_to_bvh(const Tensor<float>& kp, const PrunedSkeleton&
     for (int d = 0; d < 3; ++d) m.frames(f, d) = r[d];
   }
   return m;
+}
+
+// dir/frame_XXXX.ply: the kept joints of `ps` over kp (L, K, 4), bones as edges.
+inline void write_motion_ply_frames(const std::string& dir, const Tensor<float>& kp, const PrunedSkeleton& ps) {
+  std::filesystem::create_directories(dir);
+  const int J = ps.skeleton.size();
+  Edges edges(J - 1, 2);
+  int e = 0;
+  for (int j = 0; j < J; ++j)
+    if (ps.skeleton.parents[std::size_t(j)] >= 0) {
+      edges(e, 0) = ps.skeleton.parents[std::size_t(j)];
+      edges(e, 1) = j;
+      ++e;
+    }
+  for (index_t f = 0; f < kp.dim(0); ++f) {
+    Points v(J, 3);
+    for (int j = 0; j < J; ++j) v.row(j) = keypoint(kp, f, ps.kept[std::size_t(j)]).cast<float>().transpose();
+    PlyWriteOptions po;
+    po.binary = false;
+    po.edges = edges;
+    char name[64];
+    std::snprintf(name, sizeof name, "/frame_%04lld.ply", (long long)f);
+    write_ply(dir + name, v, po);
+  }
 }
 
 struct ExportOptions {
@@ -198,25 +198,7 @@ inline ExportSummary export_skeleton(const std::string& out_dir, const Sequence&
     write_bvh(dir + "/skeleton.bvh", keypoints_to_bvh(kp, named, opt.rest_frame, opt.frame_time));
     // frames/frame_0000.ply: the kept joints as vertices, the bones as edges
     if (opt.write_ply_frames) {
-      std::filesystem::create_directories(dir + "/frames");
-      Edges edges(J - 1, 2);
-      int e = 0;
-      for (int j = 0; j < J; ++j)
-        if (ps.skeleton.parents[std::size_t(j)] >= 0) {
-          edges(e, 0) = ps.skeleton.parents[std::size_t(j)];
-          edges(e, 1) = j;
-          ++e;
-        }
-      for (index_t f = 0; f < L; ++f) {
-        Points v(J, 3);
-        for (int j = 0; j < J; ++j) v.row(j) = keypoint(kp, f, ps.kept[std::size_t(j)]).cast<float>().transpose();
-        PlyWriteOptions po;
-        po.binary = false;
-        po.edges = edges;
-        char name[64];
-        std::snprintf(name, sizeof name, "/frames/frame_%04lld.ply", (long long)f);
-        write_ply(dir + name, v, po);
-      }
+      write_motion_ply_frames(dir + "/frames", kp, ps);
     }
     // preview.png: evenly spaced frames, points grey, the exported skeleton on top
     {
