@@ -4,8 +4,9 @@
 // such as a GRU unrolled over many steps do not overflow the stack), seeds the output's gradient, and
 // calls each node's closure once, after every consumer of that node has added its contribution.
 // Unless retain_graph is set, each closure and its saved tensors are released as soon as it has run,
-// and gradients of non-leaf nodes are dropped; so a training step's activations are freed by backward
-// itself and memory does not grow over steps.
+// gradients of non-leaf nodes are dropped, and the node itself (with its value) is let go unless the
+// caller still holds it; so a training step's activations are freed by backward itself, progressively,
+// and memory does not grow over steps.
 #pragma once
 #include <unordered_set>
 #include <utility>
@@ -54,6 +55,11 @@ void Var<T>::backward(const Tensor<T>& dout, bool retain_graph) {
       n->inputs.clear();
       n->requires_grad = false;  // the node is now a constant
       if (!n->retain_grad) n->grad = Tensor<T>();
+      // Nothing still to visit needs this node (its consumers ran before it, and it no longer holds its
+      // inputs), so drop the sweep's reference: its value (an activation) is freed now unless the caller
+      // holds the Var, instead of at the end of backward. This is what keeps the peak of a training step
+      // near the forward's saved activations.
+      it->reset();
     }
   }
 }
