@@ -39,6 +39,20 @@ foreach(f skeleton.json keypoints.npy skeleton.bvh preview.png frames/frame_0000
 endforeach()
 run(TRUE ${CLI} eval --pred ${WORK}/skel --gt ${WORK}/data --json ${WORK}/eval.json)
 expect_in("${last_output}" "SC-score")
+# The GT-supervised variant (paper Table 2): K = J = 11 by default; a non-synth --data and K < J are refused.
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --supervise-gt --steps 2 --quiet --out ${WORK}/runsup)
+expect_in("${last_output}" "GT-supervised")
+run(TRUE ${CLI} skeleton --model ${WORK}/runsup --input ${WORK}/data --out ${WORK}/skelsup --no-volumes)
+expect_in("${last_output}" "11 keypoints")
+run(FALSE ${CLI} train-skeleton --data ${WORK}/data/points.npy --supervise-gt --steps 1 --out ${WORK}/badsup1)
+expect_in("${last_output}" "gt_joints.npy")
+run(FALSE ${CLI} train-skeleton --data ${WORK}/data --supervise-gt --keypoints 6 --steps 1 --out ${WORK}/badsup2)
+expect_in("${last_output}" "J = 11")
+foreach(d badsup1 badsup2)
+  if(EXISTS ${WORK}/${d})
+    message(FATAL_ERROR "a failed command left ${d} behind")
+  endif()
+endforeach()
 
 # Bad input: a missing folder, a truncated .npy, a NaN coordinate; clear errors, no output folder.
 run(FALSE ${CLI} skeleton --model ${WORK}/run --input ${WORK}/nope --out ${WORK}/bad1)

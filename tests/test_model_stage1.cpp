@@ -54,6 +54,32 @@ TEST_CASE("volume loss: hand-computed value and gradient check") {
   expect_gradcheck([&](const auto& in) { return volume_loss(in[0], rp); }, {rand_var({2, 3, 3}, 9)});
 }
 
+TEST_CASE("joint supervision loss (GT-supervised variant): hand-computed value, gradient check, K < J refused") {
+  // B = 1, T = 2, K = 3, J = 2: keypoint 2 is not supervised.
+  Var<double> mu(Tensor<double>::from({1, 2, 3, 3}, {0, 0, 0, 1, 0, 0, 5, 5, 5,     // t = 0
+                                                     0, 1, 0, 0, 0, 2, -4, 3, 7}),  // t = 1
+                 true);
+  Tensor<double> gt = Tensor<double>::from({1, 2, 2, 3}, {0, 0, 1, 1, 2, 0,    // |.|^2 = 1, 4
+                                                          0, 1, 0, 0, 0, -1}); // 0, 9
+  Var<double> L = joint_supervision_loss(mu, gt);
+  CHECK(L.item() == doctest::Approx(14.0 / 4).epsilon(kLossExact));
+  L.backward();
+  // d/dmu = 2 (mu - g) / (B T J); zero for the unsupervised keypoint 2.
+  CHECK(mu.grad().at({0, 0, 0, 2}) == doctest::Approx(2 * (0 - 1) / 4.0).epsilon(kLossExact));
+  CHECK(mu.grad().at({0, 1, 1, 2}) == doctest::Approx(2 * (2 + 1) / 4.0).epsilon(kLossExact));
+  for (int t = 0; t < 2; ++t)
+    for (int d = 0; d < 3; ++d) CHECK(mu.grad().at({0, t, 2, d}) == 0.0);
+  Rng rng(21);
+  Tensor<double> g2 = Tensor<double>::uniform({2, 3, 4, 3}, rng);
+  expect_gradcheck([&](const auto& in) { return joint_supervision_loss(in[0], g2); }, {rand_var({2, 3, 4, 3}, 22)});
+  expect_gradcheck([&](const auto& in) { return joint_supervision_loss(in[0], g2); }, {rand_var({2, 3, 6, 3}, 23)});
+  // K < J: some joint has no keypoint.
+  const std::string msg = error_message([&] { joint_supervision_loss(Var<double>(Tensor<double>::zeros({2, 3, 3, 3})), g2); });
+  CHECK(msg.find("3 keypoints but 4 ground-truth joints") != std::string::npos);
+  CHECK(error_message([&] { joint_supervision_loss(Var<double>(Tensor<double>::zeros({2, 2, 4, 3})), g2); })
+            .find("need shape (B, T, J, 3)") != std::string::npos);
+}
+
 TEST_CASE("graph losses: hand-computed on two keypoints") {
   // B=1, T=3, K=2: keypoint 0 fixed at the origin, keypoint 1 at x = 1, 2, 3.
   Tensor<double> m = Tensor<double>::zeros({1, 3, 2, 3});
@@ -100,6 +126,30 @@ TEST_CASE("stage-1 losses: gradient check through every term") {
   expect_gradcheck(f, {rand_var({1, 4, K, 3}, 5, true, -0.3, 0.3), rand_var({1, 4, K}, 6, true, 0.2, 0.9),
                        Var<double>(aff.logits.value().clone(), true), rand_var({1, 4, 1, 2, 2, 2}, 7, true, 0.1, 0.9)},
                    opt);
+  // The GT-supervised variant: w_vol on the joint MSE instead of L_vol (K = 3 keypoints, J = 2 joints).
+  LossWeights ws = w;
+  ws.joint = ws.vol;
+  ws.vol = 0;
+  Tensor<double> gt = Tensor<double>::uniform({1, 4, 2, 3}, rng, -0.5, 0.5);
+  auto fs = [&](const auto& in) {
+    aff.logits = in[2];
+    return stage1_losses(in[0], in[1], in[3], target, aff.combined(), aff.decomposed(), pts, ws, gt).total;
+  };
+  expect_gradcheck(fs, {rand_var({1, 4, K, 3}, 15, true, -0.3, 0.3), rand_var({1, 4, K}, 16, true, 0.2, 0.9),
+                        Var<double>(aff.logits.value().clone(), true), rand_var({1, 4, 1, 2, 2, 2}, 17, true, 0.1, 0.9)},
+                   opt);
+  // The total holds w_joint L_joint: moving the GT changes it by exactly that, and a missing GT is refused.
+  Var<double> mu0 = rand_var({1, 4, K, 3}, 15, false, -0.3, 0.3), a0 = rand_var({1, 4, K}, 16, false, 0.2, 0.9);
+  auto L0 = stage1_losses(mu0, a0, Var<double>(), target, aff.combined(), aff.decomposed(), pts, ws, gt);
+  CHECK(L0.joint.item() == doctest::Approx(joint_supervision_loss(mu0, gt).item()).epsilon(kLossExact));
+  Tensor<double> gt_far = gt.clone();
+  for (auto& v : gt_far) v += 1.0;
+  auto L1 = stage1_losses(mu0, a0, Var<double>(), target, aff.combined(), aff.decomposed(), pts, ws, gt_far);
+  CHECK(L1.total.item() - L0.total.item() ==
+        doctest::Approx(ws.joint * (L1.joint.item() - L0.joint.item())).epsilon(1e-9));
+  CHECK(L1.joint.item() > L0.joint.item());
+  CHECK(error_message([&] { stage1_losses(mu0, a0, Var<double>(), target, aff.combined(), aff.decomposed(), pts, ws); })
+            .find("no ground-truth joints") != std::string::npos);
 }
 
 TEST_CASE("presets: spec 6.1 table") {

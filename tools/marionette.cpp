@@ -119,8 +119,18 @@ pipeline::Stage1Result run_train(TrainArgs a) {
   a.opt.keypoints_override = a.keypoints;
   std::vector<Sequence> seqs;
   for (const auto& p : a.data) seqs.push_back(load_data(p));
-  std::fprintf(stderr, "train-skeleton: %zu sequence(s), config %s, preset %s, %lld steps of %d x %d frames -> %s\n",
-               seqs.size(), a.config.c_str(), a.preset.c_str(), a.opt.steps, a.opt.batch, a.opt.clip_len, a.out.c_str());
+  if (a.opt.supervise_gt) {  // paper Table 2's GT-supervised variant: the joints of each synth folder
+    for (const auto& p : a.data) {
+      MARIONETTE_CHECK(fs::is_directory(p) && fs::exists(p + "/gt_joints.npy"), "train-skeleton: --supervise-gt: ", p,
+                       " is not a synth folder with gt_joints.npy (every --data must be one)");
+      a.opt.ground_truth.push_back(GroundTruth{read_npy_tensor<float>(p + "/gt_joints.npy"), {}, {}});
+    }
+    const Tensor<float>& g = a.opt.ground_truth[0].joints;
+    if (a.keypoints == 0 && g.rank() == 3) a.opt.keypoints_override = int(g.dim(1));  // K = J unless --keypoints
+  }
+  std::fprintf(stderr, "train-skeleton: %zu sequence(s), config %s, preset %s%s, %lld steps of %d x %d frames -> %s\n",
+               seqs.size(), a.config.c_str(), a.preset.c_str(), a.opt.supervise_gt ? ", GT-supervised (paper Table 2)" : "",
+               a.opt.steps, a.opt.batch, a.opt.clip_len, a.out.c_str());
   auto r = pipeline::train_stage1(seqs, a.opt, a.out);
   std::fprintf(stderr, "train-skeleton: %lld steps%s in %.1f s, final loss %.4f, checkpoint %s\n", r.steps_done,
                r.resumed_from ? (" (resumed at " + std::to_string(r.resumed_from) + ")").c_str() : "", r.seconds,
@@ -237,6 +247,9 @@ int main(int argc, char** argv) {
   train->add_flag("--reset-optimizer-each-epoch", ta.opt.reset_optimizer_each_epoch,
                   "re-create Adam every epoch, as the authors' code does");
   train->add_option("--clip-grad-norm", ta.opt.clip_grad_norm, "max gradient norm (0 = off)")->capture_default_str();
+  train->add_flag("--supervise-gt", ta.opt.supervise_gt,
+                  "GT-supervised variant (paper Table 2): L_vol replaced by the MSE of keypoint k to GT joint k, same "
+                  "weight; every --data must be a synth folder with gt_joints.npy; K = J unless --keypoints");
   train->add_flag("--quiet", ta.opt.quiet, "no progress lines");
   train->add_option("--out", ta.out, "run folder (resumed if it holds a checkpoint)")->required();
 

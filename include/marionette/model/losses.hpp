@@ -23,6 +23,9 @@ struct LossWeights {
   // Not in the paper (0 there): the reverse direction of L_vol, each keypoint to its nearest occupied
   // voxel (keypoint_volume_loss). See DetectorConfig::fast() and docs/DESIGN.md.
   double vol_reverse = 0;
+  // Not a term of the unsupervised model: the GT-supervised variant of the paper's Table 2 ("supervised" row),
+  // joint_supervision_loss with this weight. 0 unless Stage1Options::supervise_gt moves w_vol here.
+  double joint = 0;
 };
 
 // Per-dataset presets of spec 6.1 (K, sigma_g and the weights that differ).
@@ -163,6 +166,30 @@ Var<T> keypoint_volume_loss(const Var<T>& mu, const std::vector<Tensor<T>>& poin
                         });
 }
 
+// The GT-supervised variant's term (paper Table 2, "supervised" row: L_vol replaced by an MSE to the
+// ground-truth joints): the squared distance |mu_{b,t,j} - g_{b,t,j}|^2 averaged over (b, t, j), for mu
+// (B, T, K, 3) and joints (B, T, J, 3) in the same frame (the linspace frame of the voxel grid after the
+// clip's normalization; pipeline::prepare_clip maps the joints there). Keypoint k is tied to joint k.
+// With K > J only the first J keypoints are supervised (the rest get no gradient from this term); K < J
+// is refused, since some joints would have no keypoint. Composed of differentiable ops.
+template <class T>
+Var<T> joint_supervision_loss(const Var<T>& mu, const Tensor<T>& joints) {
+  MARIONETTE_CHECK(mu.rank() == 4 && mu.dim(3) == 3, "joint_supervision_loss: mu ", mu.shape(),
+                   " needs shape (B, T, K, 3)");
+  MARIONETTE_CHECK(joints.defined() && joints.rank() == 4 && joints.dim(3) == 3 && joints.dim(0) == mu.dim(0) &&
+                       joints.dim(1) == mu.dim(1),
+                   "joint_supervision_loss: ground-truth joints ",
+                   joints.defined() ? joints.shape().to_string() : std::string("(undefined)"),
+                   " need shape (B, T, J, 3) with B, T of the keypoints ", mu.shape());
+  const index_t K = mu.dim(2), J = joints.dim(2);
+  MARIONETTE_CHECK(J >= 1, "joint_supervision_loss: no ground-truth joints");
+  MARIONETTE_CHECK(K >= J, "joint_supervision_loss: ", K, " keypoints but ", J,
+                   " ground-truth joints; GT supervision ties keypoint k to joint k and needs K >= J "
+                   "(use at least ", J, " keypoints)");
+  Var<T> m = K == J ? mu : slice(mu, 2, 0, J);
+  return mean(sum(square(m - Var<T>(joints)), {3}));
+}
+
 // Pairwise squared distances l[b,t,k,k'] = |mu_k - mu_k'|^2 for mu (B, T, K, 3).
 template <class T>
 Var<T> pairwise_sq_dist(const Var<T>& mu) {
@@ -187,15 +214,17 @@ Var<T> pairwise_cosine(const Var<T>& v) {
 template <class T>
 struct Stage1Losses {
   Var<T> total, recon, sparse, sep, vol, local, time, complex, traj, vol_reverse;
+  Var<T> joint;  // joint_supervision_loss (0 unless w.joint > 0)
 };
 
 // All stage-1 terms. mu (B, T, K, 3), raw_alpha (B, T, K), recon/target (B, T, 1, G, G, G) (recon may be
 // undefined, then L_recon is 0), A (K, K) combined and A_n (N, K, K) decomposed affinities, points the
-// occupied voxel centres per frame (B*T sets, linspace frame).
+// occupied voxel centres per frame (B*T sets, linspace frame), gt_joints (B, T, J, 3) in the linspace frame
+// (needed only when w.joint > 0: the GT-supervised variant).
 template <class T>
 Stage1Losses<T> stage1_losses(const Var<T>& mu, const Var<T>& raw_alpha, const Var<T>& recon, const Var<T>& target,
                               const Var<T>& A, const Var<T>& An, const std::vector<Tensor<T>>& points,
-                              const LossWeights& w) {
+                              const LossWeights& w, const Tensor<T>& gt_joints = Tensor<T>()) {
   const index_t B = mu.dim(0), T_ = mu.dim(1), K = mu.dim(2);
   MARIONETTE_CHECK(T_ >= 3, "stage1_losses: the trajectory loss needs at least 3 frames per clip, got ", T_);
   Stage1Losses<T> L;
@@ -210,7 +239,7 @@ Stage1Losses<T> stage1_losses(const Var<T>& mu, const Var<T>& raw_alpha, const V
   const T inv_2s2 = T(1.0 / (2 * 0.02 * 0.02));
   L.sep = scale(sum(exp(scale(D, -inv_2s2)) * Var<T>(offdiag)), T(1.0 / double(B * K * (K - 1))));
 
-  L.vol = volume_loss(reshape(mu, {B * T_, K, 3}), points);
+  L.vol = volume_loss(reshape(mu, {B * T_, K, 3}), points);  // computed (and reported) even at weight 0
   L.vol_reverse = w.vol_reverse > 0 ? keypoint_volume_loss(reshape(mu, {B * T_, K, 3}), points)
                                     : Var<T>(Tensor<T>::scalar(0));
 
@@ -232,10 +261,14 @@ Stage1Losses<T> stage1_losses(const Var<T>& mu, const Var<T>& raw_alpha, const V
   Var<T> cv = mean(affine(pairwise_cosine(v), T(-0.5), T(0.5)), {0, 1});  // mean_{b,t} (1 - cos)/2, (K, K)
   Var<T> cu = mean(affine(pairwise_cosine(u), T(-0.5), T(0.5)), {0, 1});
   L.traj = mean(A * (cv + cu));
+  MARIONETTE_CHECK(w.joint == 0 || gt_joints.defined(),
+                   "stage1_losses: the joint-supervision weight is ", w.joint, " but no ground-truth joints were given");
+  L.joint = w.joint > 0 ? joint_supervision_loss(mu, gt_joints) : Var<T>(Tensor<T>::scalar(0));
 
   L.total = scale(L.recon, T(w.recon)) + scale(L.sparse, T(w.sparse)) + scale(L.sep, T(w.sep)) +
             scale(L.vol, T(w.vol)) + scale(L.local, T(w.local)) + scale(L.time, T(w.time)) +
-            scale(L.complex, T(w.complex)) + scale(L.traj, T(w.traj)) + scale(L.vol_reverse, T(w.vol_reverse));
+            scale(L.complex, T(w.complex)) + scale(L.traj, T(w.traj)) + scale(L.vol_reverse, T(w.vol_reverse)) +
+            scale(L.joint, T(w.joint));
   return L;
 }
 

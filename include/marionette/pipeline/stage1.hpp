@@ -20,6 +20,7 @@
 #include <sys/stat.h>
 
 #include <cmath>
+#include <cstring>
 #include <filesystem>
 #include <memory>
 #include <nlohmann/json.hpp>
@@ -120,6 +121,15 @@ struct Stage1Options {
   // Loss weights set after the preset ("recon", "sparse", "sep", "vol", "local", "time", "complex", "traj",
   // "vol_reverse"), for ablations: {{"recon", 0}} trains the keypoints on the volume and graph losses alone.
   std::vector<std::pair<std::string, double>> weight_overrides;
+  // The GT-supervised variant of the paper's Table 2 ("supervised" row): L_vol is replaced by the MSE of
+  // keypoint k to ground-truth joint k (model::joint_supervision_loss) with L_vol's weight w_vol, and L_vol
+  // itself is off; so is vol_reverse (this project's reverse direction of L_vol) unless vol_reverse is set
+  // explicitly. weight_overrides apply afterwards ("joint" names the MSE's weight). Needs ground_truth: one
+  // GroundTruth per training sequence (same frames, (L, J, 3) in the sequence's coordinates; each clip's crop
+  // and ClipNormalization are applied to it exactly as to the points), and K >= J (only the first J keypoints
+  // are supervised when K > J).
+  bool supervise_gt = false;
+  std::vector<GroundTruth> ground_truth;  // data, not an option: not in to_json
 
   // Applies the preset's K, sigma_g and weights to the detector config and the weights.
   void resolve() {
@@ -128,6 +138,11 @@ struct Stage1Options {
     detector.sigma_g = p.sigma_g;
     weights = p.w;
     weights.vol_reverse = vol_reverse >= 0 ? vol_reverse : (detector.name == "paper" ? 0.0 : 1.0);
+    if (supervise_gt) {  // paper Table 2, "supervised": w_vol moves from L_vol to the MSE to the GT joints
+      weights.joint = weights.vol;
+      weights.vol = 0;
+      if (vol_reverse < 0) weights.vol_reverse = 0;
+    }
     for (const auto& [name, value] : weight_overrides) {
       double* w = name == "recon"     ? &weights.recon
                 : name == "sparse"    ? &weights.sparse
@@ -138,9 +153,10 @@ struct Stage1Options {
                 : name == "complex"   ? &weights.complex
                 : name == "traj"      ? &weights.traj
                 : name == "vol_reverse" ? &weights.vol_reverse
+                : name == "joint"     ? &weights.joint
                                       : nullptr;
       MARIONETTE_CHECK(w != nullptr, "Stage1Options: unknown loss weight '", name,
-                       "' (recon, sparse, sep, vol, local, time, complex, traj, vol_reverse)");
+                       "' (recon, sparse, sep, vol, local, time, complex, traj, vol_reverse, joint)");
       MARIONETTE_CHECK(std::isfinite(value) && value >= 0, "Stage1Options: loss weight '", name, "' must be finite and >= 0, got ", value);
       *w = value;
     }
@@ -151,7 +167,8 @@ struct Stage1Options {
             {"preset", preset},
             {"weights",
              {weights.recon, weights.sparse, weights.sep, weights.vol, weights.local, weights.time, weights.complex,
-              weights.traj, weights.vol_reverse}},
+              weights.traj, weights.vol_reverse, weights.joint}},
+            {"supervise_gt", supervise_gt},
             {"clip_len", clip_len},
             {"sample_rate", sample_rate},
             {"batch", batch},
@@ -172,6 +189,7 @@ struct PreparedClip {
   std::vector<Tensor<float>> points;
   ClipNormalization norm;
   std::vector<int> frames;
+  Tensor<float> joints;  // (T, J, 3) ground-truth joints in the linspace frame; only from the GT overload
 };
 
 inline PreparedClip prepare_clip(const Sequence& seq, const std::vector<int>& frames, int G) {
@@ -199,6 +217,29 @@ inline double linspace_to_normalized(double c, int G) {
 inline double normalized_to_linspace(double p, int G) {
   const double i = (p + 1.0) / (2.0 / G + kVoxelBinEps) - 0.5;
   return -1.0 + 2.0 * i / (G - 1);
+}
+
+// Points (..., 3) in the input's coordinates -> the network's linspace frame of one clip: the clip's
+// ClipNormalization (spec 1.4), then normalized_to_linspace per coordinate (the inverse of the path
+// detect_keypoints takes keypoints back by).
+inline Tensor<float> to_linspace(const ClipNormalization& norm, const Tensor<float>& x, int G) {
+  Tensor<float> out = norm.to_normalized(x);
+  for (float& v : out) v = float(normalized_to_linspace(v, G));
+  return out;
+}
+
+// prepare_clip plus the ground-truth joints of the same frames, (T, J, 3) in the linspace frame through the
+// clip's own ClipNormalization (fitted on the points only, as the spec's loader: GT joints get the same
+// transform), in PreparedClip::joints. For the GT-supervised variant (Stage1Options::supervise_gt).
+inline PreparedClip prepare_clip(const Sequence& seq, const GroundTruth& gt, const std::vector<int>& frames, int G) {
+  MARIONETTE_CHECK(gt.joints.defined() && gt.joints.rank() == 3 && gt.joints.dim(2) == 3 &&
+                       gt.joints.dim(0) == index_t(seq.frames.size()),
+                   "prepare_clip: ", seq.source, ": ground-truth joints ",
+                   gt.joints.defined() ? gt.joints.shape().to_string() : std::string("(none)"), " must be (",
+                   seq.frames.size(), ", J, 3), one frame per sequence frame");
+  PreparedClip c = prepare_clip(seq, frames, G);
+  c.joints = to_linspace(c.norm, select_frames(gt, frames).joints, G);
+  return c;
 }
 
 namespace detail {
@@ -243,6 +284,25 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
   for (const Sequence& s : data) validate_sequence(s, 2);
   MARIONETTE_CHECK(opt.clip_len >= 3, "train_stage1: clip_len ", opt.clip_len, " must be >= 3 (the trajectory loss)");
   MARIONETTE_CHECK(opt.batch >= 1 && opt.steps >= 1, "train_stage1: batch and steps must be >= 1");
+  index_t gt_J = 0;
+  if (opt.supervise_gt) {
+    MARIONETTE_CHECK(opt.ground_truth.size() == data.size(), "train_stage1: supervise_gt needs the ground truth of "
+                     "every training sequence: ", data.size(), " sequence(s) but ", opt.ground_truth.size(), " ground truth(s)");
+    for (std::size_t i = 0; i < data.size(); ++i) {
+      const Tensor<float>& g = opt.ground_truth[i].joints;
+      const std::string src = data[i].source.empty() ? std::string("sequence ") + std::to_string(i) : data[i].source;
+      MARIONETTE_CHECK(g.defined() && g.rank() == 3 && g.dim(2) == 3 && g.dim(0) == index_t(data[i].frames.size()),
+                       "train_stage1: ", src, ": ground-truth joints ", g.defined() ? g.shape().to_string() : std::string("(none)"),
+                       " must be (", data[i].frames.size(), ", J, 3), one frame per sequence frame");
+      for (float x : g) MARIONETTE_CHECK(std::isfinite(x), "train_stage1: ", src, ": non-finite ground-truth joint coordinate");
+      if (i == 0) gt_J = g.dim(1);
+      MARIONETTE_CHECK(g.dim(1) == gt_J, "train_stage1: ", src, " has ", g.dim(1), " ground-truth joints but the first sequence ",
+                       gt_J, "; supervised training needs the same joints in every sequence");
+    }
+    MARIONETTE_CHECK(opt.detector.keypoints >= gt_J, "train_stage1: supervise_gt: K = ", opt.detector.keypoints,
+                     " keypoints but the ground truth has J = ", gt_J, " joints; keypoint k is supervised by joint k, so K "
+                     "must be >= J (use ", gt_J, " or more keypoints)");
+  }
   std::filesystem::create_directories(run_dir);
   const std::string ckpt = detail::checkpoint_path(run_dir);
   const std::string identity = stage1_identity(opt);
@@ -285,11 +345,17 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
     // ---- the batch of this step, fully determined by (seed, step) ----
     Tensor<float> vox({B, T, 1, G, G, G});
     std::vector<Tensor<float>> points;
+    Tensor<float> gt_joints;  // (B, T, J, 3), linspace frame; supervise_gt only
+    if (opt.supervise_gt) gt_joints = Tensor<float>({B, T, gt_J, 3});
     for (int b = 0; b < B; ++b) {
       const long long i = step * B + b;
-      const Sequence& s = data[std::size_t(detail::sequence_of_sample(i, nseq, opt.seed))];
+      const int si = detail::sequence_of_sample(i, nseq, opt.seed);
+      const Sequence& s = data[std::size_t(si)];
       Rng crop_rng(detail::mix(opt.seed, std::uint64_t(i) * 2 + 2));
-      PreparedClip c = prepare_clip(s, crop_indices(int(s.frames.size()), T, opt.sample_rate, crop_rng), G);
+      const std::vector<int> frames = crop_indices(int(s.frames.size()), T, opt.sample_rate, crop_rng);
+      PreparedClip c = opt.supervise_gt ? prepare_clip(s, opt.ground_truth[std::size_t(si)], frames, G)
+                                        : prepare_clip(s, frames, G);
+      if (opt.supervise_gt) std::copy(c.joints.begin(), c.joints.end(), gt_joints.data() + index_t(b) * c.joints.numel());
       std::copy(c.vox.begin(), c.vox.end(), vox.data() + index_t(b) * c.vox.numel());
       points.insert(points.end(), c.points.begin(), c.points.end());
     }
@@ -314,11 +380,12 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
     if (!all_finite(out.keypoints.value()) || !all_finite(out.recon.value()))
       stop_nonfinite("the network output is not finite (NaN or Inf), so the loss is NaN,");
     auto L = model::stage1_losses(out.mu, out.raw_alpha, out.recon, v, model.affinity.combined(),
-                                  model.affinity.decomposed(), points, opt.weights);
+                                  model.affinity.decomposed(), points, opt.weights, gt_joints);
     const double total = L.total.item();
     json terms = {{"recon", L.recon.item()}, {"sparse", L.sparse.item()}, {"sep", L.sep.item()},
                   {"vol", L.vol.item()},     {"local", L.local.item()},   {"time", L.time.item()},
                   {"complex", L.complex.item()}, {"traj", L.traj.item()}};
+    if (opt.supervise_gt) terms["joint"] = L.joint.item();
     if (!std::isfinite(total)) stop_nonfinite("the loss is " + std::to_string(total) + " (terms " + terms.dump() + ")");
     model.zero_grad();
     L.total.backward();
@@ -328,9 +395,11 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
     res.last_loss = total;
     res.last_terms = terms;
     terms["vol_reverse"] = L.vol_reverse.item();
-    char text[200];
+    char text[240];
     std::snprintf(text, sizeof text, "loss %.4f recon %.4f vol %.4f rev %.4f sep %.3f traj %.3f", total, L.recon.item(),
                   L.vol.item(), L.vol_reverse.item(), L.sep.item(), L.traj.item());
+    if (opt.supervise_gt)
+      std::snprintf(text + std::strlen(text), sizeof text - std::strlen(text), " joint %.4f", L.joint.item());
     progress.update(step, text);
     if (step % opt.checkpoint_every == 0 || step == stop) save(step);
   }

@@ -1,0 +1,224 @@
+// The GT-supervised variant of stage 1 (paper Table 2, "supervised" row; issue 4): the ground-truth
+// joints go through each clip's crop and normalization into the linspace frame exactly as the points do,
+// w_vol moves from L_vol to the joint MSE, K < J is refused, and the run resumes deterministically.
+#include <marionette/pipeline/stage1.hpp>
+
+#include "testing.hpp"
+
+using namespace marionette;
+using namespace mt_test;
+
+namespace {
+// A static block and a bar swinging about its end (metres, off the origin), with three GT joints: the
+// block's centre, the bar's pivot and the bar's tip.
+struct BarClip {
+  Sequence seq;
+  GroundTruth gt;
+};
+BarClip swinging_bar(int frames, std::uint64_t seed) {
+  Rng rng(seed);
+  BarClip c;
+  c.seq.source = "swinging_bar_gt";
+  c.gt.joints = Tensor<float>({frames, 3, 3});
+  c.gt.parents = {-1, 0, 1};
+  c.gt.names = {"block", "pivot", "tip"};
+  for (int t = 0; t < frames; ++t) {
+    Points p(600, 3);
+    const double a = 0.6 * std::sin(0.5 * t);
+    for (int i = 0; i < 600; ++i) {
+      if (i < 300) {
+        p.row(i) << float(10 + rng.uniform(0, 0.4)), float(2 + rng.uniform(0, 0.4)), float(-3 + rng.uniform(0, 0.4));
+      } else {
+        double r = rng.uniform(0, 0.8), w = rng.uniform(-0.05, 0.05);
+        p.row(i) << float(10.4 + r * std::cos(a)), float(2.2 + r * std::sin(a) + w), float(-2.8 + w);
+      }
+    }
+    c.seq.frames.push_back(p);
+    const float j[9] = {10.2f, 2.2f, -2.8f, 10.4f, 2.2f, -2.8f, float(10.4 + 0.8 * std::cos(a)), float(2.2 + 0.8 * std::sin(a)),
+                        -2.8f};
+    std::copy(j, j + 9, c.gt.joints.data() + index_t(t) * 9);
+  }
+  return c;
+}
+
+pipeline::Stage1Options tiny_supervised(const BarClip& c) {
+  pipeline::Stage1Options o;
+  o.preset = "panda";
+  o.detector.width = 8;
+  o.detector.context_width = 8;
+  o.detector.hg_widths = {4, 4, 4};
+  o.detector.dec_adjust = 4;
+  o.detector.dec_mid = 4;
+  o.detector.dec_out = 4;
+  o.clip_len = 4;
+  o.steps = 4;
+  o.checkpoint_every = 2;
+  o.quiet = true;
+  o.seed = 5;
+  o.keypoints_override = 3;
+  o.supervise_gt = true;
+  o.ground_truth = {c.gt};
+  return o;
+}
+std::string temp_dir(const std::string& name) {
+  std::string d = std::filesystem::temp_directory_path().string() + "/marionette_test_sup_" + name + "_" +
+                  std::to_string(::getpid());
+  std::filesystem::remove_all(d);
+  return d;
+}
+}  // namespace
+
+TEST_CASE("prepare_clip with GT: the joints take the clip's crop and normalization into the linspace frame") {
+  BarClip c = swinging_bar(12, 1);
+  // Frame 11 made far larger: outside the crop it must not change the normalization.
+  for (Eigen::Index i = 0; i < c.seq.frames[11].rows(); ++i) c.seq.frames[11].row(i) *= 3.0f;
+  const std::vector<int> frames = {2, 4, 6, 6};
+  const int G = 32;
+  pipeline::PreparedClip p = pipeline::prepare_clip(c.seq, c.gt, frames, G);
+  REQUIRE(p.joints.shape() == Shape({4, 3, 3}));
+  // By hand: bmin and L over the cropped frames' points, p' = 2 (x - bmin) / (L + 1e-5) - 1, then the
+  // linspace coordinate of p', i = (p' + 1) / (2 / G + 1e-5) - 1/2, c = -1 + 2 i / (G - 1).
+  double lo[3] = {1e30, 1e30, 1e30}, hi[3] = {-1e30, -1e30, -1e30};
+  for (int f : frames)
+    for (Eigen::Index i = 0; i < c.seq.frames[std::size_t(f)].rows(); ++i)
+      for (int d = 0; d < 3; ++d) {
+        lo[d] = std::min(lo[d], double(c.seq.frames[std::size_t(f)](i, d)));
+        hi[d] = std::max(hi[d], double(c.seq.frames[std::size_t(f)](i, d)));
+      }
+  const double L = std::max({hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]});
+  double worst = 0, worst_back = 0;
+  for (int t = 0; t < 4; ++t)
+    for (int j = 0; j < 3; ++j) {
+      Eigen::Vector3d q;
+      for (int d = 0; d < 3; ++d) {
+        const double x = c.gt.joints.at({frames[std::size_t(t)], j, d});
+        const double pn = 2 * (x - lo[d]) / (L + 1e-5) - 1;
+        const double i = (pn + 1) / (2.0 / G + 1e-5) - 0.5;
+        worst = std::max(worst, std::abs(double(p.joints.at({t, j, d})) - (-1 + 2 * i / (G - 1))));
+        q[d] = pipeline::linspace_to_normalized(p.joints.at({t, j, d}), G);
+      }
+      // detect_keypoints's way back (linspace -> normalized -> input) returns the joint.
+      const Eigen::Vector3d back = p.norm.from_normalized(q);
+      for (int d = 0; d < 3; ++d)
+        worst_back = std::max(worst_back, std::abs(back[d] - double(c.gt.joints.at({frames[std::size_t(t)], j, d}))));
+    }
+  CHECK(worst < 1e-5);       // float storage of coordinates in [-1, 1]
+  CHECK(worst_back < 1e-5);  // metres, coordinates ~10
+  // The frame of L_vol: a point of the clip mapped as the joints are lies within half a cell (max norm) of an
+  // occupied voxel centre of its frame (the centres of its own cell), so joints and L_vol's targets agree.
+  const double half_cell = 1.0 / (G - 1);
+  Tensor<float> some({50, 3});
+  for (int i = 0; i < 50; ++i)
+    for (int d = 0; d < 3; ++d) some.at({i, d}) = c.seq.frames[2](i * 12, d);
+  Tensor<float> some_ls = pipeline::to_linspace(p.norm, some, G);
+  const Tensor<float>& P = p.points[0];  // frame 2
+  double worst_cell = 0;
+  for (int k = 0; k < 50; ++k) {
+    double best = 1e30;
+    for (index_t i = 0; i < P.dim(0); ++i) {
+      double d = 0;
+      for (int a = 0; a < 3; ++a) d = std::max(d, std::abs(double(P.at({i, a})) - double(some_ls.at({k, a}))));
+      best = std::min(best, d);
+    }
+    worst_cell = std::max(worst_cell, best);
+  }
+  CHECK(worst_cell <= half_cell + 1e-5);
+  // Shapes are checked.
+  GroundTruth short_gt = select_frames(c.gt, {0, 1});
+  CHECK(error_message([&] { pipeline::prepare_clip(c.seq, short_gt, frames, G); }).find("(12, J, 3)") != std::string::npos);
+}
+
+TEST_CASE("Stage1Options: supervise_gt moves w_vol to the joint MSE and turns L_vol off; to_json records it") {
+  BarClip c = swinging_bar(6, 2);
+  pipeline::Stage1Options u = tiny_supervised(c);
+  u.supervise_gt = false;
+  pipeline::Stage1Options s = tiny_supervised(c);
+  u.resolve();
+  s.resolve();
+  CHECK(u.weights.vol == 10);  // panda
+  CHECK(u.weights.joint == 0);
+  CHECK(u.weights.vol_reverse == 1);  // the fast configuration's default
+  CHECK(s.weights.joint == 10);
+  CHECK(s.weights.vol == 0);
+  CHECK(s.weights.vol_reverse == 0);
+  CHECK(s.weights.recon == u.weights.recon);
+  CHECK(s.to_json().at("supervise_gt") == true);
+  CHECK(u.to_json().at("supervise_gt") == false);
+  CHECK(pipeline::stage1_identity(s) != pipeline::stage1_identity(u));
+  // An explicit vol_reverse and later overrides still apply.
+  pipeline::Stage1Options e = tiny_supervised(c);
+  e.vol_reverse = 0.5;
+  e.weight_overrides = {{"joint", 3.0}, {"vol", 1.0}};
+  e.resolve();
+  CHECK(e.weights.vol_reverse == 0.5);
+  CHECK(e.weights.joint == 3.0);
+  CHECK(e.weights.vol == 1.0);
+}
+
+TEST_CASE("train_stage1 supervise_gt: K < J, missing or mismatched ground truth are refused before any output") {
+  BarClip c = swinging_bar(8, 3);
+  const std::string d = temp_dir("bad");
+  auto o = tiny_supervised(c);
+  o.keypoints_override = 2;  // J = 3
+  std::string msg = error_message([&] { pipeline::train_stage1({c.seq}, o, d); });
+  CHECK(msg.find("K = 2 keypoints but the ground truth has J = 3 joints") != std::string::npos);
+  o = tiny_supervised(c);
+  o.ground_truth.clear();
+  CHECK(error_message([&] { pipeline::train_stage1({c.seq}, o, d); }).find("1 sequence(s) but 0 ground truth(s)") !=
+        std::string::npos);
+  o = tiny_supervised(c);
+  o.ground_truth[0] = select_frames(c.gt, {0, 1, 2});
+  CHECK(error_message([&] { pipeline::train_stage1({c.seq}, o, d); }).find("must be (8, J, 3)") != std::string::npos);
+  CHECK(!std::filesystem::exists(d));
+}
+
+TEST_CASE("train_stage1 supervise_gt: trains on the joint MSE (K > J too), resumes to the same weights") {
+  BarClip c = swinging_bar(12, 4);
+  auto o = tiny_supervised(c);
+  o.keypoints_override = 4;  // K > J: keypoint 3 unsupervised
+  const std::string a = temp_dir("full"), b = temp_dir("resumed");
+  auto ra = pipeline::train_stage1({c.seq}, o, a);
+  CHECK(ra.steps_done == 4);
+  REQUIRE(ra.last_terms.contains("joint"));
+  const double joint = ra.last_terms["joint"], vol = ra.last_terms["vol"];
+  CHECK(std::isfinite(joint));
+  CHECK(joint > 0);
+  CHECK(std::isfinite(vol));  // still computed and reported, at weight 0
+  auto o2 = o;
+  o2.stop_after = 2;
+  pipeline::train_stage1({c.seq}, o2, b);
+  auto rb = pipeline::train_stage1({c.seq}, o, b);
+  CHECK(rb.resumed_from == 2);
+  CHECK(rb.last_loss == ra.last_loss);
+  auto ma = pipeline::load_skeleton_model(a), mb = pipeline::load_skeleton_model(b);
+  CHECK(ma->cfg.keypoints == 4);
+  auto pa = ma->named_parameters(), pb = mb->named_parameters();
+  REQUIRE(pa.size() == pb.size());
+  double worst = 0;
+  for (std::size_t i = 0; i < pa.size(); ++i) worst = std::max(worst, max_abs_diff(pa[i].second.value(), pb[i].second.value()));
+  CHECK(worst == 0.0);
+  // The unsupervised run with the same options is refused on resume (supervise_gt is part of the identity).
+  auto u = o;
+  u.supervise_gt = false;
+  CHECK(error_message([&] { pipeline::train_stage1({c.seq}, u, a); }).find("different options") != std::string::npos);
+  std::filesystem::remove_all(a);
+  std::filesystem::remove_all(b);
+}
+
+TEST_CASE("train_stage1 supervise_gt: the joint MSE falls over a short run") {
+  // The supervision has to reach the keypoints: at a raised LR the MSE of the last step is well below the first's.
+  BarClip c = swinging_bar(12, 6);
+  auto o = tiny_supervised(c);
+  o.lr = 1e-2;
+  o.first_decay = o.second_decay = 1.0;
+  o.checkpoint_every = 1000;
+  o.steps = 1;
+  const std::string a = temp_dir("first"), b = temp_dir("long");
+  const double first = pipeline::train_stage1({c.seq}, o, a).last_terms["joint"];
+  o.steps = 30;
+  const double last = pipeline::train_stage1({c.seq}, o, b).last_terms["joint"];
+  MESSAGE("joint MSE at step 1 ", first, ", at step 30 ", last);
+  CHECK(last < 0.5 * first);
+  std::filesystem::remove_all(a);
+  std::filesystem::remove_all(b);
+}

@@ -1,0 +1,93 @@
+#!/usr/bin/env bash
+# tools/table2.sh: the paper's Table 2 comparison (issue 4): Chamfer x1e4 of the reconstruction with our
+# unsupervised keypoints against the GT-supervised variant (`train-skeleton --supervise-gt`: L_vol replaced by
+# the MSE of keypoint k to ground-truth joint k, same weight), on the built-in bodies, from real runs.
+# For each body: synthesize one sequence with ground truth, train both variants on it with the same seed and
+# steps, run `marionette skeleton` and `marionette eval` on each, and write one markdown table (Chamfer, and
+# the SC-score and joint distance of each) + the JSON reports. A long run (minutes per body), not a test.
+set -euo pipefail
+
+usage() {
+  cat <<'EOF'
+usage: tools/table2.sh [options] [-- extra train-skeleton flags]
+
+  --bodies LIST     comma-separated bodies (default: robot,humanoid,hand,quadruped)
+  --steps N         training steps of each variant (default: 1200)
+  --frames N        frames per synthesized sequence (default: 80)
+  --out DIR         where runs, outputs and the table go (default: out/table2)
+  --bin PATH        the marionette binary (default: build/release/tools/marionette)
+  --threads N       OpenMP threads (default: all cores)
+  --seed N          seed of synthesis and training (default: 0)
+  -h, --help        this text
+
+Everything after -- goes to every `marionette train-skeleton` call of both variants. The unsupervised variant
+uses the preset's K; the supervised one K = J (the body's ground-truth joint count) unless -- --keypoints N.
+Writes DIR/table2.md (the table) and DIR/<body>/{unsupervised,supervised}/eval.json.
+EOF
+}
+
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+bodies="robot,humanoid,hand,quadruped"; steps=1200; frames=80; out="out/table2"; seed=0
+bin="$root/build/release/tools/marionette"; threads=""
+extra=()
+while [[ $# -gt 0 ]]; do
+  case "$1" in
+    --bodies) bodies="$2"; shift 2 ;;
+    --steps) steps="$2"; shift 2 ;;
+    --frames) frames="$2"; shift 2 ;;
+    --out) out="$2"; shift 2 ;;
+    --bin) bin="$2"; shift 2 ;;
+    --threads) threads="$2"; shift 2 ;;
+    --seed) seed="$2"; shift 2 ;;
+    -h|--help) usage; exit 0 ;;
+    --) shift; extra=("$@"); break ;;
+    *) echo "table2.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
+  esac
+done
+[[ -x "$bin" ]] || { echo "table2.sh: $bin not found: build first (bash scripts/test.sh) or pass --bin" >&2; exit 1; }
+mk=("$bin"); [[ -n "$threads" ]] && mk+=(--threads "$threads")
+mkdir -p "$out"
+table="$out/table2.md"
+
+field() {  # field FILE NAME: a number of an eval.json
+  grep -o "\"$2\": *[0-9.eE+-]*" "$1" | head -1 | awk -F: '{print $2}' | tr -d ' '
+}
+{
+  echo "| body | preset | steps | K unsup. / sup. | unsupervised Chamfer x1e4 | GT-supervised Chamfer x1e4 | SC unsup. | SC sup. | joint distance unsup. | joint distance sup. |"
+  echo "|---|---|---|---|---|---|---|---|---|---|"
+} > "$table.tmp"
+IFS=, read -ra list <<< "$bodies"
+for body in "${list[@]}"; do
+  case "$body" in
+    robot) preset=panda ;;
+    humanoid) preset=aist ;;
+    hand) preset=hanco ;;
+    quadruped) preset=animals ;;
+    *) echo "table2.sh: unknown body '$body'" >&2; exit 2 ;;
+  esac
+  d="$out/$body"
+  rm -rf "$d"; mkdir -p "$d"
+  "${mk[@]}" synth --body "$body" --frames "$frames" --points 3000 --seed "$seed" --out "$d/data" > "$d/log.txt" 2>&1
+  declare -A ch sc fr kk
+  for variant in unsupervised supervised; do
+    flags=(); [[ "$variant" == supervised ]] && flags=(--supervise-gt)
+    v="$d/$variant"
+    echo "== $body / $variant: train $steps steps (preset $preset) ${flags[*]:-} ${extra[*]:-}"
+    t0=$(date +%s)
+    "${mk[@]}" train-skeleton --data "$d/data" --preset "$preset" --steps "$steps" --seed "$seed" --out "$v/run" \
+      "${flags[@]}" "${extra[@]}" >> "$d/log.txt" 2>&1
+    t1=$(date +%s)
+    echo "   trained in $((t1 - t0)) s"
+    "${mk[@]}" skeleton --model "$v/run" --input "$d/data" --out "$v/skeleton" | tee -a "$d/log.txt"
+    "${mk[@]}" eval --pred "$v/skeleton" --gt "$d/data" --json "$v/eval.json" | tee -a "$d/log.txt"
+    ch[$variant]=$(field "$v/eval.json" chamfer_x1e4 | awk '{printf "%.1f", $1}')
+    sc[$variant]=$(field "$v/eval.json" sc_score | awk '{printf "%.3f", $1}')
+    fr[$variant]=$(field "$v/eval.json" mean_joint_distance_fraction | awk '{printf "%.1f%%", 100 * $1}')
+    kk[$variant]=$(grep -o 'skeleton: [0-9]* keypoints' "$d/log.txt" | tail -1 | awk '{print $2}')
+  done
+  echo "| $body | $preset | $steps | ${kk[unsupervised]} / ${kk[supervised]} | ${ch[unsupervised]} | ${ch[supervised]} |" \
+       "${sc[unsupervised]} | ${sc[supervised]} | ${fr[unsupervised]} | ${fr[supervised]} |" >> "$table.tmp"
+done
+mv "$table.tmp" "$table"
+echo "== $table"
+cat "$table"
