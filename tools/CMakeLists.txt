@@ -3,9 +3,11 @@
 find_package(CLI11 REQUIRED)
 find_package(nlohmann_json REQUIRED)
 # marionette.cpp: main and the stage-1 subcommands; cli_dynamics.cpp: train-dynamics, generate, interpolate;
-# cli_retarget.cpp: retarget (separate translation units, so that they can compile in parallel).
+# cli_retarget.cpp: retarget. Built as one unity translation unit: each file instantiates the same
+# float models, ops and kernels (~150 s of -O3 each), so three TUs cost ~3x the compile time of one, and a
+# fresh build (CI) runs many targets in parallel anyway.
 add_executable(marionette_cli marionette.cpp cli_dynamics.cpp cli_retarget.cpp)
-set_target_properties(marionette_cli PROPERTIES OUTPUT_NAME marionette)
+set_target_properties(marionette_cli PROPERTIES OUTPUT_NAME marionette UNITY_BUILD ON UNITY_BUILD_BATCH_SIZE 0)
 target_link_libraries(marionette_cli PRIVATE marionette_build_flags CLI11::CLI11 nlohmann_json::nlohmann_json)
 install(TARGETS marionette_cli RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 

@@ -92,6 +92,8 @@ struct TrainArgs {
   double heat_init_std = -1; // > 0 overrides the config
   std::optional<double> fusion_bias;  // overrides the config
   std::string encoder;                // non-empty overrides the config
+  std::string block_init;             // non-empty overrides the config
+  std::optional<double> first_decay, second_decay;  // default: the config's (paper 0.3 / 0.7, fast 0.9 / 0.97)
   std::vector<std::string> weight_args;  // NAME=VALUE loss-weight overrides
   std::vector<std::string> data;
   std::string preset = "panda", config = "fast", out;
@@ -105,6 +107,10 @@ pipeline::Stage1Result run_train(TrainArgs a) {
   if (a.heat_init_std > 0) a.opt.detector.heat_init_std = a.heat_init_std;
   if (a.fusion_bias) a.opt.detector.fusion_bias = *a.fusion_bias;
   if (!a.encoder.empty()) a.opt.detector.encoder = a.encoder;
+  if (!a.block_init.empty()) a.opt.detector.block_init = a.block_init;
+  if (a.config == "paper") a.opt.first_decay = 0.3, a.opt.second_decay = 0.7;  // spec 6.2
+  if (a.first_decay) a.opt.first_decay = *a.first_decay;
+  if (a.second_decay) a.opt.second_decay = *a.second_decay;
   for (const auto& w : a.weight_args) {
     const auto eq = w.find('=');
     MARIONETTE_CHECK(eq != std::string::npos && eq > 0, "train-skeleton: --weight expects NAME=VALUE, got '", w, "'");
@@ -230,10 +236,11 @@ int main(int argc, char** argv) {
   train->add_option("--clip-len", ta.opt.clip_len, "frames per clip (T)")->capture_default_str()->check(CLI::Range(3, 1000));
   train->add_option("--sample-rate", ta.opt.sample_rate, "take every n-th frame")->capture_default_str()->check(CLI::PositiveNumber);
   train->add_option("--lr", ta.opt.lr, "Adam learning rate")->capture_default_str();
-  train->add_option("--first-decay", ta.opt.first_decay, "fraction of the run after which the LR is divided by 4 (spec 6.2)")
-      ->capture_default_str()->check(CLI::Range(0.0, 1.0));
-  train->add_option("--second-decay", ta.opt.second_decay, "fraction of the run after which the LR is divided by 10")
-      ->capture_default_str()->check(CLI::Range(0.0, 1.0));
+  train->add_option("--first-decay", ta.first_decay,
+                    "fraction of the run after which the LR is divided by 4 (default: paper 0.3 as spec 6.2, fast 0.9)")
+      ->check(CLI::Range(0.0, 1.0));
+  train->add_option("--second-decay", ta.second_decay, "fraction of the run after which the LR is divided by 10 (paper 0.7, fast 0.97)")
+      ->check(CLI::Range(0.0, 1.0));
   train->add_option("--keypoints", keypoints_override, "override the preset's K");
   train->add_option("--fusion-init", fusion_init, "fusion weights init (0 = the paper's N(0, 0.02^2))");
   train->add_option("--heat-init-std", heat_init_std, "std of the heat heads' init (paper 0.02)");
@@ -241,6 +248,8 @@ int main(int argc, char** argv) {
   train->add_option("--weight", ta.weight_args, "override a loss weight, NAME=VALUE (recon, sparse, sep, vol, local, time, complex, traj, vol_reverse); repeatable");
   train->add_option("--encoder", ta.encoder, "dense (spec 2.2) or sparse (submanifold convs on occupied voxels, docs/SPARSE.md)")
       ->check(CLI::IsMember({"dense", "sparse"}));
+  train->add_option("--block-init", ta.block_init, "init of the encoders' block convs: paper (N(0, 0.001^2), spec 2.6) or kaiming (default of fast)")
+      ->check(CLI::IsMember({"paper", "kaiming"}));
   train->add_option("--vol-reverse", ta.opt.vol_reverse, "weight of the keypoint-to-voxel term (default: 0 paper, 1 fast)");
   train->add_option("--checkpoint-every", ta.opt.checkpoint_every, "steps between checkpoints")->capture_default_str();
   train->add_option("--seed", ta.opt.seed, "random seed (init and data order)")->capture_default_str();
@@ -307,7 +316,9 @@ int main(int argc, char** argv) {
       TrainArgs t;
       t.data = {s.out};
       t.preset = body == Body::Robot ? "panda" : body == Body::Hand ? "hanco" : body == Body::Quadruped ? "animals" : "aist";
-      t.opt.steps = dsteps > 0 ? dsteps : 600;  // ~5-10 min on 2 cores; see the README on quality
+      // 1200 steps: ~400 s of one idle core at ~3 steps/s (docs/QUALITY.md), leaving the stage-2 half (~65 s)
+      // inside the 10-minute budget; the quality runs of docs/QUALITY.md train 4000-8000 steps.
+      t.opt.steps = dsteps > 0 ? dsteps : 1200;
       t.out = dout + "/run";
       run_train(t);
       SkeletonArgs k;

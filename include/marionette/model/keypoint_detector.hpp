@@ -42,12 +42,21 @@ struct DetectorConfig {
   double fusion_init = 0;
   // Init of the fusion's bias c (spec 2.6: 0). The map's floor is softplus(c) wherever the heads are <= 0
   // (they pass a leaky ReLU first), so with c = 0 half the cells hold ~0.69 and every marginal expectation
-  // sits near the grid centre; reaching c ~ -4 (floor 0.018) takes Adam ~10^4 steps of lr 4e-4.
+  // sits near the grid centre; reaching c ~ -4 (floor 0.018) takes Adam ~10^4 steps of lr 4e-4. The CPU-fast
+  // configuration starts at -4 (robot arm, 1000 steps: without it the keypoints stay clumped, L_sep ~0.7).
   double fusion_bias = 0;
   // Std of the 1x1 heat heads' init (spec 2.6: 0.02). The CPU-fast configuration uses 0.3, so that the K
   // heatmaps differ from the first step and the keypoints start apart: with 0.02 they all start at the
   // same point, receive the same gradients, and move as one clump for thousands of steps.
   double heat_init_std = kHeadInitStd;
+  // Init of the convs inside the encoders' blocks (Basic, Pool, Res, Up). "paper": N(0, 0.001^2) (spec 2.6).
+  // "kaiming": N(0, 2 / fan_in), the He init for the leaky ReLUs. Every block conv is followed by a
+  // GroupNorm, which makes its output invariant to the weight's scale, so Adam's per-element step of ~lr
+  // turns a weight of scale 0.001 by ~lr / 0.001 = 40% per step at lr 4e-4: the encoder's features are
+  // re-randomized every few steps until the weights have grown (hundreds of steps), which a 20k-step GPU
+  // run absorbs and a short CPU run does not. At He scale (~0.07 for 3^3 x 16 inputs) the step is ~0.6%.
+  // Measured (docs/QUALITY.md): not better on the robot arm at 1000 steps, so no configuration defaults to it.
+  std::string block_init = "paper";
 
   int heat_grid() const { return grid / 4; }
   // sigma_g / 16 in normalized [-1, 1] units at g = 16 (spec 2.4); the same cell-relative width on
@@ -67,6 +76,7 @@ struct DetectorConfig {
     c.dec_out = 8;
     c.fusion_init = 1.0;
     c.heat_init_std = 0.3;
+    c.fusion_bias = -4.0;
     return c;
   }
   void validate() const {
@@ -76,6 +86,8 @@ struct DetectorConfig {
     MARIONETTE_CHECK(width >= 4 && width % 4 == 0, "DetectorConfig '", name, "': width ", width, " must be a multiple of 4");
     MARIONETTE_CHECK(context_width == 0 || context_width % 4 == 0, "DetectorConfig '", name, "': context_width ",
                      context_width, " must be 0 or a multiple of 4");
+    MARIONETTE_CHECK(block_init == "paper" || block_init == "kaiming", "DetectorConfig '", name,
+                     "': block_init must be paper or kaiming, got '", block_init, "'");
     MARIONETTE_CHECK(encoder == "dense" || encoder == "sparse", "DetectorConfig '", name, "': encoder must be dense or sparse, got '",
                      encoder, "'");
   }
@@ -158,6 +170,14 @@ class KeypointDetector : public nn::Module<T> {
     if (c.context_width > 0) {
       ctx_enc = std::make_unique<Encoder>(rng, c, c.context_width);
       this->register_module("ctx_enc", *ctx_enc);
+    }
+    if (c.block_init == "kaiming") {
+      // Every weight of rank >= 2 in the encoders is a block conv's (their GroupNorms hold rank-1 affines).
+      for (auto& [name, p] : this->named_parameters()) {
+        if (p.rank() < 2) continue;
+        const index_t fan_in = p.numel() / p.dim(0);  // inputs per output of a (Cout, Cin, k, k, k) weight
+        nn::init::normal_(p, rng, 0.0, std::sqrt(2.0 / double(fan_in)));
+      }
     }
     for (auto* m : {&heat, &ctx_heat, &fuse, &adjust, &c2a, &c2b, &c4a, &c4b, &out}) init_conv_normal<T>(*m, rng, kHeadInitStd);
     if (c.fusion_init > 0) nn::init::constant_(fuse.weight, c.fusion_init);

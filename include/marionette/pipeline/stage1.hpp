@@ -74,7 +74,8 @@ inline json detector_to_json(const model::DetectorConfig& c) {
           {"encoder", c.encoder},
           {"fusion_init", c.fusion_init},
           {"fusion_bias", c.fusion_bias},
-          {"heat_init_std", c.heat_init_std}};
+          {"heat_init_std", c.heat_init_std},
+          {"block_init", c.block_init}};
 }
 inline model::DetectorConfig detector_from_json(const json& j, const std::string& who) {
   try {
@@ -93,6 +94,7 @@ inline model::DetectorConfig detector_from_json(const json& j, const std::string
     c.fusion_init = j.at("fusion_init");
     c.fusion_bias = j.value("fusion_bias", 0.0);  // absent in runs written before it existed
     c.heat_init_std = j.at("heat_init_std");
+    c.block_init = j.value("block_init", std::string("paper"));  // absent in runs written before it existed
     c.validate();
     return c;
   } catch (const json::exception& e) {
@@ -109,7 +111,10 @@ struct Stage1Options {
   int batch = 1;                  // clips per step
   long long steps = 1500;
   double lr = 4e-4;
-  double first_decay = 0.3, second_decay = 0.7;  // LR/4 and LR/10 from these fractions of the run
+  // LR/4 and LR/10 from these fractions of the run. The paper's 200 epochs step at 0.3 / 0.7 (spec 6.2, what
+  // `--config paper` uses); a run of a few thousand CPU steps is still far from converged at 30%, and stepping
+  // there stalls it (docs/QUALITY.md), so the default steps late.
+  double first_decay = 0.9, second_decay = 0.97;
   bool reset_optimizer_each_epoch = false;
   double clip_grad_norm = 0;      // 0 = off
   long long checkpoint_every = 250;
