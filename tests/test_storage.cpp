@@ -164,7 +164,9 @@ TEST_CASE("caching allocator: tensors of every size keep their data; release_cac
   rss_before = rss_kb();
   A.release_cache();
   const long rss_after = rss_kb();
-  if (rss_before > 0 && rss_after > 0) CHECK(rss_after <= rss_before - long(32 * kMiB / kKiB));
+  // Only where the block came from our heap (MADV_DONTNEED): under AddressSanitizer the allocator falls back
+  // to malloc, whose freed blocks ASan keeps resident in its quarantine, so RSS says nothing there.
+  if (A.uses_heap(64 * kMiB) && rss_before > 0 && rss_after > 0) CHECK(rss_after <= rss_before - long(32 * kMiB / kKiB));
 }
 
 TEST_CASE("backward releases each activation as soon as its gradient has been passed on") {
