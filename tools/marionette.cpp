@@ -245,10 +245,10 @@ int main(int argc, char** argv) {
   train->add_option("--fusion-init", fusion_init, "fusion weights init (0 = the paper's N(0, 0.02^2))");
   train->add_option("--heat-init-std", heat_init_std, "std of the heat heads' init (paper 0.02)");
   train->add_option("--fusion-bias", ta.fusion_bias, "init of the fusion's bias c (paper 0)");
-  train->add_option("--weight", ta.weight_args, "override a loss weight, NAME=VALUE (recon, sparse, sep, vol, local, time, complex, traj, vol_reverse); repeatable");
+  train->add_option("--weight", ta.weight_args, "override a loss weight, NAME=VALUE (recon, sparse, sep, vol, local, time, complex, traj, vol_reverse, joint); repeatable");
   train->add_option("--encoder", ta.encoder, "dense (spec 2.2) or sparse (submanifold convs on occupied voxels, docs/SPARSE.md)")
       ->check(CLI::IsMember({"dense", "sparse"}));
-  train->add_option("--block-init", ta.block_init, "init of the encoders' block convs: paper (N(0, 0.001^2), spec 2.6) or kaiming (default of fast)")
+  train->add_option("--block-init", ta.block_init, "init of the encoders' block convs: paper (N(0, 0.001^2), spec 2.6; the default of both configs) or kaiming (He init, docs/DESIGN.md)")
       ->check(CLI::IsMember({"paper", "kaiming"}));
   train->add_option("--vol-reverse", ta.opt.vol_reverse, "weight of the keypoint-to-voxel term (default: 0 paper, 1 fast)");
   train->add_option("--checkpoint-every", ta.opt.checkpoint_every, "steps between checkpoints")->capture_default_str();
