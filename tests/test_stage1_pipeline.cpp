@@ -2,6 +2,7 @@
 // input's coordinates.
 #include <marionette/pipeline/stage1.hpp>
 
+#include "stage1_testing.hpp"
 #include "testing.hpp"
 
 using namespace marionette;
@@ -32,19 +33,8 @@ Sequence swinging_bar(int frames, std::uint64_t seed) {
 }
 
 pipeline::Stage1Options tiny_options() {
-  pipeline::Stage1Options o;
-  o.preset = "panda";
-  o.detector.width = 8;
-  o.detector.context_width = 8;
-  o.detector.hg_widths = {4, 4, 4};
-  o.detector.dec_adjust = 4;
-  o.detector.dec_mid = 4;
-  o.detector.dec_out = 4;
-  o.clip_len = 4;
-  o.steps = 4;
+  pipeline::Stage1Options o = tiny_stage1_options(3, 4);
   o.checkpoint_every = 2;
-  o.quiet = true;
-  o.seed = 3;
   return o;
 }
 std::string temp_dir(const std::string& name) {

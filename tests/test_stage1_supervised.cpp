@@ -3,6 +3,7 @@
 // w_vol moves from L_vol to the joint MSE, K < J is refused, and the run resumes deterministically.
 #include <marionette/pipeline/stage1.hpp>
 
+#include "stage1_testing.hpp"
 #include "testing.hpp"
 
 using namespace marionette;
@@ -42,19 +43,8 @@ BarClip swinging_bar(int frames, std::uint64_t seed) {
 }
 
 pipeline::Stage1Options tiny_supervised(const BarClip& c) {
-  pipeline::Stage1Options o;
-  o.preset = "panda";
-  o.detector.width = 8;
-  o.detector.context_width = 8;
-  o.detector.hg_widths = {4, 4, 4};
-  o.detector.dec_adjust = 4;
-  o.detector.dec_mid = 4;
-  o.detector.dec_out = 4;
-  o.clip_len = 4;
-  o.steps = 4;
+  pipeline::Stage1Options o = tiny_stage1_options(5, 4);
   o.checkpoint_every = 2;
-  o.quiet = true;
-  o.seed = 5;
   o.keypoints_override = 3;
   o.supervise_gt = true;
   o.ground_truth = {c.gt};

@@ -7,6 +7,7 @@
 
 #include <limits>
 
+#include "stage1_testing.hpp"
 #include "testing.hpp"
 
 using namespace marionette;
@@ -153,21 +154,7 @@ Sequence swinging_bar(int frames, std::uint64_t seed) {
   }
   return s;
 }
-pipeline::Stage1Options tiny_stage1() {
-  pipeline::Stage1Options o;
-  o.preset = "panda";
-  o.detector.width = 8;
-  o.detector.context_width = 8;
-  o.detector.hg_widths = {4, 4, 4};
-  o.detector.dec_adjust = 4;
-  o.detector.dec_mid = 4;
-  o.detector.dec_out = 4;
-  o.clip_len = 4;
-  o.steps = 1;
-  o.quiet = true;
-  o.seed = 3;
-  return o;
-}
+pipeline::Stage1Options tiny_stage1() { return tiny_stage1_options(3, 1); }
 pipeline::Stage2Options tiny_stage2() {
   pipeline::Stage2Options o;
   o.vrnn.hidden = 16;
