@@ -145,6 +145,7 @@ TEST_CASE("gru_cell: fast float kernels match the reference") {
       for (index_t H : {1, 5, 33}) compare_fast_and_reference(B, I, H, (I + H) % 2 == 0, seed++);
   compare_fast_and_reference(1, 224, 512, true, seed++);  // the model's shape: several chunks when threaded
   compare_fast_and_reference(17, 224, 512, false, seed++);
+  compare_fast_and_reference(160, 224, 512, true, seed++);  // interpolation-sized batches: large packed panels
 }
 
 TEST_CASE("gru_cell: the float op agrees with double and accumulates") {

@@ -82,7 +82,9 @@ TEST_CASE("fast float gemm matches the reference loops: odd sizes, transposes, s
   const Case cases[] = {{1, 7, 13}, {33, 65, 17}, {1, 1, 1}, {17, 1, 40}, {5, 300, 3}, {64, 48, 100},
                         {200, 9, 31}, {1, 1536, 224}, {32, 1536, 224}, {3, 2, 0},
                         // threaded with narrow tiles, a threaded row split, a long dot product
-                        {12, 12, 2000}, {40, 7, 1000}, {1, 1, 300000}};
+                        {12, 12, 2000}, {40, 7, 1000}, {1, 1, 300000},
+                        // packed panels far above Eigen's 128 KiB stack blocks, several depth blocks
+                        {130, 523, 701}};
   std::uint64_t seed = 100;
   for (const Case& c : cases)
     for (int variant = 0; variant < 8; ++variant) {

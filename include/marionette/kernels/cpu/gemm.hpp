@@ -1,9 +1,10 @@
 // marionette/kernels/cpu/gemm.hpp: fast float matrix products (Eigen GEMM, our own threading).
 //
-// Same functions and contracts as kernels/reference/gemm.hpp; only gemm() differs. It maps the row-major
-// buffers with Eigen::Map and calls Eigen's single-threaded product on output tiles that parallel_for
-// hands to the threads. Why not Eigen's own threading: on this machine it is poor on the shapes we have
-// (PERF.md), and it would nest badly under other parallel loops. Each tile is a contiguous range of
+// Same functions and contracts as kernels/reference/gemm.hpp; only gemm() differs. It calls Eigen's
+// single-threaded GEMM (Eigen 3.4's internal general_matrix_matrix_product, with packing buffers kept per
+// thread: see gemm_detail::Blocking) on output tiles that parallel_for hands to the threads. Why not
+// Eigen's own threading: on this machine it is poor on the shapes we have (PERF.md), and it would nest
+// badly under other parallel loops. Each tile is a contiguous range of
 // output columns (or rows, when the output is taller than wide), a multiple of 16 floats wide, so
 // every thread reads only its part of the larger operand: for linear's y = x·wᵀ, each thread streams
 // its own rows of w.
@@ -12,7 +13,12 @@
 // across thread counts up to float rounding.
 #pragma once
 #include <Eigen/Core>
+#if !EIGEN_VERSION_AT_LEAST(3, 4, 0)
+#error "marionette's GEMM needs Eigen >= 3.4 (it calls Eigen::internal::general_matrix_matrix_product)"
+#endif
 #include <algorithm>
+#include <cstdlib>
+#include <new>
 #include <vector>
 
 #include "../../core/parallel.hpp"
@@ -66,33 +72,83 @@ void for_batches(index_t n, double macs_per_batch, bool distinct, const F& fn) {
 }
 }  // namespace gemm_detail
 
+namespace gemm_detail {
+// Eigen's GEMM packs panels of op(A) and op(B) into two blocks that it allocates per call: on the stack up
+// to 128 KiB, else with malloc. glibc gives such blocks back to the system on free (munmap, or trimming
+// the heap top), so every call page-faults them in again (~10 us per 4 KiB page here, PERF.md), and once
+// two threads run, every unmap is a TLB shootdown across both CPUs. Measured on the stage-2 step (B 16,
+// H 512, two threads): 116 ms with per-call blocks, 75 ms with these. So the blocks are per thread and
+// kept for the thread's life: Blocking hands Eigen our buffers, with the block sizes Eigen itself picks
+// for a single-threaded product (the same as c.noalias() = a * b would use, so the same results).
+struct PackBuffers {
+  float* p[2] = {nullptr, nullptr};
+  std::size_t cap[2] = {0, 0};
+  float* get(int which, std::size_t n) {
+    if (n > cap[which]) {
+      std::free(p[which]);
+      const std::size_t bytes = (n * sizeof(float) + 63) / 64 * 64;
+      p[which] = static_cast<float*>(std::aligned_alloc(64, bytes));
+      if (!p[which]) {
+        cap[which] = 0;
+        throw std::bad_alloc();
+      }
+      cap[which] = n;
+    }
+    return p[which];
+  }
+  ~PackBuffers() { std::free(p[0]); std::free(p[1]); }
+};
+inline PackBuffers& pack_buffers() {
+  thread_local PackBuffers b;
+  return b;
+}
+// In Eigen's column-major terms: rows x cols result, depth the inner size.
+class Blocking : public Eigen::internal::level3_blocking<float, float> {
+ public:
+  Blocking(index_t rows, index_t cols, index_t depth) {
+    this->m_mc = rows;
+    this->m_nc = cols;
+    this->m_kc = depth;
+    Eigen::internal::computeProductBlockingSizes<float, float, 1, Eigen::Index>(this->m_kc, this->m_mc, this->m_nc,
+                                                                               Eigen::Index(1));
+    PackBuffers& b = pack_buffers();
+    this->m_blockA = b.get(0, std::size_t(this->m_mc) * std::size_t(this->m_kc));
+    this->m_blockB = b.get(1, std::size_t(this->m_kc) * std::size_t(this->m_nc));
+  }
+};
+template <int AOrder, int BOrder>
+void gemm_packed(index_t M, index_t N, index_t K, const float* A, index_t lda, const float* B, index_t ldb, float* C,
+                 index_t ldc) {
+  Blocking blocking(N, M, K);  // a row-major C is Eigen's column-major Cᵀ = op(B)ᵀ op(A)ᵀ
+  Eigen::internal::general_matrix_matrix_product<Eigen::Index, float, AOrder, false, float, BOrder, false,
+                                                 Eigen::RowMajor, 1>::run(M, N, K, A, lda, B, ldb, C, 1, ldc, 1.0f,
+                                                                          blocking, nullptr);
+}
+}  // namespace gemm_detail
+
 // One product on the calling thread (never threaded by Eigen); see reference::gemm for the arguments.
 inline void gemm_serial(bool trans_a, bool trans_b, index_t M, index_t N, index_t K, const float* A, index_t lda,
                         const float* B, index_t ldb, bool accumulate, float* C, index_t ldc) {
   using namespace gemm_detail;
   if (M == 0 || N == 0) return;
-  // Eigen threads a large product by itself unless it runs inside a parallel region; outside one, it
-  // reads the calling thread's OpenMP thread count, so set that to 1 for the duration of the call.
-  struct OneThread {
-    int prev = in_parallel() ? 0 : num_threads();
-    OneThread() { if (prev > 1) set_num_threads(1); }
-    ~OneThread() { if (prev > 1) set_num_threads(prev); }
-  } one_thread;
   Map c(C, M, N, Eigen::OuterStride<>(ldc));
-  if (K == 0) {
-    if (!accumulate) c.setZero();
+  if (!accumulate) c.setZero();
+  if (K == 0) return;
+  if (M == 1 || N == 1) {  // a matrix-vector product: Eigen's GEMV packs nothing
+    ConstMap a(A, trans_a ? K : M, trans_a ? M : K, Eigen::OuterStride<>(lda));
+    ConstMap b(B, trans_b ? N : K, trans_b ? K : N, Eigen::OuterStride<>(ldb));
+    if (!trans_a && !trans_b) c.noalias() += a * b;
+    else if (!trans_a) c.noalias() += a * b.transpose();
+    else if (!trans_b) c.noalias() += a.transpose() * b;
+    else c.noalias() += a.transpose() * b.transpose();
     return;
   }
-  ConstMap a(A, trans_a ? K : M, trans_a ? M : K, Eigen::OuterStride<>(lda));
-  ConstMap b(B, trans_b ? N : K, trans_b ? K : N, Eigen::OuterStride<>(ldb));
-  auto run = [&](const auto& x, const auto& y) {
-    if (accumulate) c.noalias() += x * y;
-    else c.noalias() = x * y;
-  };
-  if (!trans_a && !trans_b) run(a, b);
-  else if (!trans_a) run(a, b.transpose());
-  else if (!trans_b) run(a.transpose(), b);
-  else run(a.transpose(), b.transpose());
+  // op(A) is row-major M x K with stride lda, or (trans_a) column-major; likewise op(B).
+  constexpr int R = Eigen::RowMajor, Cm = Eigen::ColMajor;
+  if (!trans_a && !trans_b) gemm_packed<R, R>(M, N, K, A, lda, B, ldb, C, ldc);
+  else if (!trans_a) gemm_packed<R, Cm>(M, N, K, A, lda, B, ldb, C, ldc);
+  else if (!trans_b) gemm_packed<Cm, R>(M, N, K, A, lda, B, ldb, C, ldc);
+  else gemm_packed<Cm, Cm>(M, N, K, A, lda, B, ldb, C, ldc);
 }
 
 // C(M,N) = [C +] op(A)·op(B), split over output tiles across the threads (serial when nested in another

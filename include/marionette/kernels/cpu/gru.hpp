@@ -8,7 +8,7 @@
 // j0..j1 of each gate block, so it computes its gates, the elementwise math and its rows of dW_ih, dW_hh,
 // db_ih, db_hh without touching another chunk's memory. Only dx and dh (a sum over all 3H rows) need a
 // reduction: each chunk writes a partial (B, I) / (B, H) product that is summed in chunk order afterwards.
-// The products are Eigen, always single-threaded (see product()).
+// The products are gemm.hpp's single-threaded Eigen GEMM (see product()).
 #pragma once
 #include <Eigen/Core>
 #include <algorithm>
@@ -17,6 +17,7 @@
 #include "../../core/parallel.hpp"
 #include "../../core/tensor.hpp"
 #include "../reference/gru.hpp"
+#include "gemm.hpp"
 
 namespace marionette::kernels::cpu {
 
@@ -30,40 +31,11 @@ using Stride = Eigen::OuterStride<>;
 using CStrided = Eigen::Map<const RowMat, 0, Stride>;
 using Strided = Eigen::Map<RowMat, 0, Stride>;
 
-// C (m x n) = A (m x k) B (k x n), or += if accumulate, cut into pieces whose packed panels (m x k and
-// k x n per Eigen call) stay within Eigen's 128 KiB stack allocation. Larger panels are malloc'ed per
-// call, and glibc hands such blocks back to the system on free, so every step would page-fault them in
-// again (~10 us per 4 KiB page here, PERF.md): that made batch 32 ten times slower than batch 16.
-// Eigen itself stays single-threaded: inside our parallel region it does not nest, and outside one (a
-// problem too small for two chunks) it would read the thread count and fork for a tiny product, which
-// on this shared machine can stall for a scheduler slice.
-template <class DC, class DA, class DB>
-void product(DC&& C, const DA& A, const DB& B, bool accumulate) {
-  constexpr index_t kPanel = 16384;  // floats per packed panel (64 KiB)
-  struct OneThread {
-    int prev = in_parallel() ? 0 : num_threads();
-    OneThread() { if (prev > 1) set_num_threads(1); }
-    ~OneThread() { if (prev > 1) set_num_threads(prev); }
-  } one_thread;
-  const index_t m = A.rows(), k = A.cols(), n = B.cols();
-  if (m == 1 || k == 0) {  // a row vector: Eigen's matrix-vector path packs nothing
-    if (accumulate) C.noalias() += A * B;
-    else C.noalias() = A * B;
-    return;
-  }
-  const index_t kb = std::min<index_t>(k, 128), mb = std::max<index_t>(1, kPanel / kb), nb = mb;
-  for (index_t i0 = 0; i0 < m; i0 += mb) {
-    const index_t mi = std::min(mb, m - i0);
-    for (index_t j0 = 0; j0 < n; j0 += nb) {
-      const index_t nj = std::min(nb, n - j0);
-      for (index_t p0 = 0; p0 < k; p0 += kb) {
-        const index_t kp = std::min(kb, k - p0);
-        auto c = C.block(i0, j0, mi, nj);
-        if (accumulate || p0 > 0) c.noalias() += A.block(i0, p0, mi, kp) * B.block(p0, j0, kp, nj);
-        else c.noalias() = A.block(i0, p0, mi, kp) * B.block(p0, j0, kp, nj);
-      }
-    }
-  }
+// C (m x n) = op(A) op(B) [+ C] on the calling thread: gemm.hpp's single-threaded product, whose packing
+// buffers are kept per thread (malloc'ed per call, they were page-faulted in again on every step).
+inline void product(bool ta, bool tb, index_t m, index_t n, index_t k, const float* A, index_t lda, const float* B,
+                    index_t ldb, bool accumulate, float* C, index_t ldc) {
+  ::marionette::cpu::gemm_serial(ta, tb, m, n, k, A, lda, B, ldb, accumulate, C, ldc);
 }
 
 // Hidden units per chunk: at least this many, so small problems stay on one thread.
@@ -85,7 +57,6 @@ inline void gru_cell_forward(float* h_new, float* saved, const float* x, const f
   float* z = saved + B * H;
   float* n = saved + 2 * B * H;
   float* hn = saved + 3 * B * H;
-  const CMap X(x, B, I), Hm(h, B, H), Wih(w_ih, 3 * H, I), Whh(w_hh, 3 * H, H);
   parallel_for(0, H, hidden_grain(s), [&](index_t j0, index_t j1) {
     const index_t nj = j1 - j0;
     // Scratch from the caching allocator (a malloc'ed block this size would be page-faulted in per step).
@@ -93,8 +64,8 @@ inline void gru_cell_forward(float* h_new, float* saved, const float* x, const f
     Tensor<float> scratch(Shape{2, B, 3 * nj});
     Map gi(scratch.data(), B, 3 * nj), gh(scratch.data() + B * 3 * nj, B, 3 * nj);
     for (index_t g = 0; g < 3; ++g) {
-      product(gi.middleCols(g * nj, nj), X, Wih.middleRows(g * H + j0, nj).transpose(), false);
-      product(gh.middleCols(g * nj, nj), Hm, Whh.middleRows(g * H + j0, nj).transpose(), false);
+      product(false, true, B, nj, I, x, I, w_ih + (g * H + j0) * I, I, false, gi.data() + g * nj, 3 * nj);
+      product(false, true, B, nj, H, h, H, w_hh + (g * H + j0) * H, H, false, gh.data() + g * nj, 3 * nj);
     }
     for (index_t b = 0; b < B; ++b) {
       const float* pi = gi.data() + b * 3 * nj;
@@ -134,7 +105,6 @@ inline void gru_cell_backward(float* dx, float* dh, float* dw_ih, float* dw_hh, 
   const float* z = saved + B * H;
   const float* n = saved + 2 * B * H;
   const float* hn = saved + 3 * B * H;
-  const CMap X(x, B, I), Hm(h, B, H), Wih(w_ih, 3 * H, I), Whh(w_hh, 3 * H, H);
   const index_t grain = hidden_grain(s);
   const int chunks = parallel_chunks(H, grain);
   // Per-chunk partial products for dx and dh, summed in chunk order below.
@@ -162,18 +132,20 @@ inline void gru_cell_backward(float* dx, float* dh, float* dw_ih, float* dw_hh, 
       const auto dgi_g = dgi.middleCols(g * nj, nj);
       const auto dgh_g = dgh.middleCols(g * nj, nj);
       const index_t row0 = g * H + j0;
-      if (dw_ih) product(Map(dw_ih + row0 * I, nj, I), dgi_g.transpose(), X, true);
-      if (dw_hh) product(Map(dw_hh + row0 * H, nj, H), dgh_g.transpose(), Hm, true);
+      if (dw_ih) product(true, false, nj, I, B, dgi.data() + g * nj, 3 * nj, x, I, true, dw_ih + row0 * I, I);
+      if (dw_hh) product(true, false, nj, H, B, dgh.data() + g * nj, 3 * nj, h, H, true, dw_hh + row0 * H, H);
       if (db_ih) Eigen::Map<Eigen::RowVectorXf>(db_ih + row0, nj) += dgi_g.colwise().sum();
       if (db_hh) Eigen::Map<Eigen::RowVectorXf>(db_hh + row0, nj) += dgh_g.colwise().sum();
     }
     if (dx) {
-      Map pdx(part_dx.data() + std::size_t(chunk) * B * I, B, I);
-      for (index_t g = 0; g < 3; ++g) product(pdx, dgi.middleCols(g * nj, nj), Wih.middleRows(g * H + j0, nj), g > 0);
+      float* pdx = part_dx.data() + std::size_t(chunk) * B * I;
+      for (index_t g = 0; g < 3; ++g)
+        product(false, false, B, I, nj, dgi.data() + g * nj, 3 * nj, w_ih + (g * H + j0) * I, I, g > 0, pdx, I);
     }
     if (dh) {
-      Map pdh(part_dh.data() + std::size_t(chunk) * B * H, B, H);
-      for (index_t g = 0; g < 3; ++g) product(pdh, dgh.middleCols(g * nj, nj), Whh.middleRows(g * H + j0, nj), g > 0);
+      float* pdh = part_dh.data() + std::size_t(chunk) * B * H;
+      for (index_t g = 0; g < 3; ++g)
+        product(false, false, B, H, nj, dgh.data() + g * nj, 3 * nj, w_hh + (g * H + j0) * H, H, g > 0, pdh, H);
       // The direct path h' = ... + z h, for this chunk's units (disjoint from other chunks' units).
       Strided pd(part_dh.data() + std::size_t(chunk) * B * H + j0, B, nj, Stride(H));
       pd += (CStrided(dh_new + j0, B, nj, Stride(H)).array() * CStrided(z + j0, B, nj, Stride(H)).array()).matrix();
