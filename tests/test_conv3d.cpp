@@ -138,6 +138,13 @@ TEST_CASE("conv3d fast float kernels match the reference") {
       {1, 9, 5, 3, 3, 130, 3, 1, 1, true},   // long rows (9 vectors per row)
       {1, 9, 5, 3, 6, 130, 3, 2, 1, true},   // the same with stride 2
       {1, 2, 3, 7, 7, 10, 3, 3, 1, true},    // stride 3: reference fallback for the backward
+      // Co <= kLanes / 4, stride 1: the weight gradient vectorized over W (weight_grad_small_co)
+      {1, 8, 1, 6, 5, 33, 3, 1, 1, true},    // the decoder's last conv: Co = 1, two vectors and a tail
+      {2, 3, 2, 4, 3, 9, 3, 1, 1, false},    // Co = 2, rows shorter than a vector
+      {1, 4, 4, 5, 4, 20, 5, 1, 2, true},    // Co = 4, k5
+      {1, 5, 1, 4, 4, 7, 3, 1, 0, true},     // Co = 1 without padding
+      {1, 3, 1, 5, 4, 16, 2, 1, 0, true},    // Co = 1, k2 s1, whole vectors
+      {1, 2, 3, 6, 5, 19, 4, 1, 2, true},    // Co = 3, k4
   };
   for (const Case& c : cases) fast_vs_reference(c, false);
 }

@@ -907,6 +907,64 @@ inline void weight_grad_pointwise(float* dw, const float* dy, const float* x, co
   }
 }
 
+// The weight gradient of a stride-1 conv with few output channels (Co <= kLanes / 4: the decoder's last conv
+// to one channel). The channels-last tile below pads Co up to kLanes, so at Co = 1 fifteen of its sixteen
+// lanes multiply zeros; this one vectorizes over output positions along W instead. For every (co, ci, kd, kh)
+// it keeps K accumulators, one per kw, over a group of rows:
+//   acc[kw] += dy[co][row][ow .. ow + kLanes) * xpad[ci][row + (kd, kh)][ow + kw .. ow + kw + kLanes)
+// then adds their sums (in double) to the chunk's partial; chunks are summed in order, as everywhere here.
+template <int K>
+void weight_grad_small_co(float* dw, const float* dy, const float* xpd, const Padded& P, const Conv3dShape& g) {
+  const index_t Ci = g.Ci, Co = g.Co, Wo = g.Wo, vol = g.Do * g.Ho * g.Wo, taps = index_t(K) * K * K;
+  const index_t nrows = g.N * g.Do * g.Ho, nvec = ceil_div(Wo, kLanes);
+  const index_t grain = grain_for(Co * Ci * K * K * K * nvec);
+  const int nchunks = parallel_chunks(nrows, grain);
+  std::vector<double> parts(std::size_t(nchunks) * std::size_t(Co * Ci * taps), 0.0);
+  const index_t group = std::max<index_t>(1, 1024 / std::max<index_t>(1, Wo));  // rows per pass over (co, ci, kd, kh)
+  const int tail = int(Wo % kLanes);
+  const index_t full = Wo - tail;
+  parallel_for_chunks(0, nrows, grain, [&](index_t rb, index_t re, int chunk) {
+    double* part = parts.data() + std::size_t(chunk) * std::size_t(Co * Ci * taps);
+    std::vector<const float*> xrow(static_cast<std::size_t>(group)), dyrow(static_cast<std::size_t>(group));
+    for (index_t r0 = rb; r0 < re; r0 += group) {
+      const int nr = int(std::min(group, re - r0));
+      for (int rr = 0; rr < nr; ++rr) {
+        const index_t row = r0 + rr, n = row / (g.Do * g.Ho), od = row / g.Ho % g.Do, oh = row % g.Ho;
+        xrow[std::size_t(rr)] = xpd + n * Ci * P.chan() + od * P.plane() + oh * P.row();
+        dyrow[std::size_t(rr)] = dy + n * Co * vol + (od * g.Ho + oh) * Wo;
+      }
+      for (index_t co = 0; co < Co; ++co)
+        for (index_t ci = 0; ci < Ci; ++ci)
+          for (int kd = 0; kd < K; ++kd)
+            for (int kh = 0; kh < K; ++kh) {
+              const index_t xo = ci * P.chan() + kd * P.plane() + kh * P.row(), dyo = co * vol;
+              VecF acc[K];
+              for (int q = 0; q < K; ++q) acc[q] = zero();
+              for (int rr = 0; rr < nr; ++rr) {
+                const float* d = dyrow[std::size_t(rr)] + dyo;
+                const float* x = xrow[std::size_t(rr)] + xo;
+                for (index_t ow = 0; ow < full; ow += kLanes) {
+                  const VecF dv = loadu(d + ow);
+                  for (int q = 0; q < K; ++q) acc[q] = fma(dv, loadu(x + ow + q), acc[q]);
+                }
+                if (tail) {
+                  const VecF dv = load_partial(d + full, tail);
+                  for (int q = 0; q < K; ++q) acc[q] = fma(dv, load_partial(x + full + q, tail), acc[q]);
+                }
+              }
+              double* pk = part + ((co * Ci + ci) * K + kd) * K * K + kh * K;
+              for (int q = 0; q < K; ++q) pk[q] += double(hsum(acc[q]));
+            }
+    }
+  });
+  const index_t nw = Co * Ci * taps;
+  for (index_t i = 0; i < nw; ++i) {
+    double t = 0;
+    for (int c = 0; c < nchunks; ++c) t += parts[std::size_t(c) * std::size_t(nw) + std::size_t(i)];
+    dw[i] += float(t);
+  }
+}
+
 // dw (Co, Ci, k, k, k) += the weight gradient of correlate(x, w) given dy. Needs s in {1, 2}.
 inline void weight_grad(float* dw, const float* dy, const float* x, const Conv3dShape& g) {
   if (k2_small(g)) return k2_wgrad(dw, dy, k2_gather(x, g).data(), g);
@@ -920,6 +978,15 @@ inline void weight_grad(float* dw, const float* dy, const float* x, const Conv3d
   P.Wq = g.W + 2 * g.p;
   Tensor<float> xp = g.p == 0 ? Tensor<float>() : pad_split(x, g.N * Ci, g.D, g.H, g.W, g.p, g.p, g.p, P);
   const float* xpd = g.p == 0 ? x : xp.data();
+  if (s == 1 && Co * 4 <= kLanes) {
+    switch (k) {
+      case 2: return weight_grad_small_co<2>(dw, dy, xpd, P, g);
+      case 3: return weight_grad_small_co<3>(dw, dy, xpd, P, g);
+      case 4: return weight_grad_small_co<4>(dw, dy, xpd, P, g);
+      case 5: return weight_grad_small_co<5>(dw, dy, xpd, P, g);
+      default: break;
+    }
+  }
   const index_t vol = g.Do * g.Ho * g.Wo, Cp = ceil_div(Co, kLanes) * kLanes;
   Tensor<float> dyt = channels_last(dy, g.N, Co, vol, Cp);
 
