@@ -67,6 +67,8 @@ TEST_CASE("stage 1 end to end: the fast detector learns keypoints that follow a 
   // Measured at one thread, seeds 1 and 2: 400 steps SC 0.86 and 0.83, 800 steps 0.925 (seed 1, this test) and
   // 0.975 (at two threads seed 1 gave 0.89: another summation order), 1000 steps 0.90 (seed 1): SC moves by a
   // few hundredths from one checkpoint to the next on 40 frames. T = 5 at 1000 steps gave 0.83 and 0.87.
+  // Since the small-Co weight gradient (2251c11; the first conv here is 4 -> 4) changed the summation order,
+  // this test (seed 1, 800 steps) gives 0.975 in 160 s.
   o.steps = 800;
   o.checkpoint_every = o.steps;
   o.quiet = true;

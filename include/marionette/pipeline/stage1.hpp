@@ -236,12 +236,16 @@ inline Tensor<float> to_linspace(const ClipNormalization& norm, const Tensor<flo
 // prepare_clip plus the ground-truth joints of the same frames, (T, J, 3) in the linspace frame through the
 // clip's own ClipNormalization (fitted on the points only, as the spec's loader: GT joints get the same
 // transform), in PreparedClip::joints. For the GT-supervised variant (Stage1Options::supervise_gt).
+// Throws unless gt holds (T, J, 3) joints, one frame per frame of seq; `who` and `src` start the message.
+inline void check_ground_truth_shape(const Sequence& seq, const GroundTruth& gt, const char* who, const std::string& src) {
+  const Tensor<float>& g = gt.joints;
+  MARIONETTE_CHECK(g.defined() && g.rank() == 3 && g.dim(2) == 3 && g.dim(0) == index_t(seq.frames.size()), who, ": ",
+                   src, ": ground-truth joints ", g.defined() ? g.shape().to_string() : std::string("(none)"),
+                   " must be (", seq.frames.size(), ", J, 3), one frame per sequence frame");
+}
+
 inline PreparedClip prepare_clip(const Sequence& seq, const GroundTruth& gt, const std::vector<int>& frames, int G) {
-  MARIONETTE_CHECK(gt.joints.defined() && gt.joints.rank() == 3 && gt.joints.dim(2) == 3 &&
-                       gt.joints.dim(0) == index_t(seq.frames.size()),
-                   "prepare_clip: ", seq.source, ": ground-truth joints ",
-                   gt.joints.defined() ? gt.joints.shape().to_string() : std::string("(none)"), " must be (",
-                   seq.frames.size(), ", J, 3), one frame per sequence frame");
+  check_ground_truth_shape(seq, gt, "prepare_clip", seq.source);
   PreparedClip c = prepare_clip(seq, frames, G);
   c.joints = to_linspace(c.norm, select_frames(gt, frames).joints, G);
   return c;
@@ -296,9 +300,7 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
     for (std::size_t i = 0; i < data.size(); ++i) {
       const Tensor<float>& g = opt.ground_truth[i].joints;
       const std::string src = data[i].source.empty() ? std::string("sequence ") + std::to_string(i) : data[i].source;
-      MARIONETTE_CHECK(g.defined() && g.rank() == 3 && g.dim(2) == 3 && g.dim(0) == index_t(data[i].frames.size()),
-                       "train_stage1: ", src, ": ground-truth joints ", g.defined() ? g.shape().to_string() : std::string("(none)"),
-                       " must be (", data[i].frames.size(), ", J, 3), one frame per sequence frame");
+      check_ground_truth_shape(data[i], opt.ground_truth[i], "train_stage1", src);
       for (float x : g) MARIONETTE_CHECK(std::isfinite(x), "train_stage1: ", src, ": non-finite ground-truth joint coordinate");
       if (i == 0) gt_J = g.dim(1);
       MARIONETTE_CHECK(g.dim(1) == gt_J, "train_stage1: ", src, " has ", g.dim(1), " ground-truth joints but the first sequence ",
