@@ -3,6 +3,10 @@
 #include <marionette/marionette.hpp>
 #include <marionette/ops/gru.hpp>
 
+#include <marionette/kernels/simd/vec.hpp>
+
+#include <limits>
+
 #include "testing.hpp"
 
 using namespace marionette;
@@ -136,6 +140,40 @@ TEST_CASE("gru_cell: full Jacobian against central differences (B = 2, I = 3, H 
     }
   }
   CHECK(worst < tol_gru::kJacobianAtol);
+}
+
+TEST_CASE("simd exp, sigmoid and tanh (the GRU gates) against std, tails and NaN included") {
+  // Every kLanes-wide group of a sweep over [-100, 100], in steps that hit no special points.
+  std::vector<float> xs;
+  for (double v = -100; v <= 100; v += 0.0137) xs.push_back(float(v));
+  for (float v : {0.f, -0.f, 1e-8f, -1e-8f, 1e-3f, 88.f, -87.33f, 88.5f, -87.5f, 1e30f, -1e30f}) xs.push_back(v);
+  while (xs.size() % simd::kLanes) xs.push_back(0.5f);
+  std::vector<float> e(xs.size()), sg(xs.size()), th(xs.size());
+  for (std::size_t i = 0; i < xs.size(); i += simd::kLanes) {
+    const simd::VecF v = simd::loadu(xs.data() + i);
+    simd::storeu(e.data() + i, simd::exp(v));
+    simd::storeu(sg.data() + i, simd::sigmoid(v));
+    simd::storeu(th.data() + i, simd::tanh(v));
+  }
+  double worst_exp = 0, worst_sig = 0, worst_tanh = 0;
+  for (std::size_t i = 0; i < xs.size(); ++i) {
+    const double x = xs[i], xc = std::min(88.0, std::max(-87.33654, x));  // the documented clamp
+    worst_exp = std::max(worst_exp, std::abs(e[i] - std::exp(xc)) / std::exp(xc));
+    worst_sig = std::max(worst_sig, std::abs(sg[i] - 1 / (1 + std::exp(-x))));
+    worst_tanh = std::max(worst_tanh, std::abs(th[i] - std::tanh(x)));
+    CHECK(std::isfinite(e[i]));
+  }
+  CAPTURE(simd::kIsa);
+  CHECK(worst_exp < 5e-7);   // a few ulp
+  CHECK(worst_sig < 3e-7);
+  CHECK(worst_tanh < 5e-7);
+  float nan[simd::kLanes];
+  for (float& v : nan) v = std::numeric_limits<float>::quiet_NaN();
+  float out[simd::kLanes];
+  simd::storeu(out, simd::exp(simd::loadu(nan)));
+  CHECK(std::isnan(out[0]));
+  simd::storeu(out, simd::tanh(simd::loadu(nan)));
+  CHECK(std::isnan(out[0]));
 }
 
 TEST_CASE("gru_cell: fast float kernels match the reference") {

@@ -17,6 +17,7 @@
 #include "../../core/parallel.hpp"
 #include "../../core/tensor.hpp"
 #include "../reference/gru.hpp"
+#include "../simd/vec.hpp"
 #include "gemm.hpp"
 
 namespace marionette::kernels::cpu {
@@ -44,7 +45,6 @@ inline index_t hidden_grain(const GruShape& s) {
   return std::max<index_t>(16, 200000 / std::max<index_t>(flops_per_unit, 1));
 }
 
-inline float sigmoid(float v) { return 1.f / (1.f + std::exp(-v)); }
 }  // namespace gru_detail
 
 // Same contract as ref::gru_cell_forward (float). saved: (4, B, H) = r, z, n, hn.
@@ -67,28 +67,38 @@ inline void gru_cell_forward(float* h_new, float* saved, const float* x, const f
       product(false, true, B, nj, I, x, I, w_ih + (g * H + j0) * I, I, false, gi.data() + g * nj, 3 * nj);
       product(false, true, B, nj, H, h, H, w_hh + (g * H + j0) * H, H, false, gh.data() + g * nj, 3 * nj);
     }
+    // The gates, kLanes units at a time: sigmoid and tanh from the SIMD vocabulary's exp (about 1e-7 from
+    // std::exp / std::tanh), which the scalar libm calls were ~35% of the interpolation's time before.
+    using namespace simd;
+    auto ld = [](const float* p, int m) { return m == kLanes ? loadu(p) : load_partial(p, m); };
+    auto st = [](float* p, VecF v, int m) {
+      if (m == kLanes) storeu(p, v);
+      else store_partial(p, v, m);
+    };
     for (index_t b = 0; b < B; ++b) {
       const float* pi = gi.data() + b * 3 * nj;
       const float* ph = gh.data() + b * 3 * nj;
-      for (index_t jj = 0; jj < nj; ++jj) {
+      for (index_t jj = 0; jj < nj; jj += kLanes) {
+        const int m = int(std::min<index_t>(kLanes, nj - jj));
         const index_t j = j0 + jj, o = b * H + j;
-        float ar = pi[jj] + ph[jj], az = pi[nj + jj] + ph[nj + jj], ain = pi[2 * nj + jj], ahn = ph[2 * nj + jj];
+        VecF ar = add(ld(pi + jj, m), ld(ph + jj, m)), az = add(ld(pi + nj + jj, m), ld(ph + nj + jj, m));
+        VecF ain = ld(pi + 2 * nj + jj, m), ahn = ld(ph + 2 * nj + jj, m);
         if (b_ih) {
-          ar += b_ih[j];
-          az += b_ih[H + j];
-          ain += b_ih[2 * H + j];
+          ar = add(ar, ld(b_ih + j, m));
+          az = add(az, ld(b_ih + H + j, m));
+          ain = add(ain, ld(b_ih + 2 * H + j, m));
         }
         if (b_hh) {
-          ar += b_hh[j];
-          az += b_hh[H + j];
-          ahn += b_hh[2 * H + j];
+          ar = add(ar, ld(b_hh + j, m));
+          az = add(az, ld(b_hh + H + j, m));
+          ahn = add(ahn, ld(b_hh + 2 * H + j, m));
         }
-        const float rv = sigmoid(ar), zv = sigmoid(az), nv = std::tanh(ain + rv * ahn);
-        r[o] = rv;
-        z[o] = zv;
-        n[o] = nv;
-        hn[o] = ahn;
-        h_new[o] = nv + zv * (h[o] - nv);  // (1 - z) n + z h
+        const VecF rv = simd::sigmoid(ar), zv = simd::sigmoid(az), nv = simd::tanh(fma(rv, ahn, ain));
+        st(r + o, rv, m);
+        st(z + o, zv, m);
+        st(n + o, nv, m);
+        st(hn + o, ahn, m);
+        st(h_new + o, fma(zv, sub(ld(h + o, m), nv), nv), m);  // (1 - z) n + z h
       }
     }
   });

@@ -2,6 +2,7 @@
 // for machines without AVX2. Kernels written against the vocabulary compile to plain loops here.
 #pragma once
 #include <algorithm>
+#include <cmath>
 
 namespace marionette::simd {
 
@@ -26,6 +27,9 @@ inline VecF mul(VecF a, VecF b) { return {a.v * b.v}; }
 inline VecF fma(VecF a, VecF b, VecF c) { return {a.v * b.v + c.v}; }
 inline VecF max(VecF a, VecF b) { return {std::max(a.v, b.v)}; }
 inline VecF min(VecF a, VecF b) { return {std::min(a.v, b.v)}; }
+inline VecF div(VecF a, VecF b) { return {a.v / b.v}; }
+// e^x with the other instruction sets' clamp to [-87.3, 88] (NaN stays NaN).
+inline VecF exp(VecF x) { return {std::isnan(x.v) ? x.v : std::exp(std::min(88.f, std::max(-87.33654f, x.v)))}; }
 inline float hsum(VecF a) { return a.v; }
 inline VecF select_gt(VecF a, VecF b, VecF x, VecF y) { return {a.v > b.v ? x.v : y.v}; }
 // Interleave of one-lane vectors: a0 b0 is zip_lo = a, zip_hi = b.
