@@ -25,11 +25,13 @@ inline VecF add(VecF a, VecF b) { return {a.v + b.v}; }
 inline VecF sub(VecF a, VecF b) { return {a.v - b.v}; }
 inline VecF mul(VecF a, VecF b) { return {a.v * b.v}; }
 inline VecF fma(VecF a, VecF b, VecF c) { return {a.v * b.v + c.v}; }
-inline VecF max(VecF a, VecF b) { return {std::max(a.v, b.v)}; }
-inline VecF min(VecF a, VecF b) { return {std::min(a.v, b.v)}; }
+// As maxps / minps: the second operand when either is NaN (exp relies on it to keep a NaN).
+inline VecF max(VecF a, VecF b) { return {a.v > b.v ? a.v : b.v}; }
+inline VecF min(VecF a, VecF b) { return {a.v < b.v ? a.v : b.v}; }
 inline VecF div(VecF a, VecF b) { return {a.v / b.v}; }
-// e^x with the other instruction sets' clamp to [-87.3, 88] (NaN stays NaN).
-inline VecF exp(VecF x) { return {std::isnan(x.v) ? x.v : std::exp(std::min(88.f, std::max(-87.33654f, x.v)))}; }
+// round to the nearest integer (ties to even), and p * 2^n for integral n: the pieces of exp
+inline VecF round_nearest(VecF a) { return {std::nearbyint(a.v)}; }
+inline VecF scale_pow2(VecF p, VecF n) { return {std::isnan(n.v) ? n.v : std::ldexp(p.v, int(n.v))}; }
 inline float hsum(VecF a) { return a.v; }
 inline VecF select_gt(VecF a, VecF b, VecF x, VecF y) { return {a.v > b.v ? x.v : y.v}; }
 // Interleave of one-lane vectors: a0 b0 is zip_lo = a, zip_hi = b.
