@@ -23,27 +23,9 @@ Writes DIR/quality.md (the table) and DIR/<body>/eval.json.
 EOF
 }
 
-root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-bodies="robot,humanoid,hand,quadruped"; steps=1200; frames=80; out="out/quality"; seed=0
-bin="$root/build/release/tools/marionette"; threads=""
-extra=()
-while [[ $# -gt 0 ]]; do
-  case "$1" in
-    --bodies) bodies="$2"; shift 2 ;;
-    --steps) steps="$2"; shift 2 ;;
-    --frames) frames="$2"; shift 2 ;;
-    --out) out="$2"; shift 2 ;;
-    --bin) bin="$2"; shift 2 ;;
-    --threads) threads="$2"; shift 2 ;;
-    --seed) seed="$2"; shift 2 ;;
-    -h|--help) usage; exit 0 ;;
-    --) shift; extra=("$@"); break ;;
-    *) echo "skeleton_quality.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
-  esac
-done
-[[ -x "$bin" ]] || { echo "skeleton_quality.sh: $bin not found: build first (bash scripts/test.sh) or pass --bin" >&2; exit 1; }
-mk=("$bin"); [[ -n "$threads" ]] && mk+=(--threads "$threads")
-mkdir -p "$out"
+script=skeleton_quality.sh; steps=1200; out="out/quality"
+source "$(dirname "${BASH_SOURCE[0]}")/quality_common.sh"
+quality_parse_args "$@"
 table="$out/quality.md"
 {
   echo "| body | preset | steps | SC-score | target | joint distance / body size | Chamfer x1e4 | train s |"
@@ -51,12 +33,11 @@ table="$out/quality.md"
 } > "$table.tmp"
 IFS=, read -ra list <<< "$bodies"
 for body in "${list[@]}"; do
-  case "$body" in
-    robot) preset=panda; target=0.95 ;;
-    humanoid) preset=aist; target=0.85 ;;
-    hand) preset=hanco; target=0.90 ;;
-    quadruped) preset=animals; target=0.85 ;;
-    *) echo "skeleton_quality.sh: unknown body '$body'" >&2; exit 2 ;;
+  preset=$(preset_of "$body") || exit 2
+  case "$body" in  # issue 4's SC-score targets
+    robot) target=0.95 ;;
+    hand) target=0.90 ;;
+    *) target=0.85 ;;
   esac
   d="$out/$body"
   rm -rf "$d"; mkdir -p "$d"
@@ -68,9 +49,9 @@ for body in "${list[@]}"; do
   t1=$(date +%s)
   "${mk[@]}" skeleton --model "$d/run" --input "$d/data" --out "$d/skeleton" >> "$d/log.txt" 2>&1
   "${mk[@]}" eval --pred "$d/skeleton" --gt "$d/data" --json "$d/eval.json" | tee -a "$d/log.txt"
-  sc=$(grep -o '"sc_score": *[0-9.eE+-]*' "$d/eval.json" | awk -F: '{printf "%.3f", $2}')
-  fr=$(grep -o '"mean_joint_distance_fraction": *[0-9.eE+-]*' "$d/eval.json" | awk -F: '{printf "%.1f%%", 100*$2}')
-  ch=$(grep -o '"chamfer_x1e4": *[0-9.eE+-]*' "$d/eval.json" | awk -F: '{printf "%.1f", $2}')
+  sc=$(field "$d/eval.json" sc_score | awk '{printf "%.3f", $1}')
+  fr=$(field "$d/eval.json" mean_joint_distance_fraction | awk '{printf "%.1f%%", 100 * $1}')
+  ch=$(field "$d/eval.json" chamfer_x1e4 | awk '{printf "%.1f", $1}')
   echo "| $body | $preset | $steps | $sc | $target | $fr | $ch | $((t1 - t0)) |" >> "$table.tmp"
 done
 mv "$table.tmp" "$table"

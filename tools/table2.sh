@@ -26,45 +26,18 @@ Writes DIR/table2.md (the table) and DIR/<body>/{unsupervised,supervised}/eval.j
 EOF
 }
 
-root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-bodies="robot,humanoid,hand,quadruped"; steps=1200; frames=80; out="out/table2"; seed=0
-bin="$root/build/release/tools/marionette"; threads=""
-extra=()
-while [[ $# -gt 0 ]]; do
-  case "$1" in
-    --bodies) bodies="$2"; shift 2 ;;
-    --steps) steps="$2"; shift 2 ;;
-    --frames) frames="$2"; shift 2 ;;
-    --out) out="$2"; shift 2 ;;
-    --bin) bin="$2"; shift 2 ;;
-    --threads) threads="$2"; shift 2 ;;
-    --seed) seed="$2"; shift 2 ;;
-    -h|--help) usage; exit 0 ;;
-    --) shift; extra=("$@"); break ;;
-    *) echo "table2.sh: unknown argument '$1' (see --help)" >&2; exit 2 ;;
-  esac
-done
-[[ -x "$bin" ]] || { echo "table2.sh: $bin not found: build first (bash scripts/test.sh) or pass --bin" >&2; exit 1; }
-mk=("$bin"); [[ -n "$threads" ]] && mk+=(--threads "$threads")
-mkdir -p "$out"
+script=table2.sh; steps=1200; out="out/table2"
+source "$(dirname "${BASH_SOURCE[0]}")/quality_common.sh"
+quality_parse_args "$@"
 table="$out/table2.md"
 
-field() {  # field FILE NAME: a number of an eval.json
-  grep -o "\"$2\": *[0-9.eE+-]*" "$1" | head -1 | awk -F: '{print $2}' | tr -d ' '
-}
 {
   echo "| body | preset | steps | K unsup. / sup. | unsupervised Chamfer x1e4 | GT-supervised Chamfer x1e4 | SC unsup. | SC sup. | joint distance unsup. | joint distance sup. |"
   echo "|---|---|---|---|---|---|---|---|---|---|"
 } > "$table.tmp"
 IFS=, read -ra list <<< "$bodies"
 for body in "${list[@]}"; do
-  case "$body" in
-    robot) preset=panda ;;
-    humanoid) preset=aist ;;
-    hand) preset=hanco ;;
-    quadruped) preset=animals ;;
-    *) echo "table2.sh: unknown body '$body'" >&2; exit 2 ;;
-  esac
+  preset=$(preset_of "$body") || exit 2
   d="$out/$body"
   rm -rf "$d"; mkdir -p "$d"
   "${mk[@]}" synth --body "$body" --frames "$frames" --points 3000 --seed "$seed" --out "$d/data" > "$d/log.txt" 2>&1
