@@ -19,56 +19,7 @@ namespace {
 constexpr double kRenderPeakFloat = 1e-6;      // exp(0) * alpha evaluated in float
 constexpr double kReadoutRoundTrip = 5e-3;     // eps bias plus grid sampling of a sigma = 0.7 cell Gaussian
 constexpr double kReadoutMeanDouble = 1e-12;   // intensity vs a direct mean, in double
-constexpr double kJacobianAtol = 1e-7;         // full Jacobians by central differences in double
-constexpr double kJacobianRtol = 1e-5;
 constexpr double kExpUlps = 4;                 // the fast kernels' exp vs exp in double, in float ulps
-
-// Full Jacobian check (flashlight's jacobianTestImpl): row o of every input's analytic Jacobian comes from
-// one backward seeded with the one-hot e_o; column j from central differences on element j.
-template <class F>
-void expect_full_jacobian(F&& fn, std::vector<Var<double>> inputs, double eps = 1e-6) {
-  Var<double> y0 = fn(inputs);
-  const index_t m = y0.numel();
-  std::vector<std::vector<double>> ana(inputs.size());
-  for (std::size_t i = 0; i < inputs.size(); ++i) ana[i].assign(std::size_t(m * inputs[i].numel()), 0.0);
-  for (index_t o = 0; o < m; ++o) {
-    for (auto& v : inputs) v.zero_grad(true);
-    Var<double> y = fn(inputs);
-    Tensor<double> seed = Tensor<double>::zeros(y.shape());
-    seed[o] = 1;
-    y.backward(seed);
-    for (std::size_t i = 0; i < inputs.size(); ++i)
-      if (inputs[i].requires_grad() && inputs[i].has_grad())
-        for (index_t j = 0; j < inputs[i].numel(); ++j) ana[i][std::size_t(o * inputs[i].numel() + j)] = inputs[i].grad()[j];
-  }
-  for (auto& v : inputs) v.zero_grad(true);
-  double worst = 0;
-  int bad = 0;
-  for (std::size_t i = 0; i < inputs.size(); ++i) {
-    if (!inputs[i].requires_grad()) continue;
-    Tensor<double>& x = inputs[i].value();
-    for (index_t j = 0; j < x.numel(); ++j) {
-      const double orig = x[j];
-      Tensor<double> yp, ym;
-      {
-        NoGrad ng;
-        x[j] = orig + eps;
-        yp = fn(inputs).value().clone();
-        x[j] = orig - eps;
-        ym = fn(inputs).value().clone();
-        x[j] = orig;
-      }
-      for (index_t o = 0; o < m; ++o) {
-        const double num = (yp[o] - ym[o]) / (2 * eps), a = ana[i][std::size_t(o * x.numel() + j)];
-        const double err = std::abs(num - a);
-        worst = std::max(worst, err);
-        if (!(err <= kJacobianAtol + kJacobianRtol * std::abs(num))) ++bad;
-      }
-    }
-  }
-  INFO("full Jacobian: ", bad, " entries off, worst abs err ", worst);
-  CHECK(bad == 0);
-}
 
 Var<double> positive_var(const Shape& s, std::uint64_t seed, double lo, double hi) {
   return rand_var(s, seed, true, lo, hi);

@@ -11,8 +11,6 @@ using namespace mt_test;
 namespace {
 
 // Named tolerances of this file.
-constexpr double kJacobianAtol = 1e-7;  // full Jacobians by central differences in double
-constexpr double kJacobianRtol = 1e-5;
 constexpr double kOrthoFloat = 1e-5;    // R^T R = I, det R = 1 in float
 constexpr double kOrthoDouble = 1e-8;   // the authors' + 1e-10 on each norm shrinks columns by 1e-10 / |v|
 constexpr double kFkExact = 1e-6;       // hand-computed chain (90 degree rotations, float)
@@ -20,53 +18,6 @@ constexpr double kFkExact = 1e-6;       // hand-computed chain (90 degree rotati
 template <class T>
 double ortho_tol() {
   return std::is_same_v<T, float> ? kOrthoFloat : kOrthoDouble;
-}
-
-// Full Jacobian check (flashlight's jacobianTestImpl): row o of every input's analytic Jacobian comes from
-// one backward seeded with the one-hot e_o; column j from central differences on element j.
-template <class F>
-void expect_full_jacobian(F&& fn, std::vector<Var<double>> inputs, double eps = 1e-6) {
-  Var<double> y0 = fn(inputs);
-  const index_t m = y0.numel();
-  std::vector<std::vector<double>> ana(inputs.size());
-  for (std::size_t i = 0; i < inputs.size(); ++i) ana[i].assign(std::size_t(m * inputs[i].numel()), 0.0);
-  for (index_t o = 0; o < m; ++o) {
-    for (auto& v : inputs) v.zero_grad(true);
-    Var<double> y = fn(inputs);
-    Tensor<double> seed = Tensor<double>::zeros(y.shape());
-    seed[o] = 1;
-    y.backward(seed);
-    for (std::size_t i = 0; i < inputs.size(); ++i)
-      if (inputs[i].requires_grad() && inputs[i].has_grad())
-        for (index_t j = 0; j < inputs[i].numel(); ++j) ana[i][std::size_t(o * inputs[i].numel() + j)] = inputs[i].grad()[j];
-  }
-  for (auto& v : inputs) v.zero_grad(true);
-  double worst = 0;
-  int bad = 0;
-  for (std::size_t i = 0; i < inputs.size(); ++i) {
-    if (!inputs[i].requires_grad()) continue;
-    Tensor<double>& x = inputs[i].value();
-    for (index_t j = 0; j < x.numel(); ++j) {
-      const double orig = x[j];
-      Tensor<double> yp, ym;
-      {
-        NoGrad ng;
-        x[j] = orig + eps;
-        yp = fn(inputs).value().clone();
-        x[j] = orig - eps;
-        ym = fn(inputs).value().clone();
-        x[j] = orig;
-      }
-      for (index_t o = 0; o < m; ++o) {
-        const double num = (yp[o] - ym[o]) / (2 * eps), a = ana[i][std::size_t(o * x.numel() + j)];
-        const double err = std::abs(num - a);
-        worst = std::max(worst, err);
-        if (!(err <= kJacobianAtol + kJacobianRtol * std::abs(num))) ++bad;
-      }
-    }
-  }
-  INFO("full Jacobian: ", bad, " entries off, worst abs err ", worst);
-  CHECK(bad == 0);
 }
 
 // Random 6D inputs away from the degenerate set: |a| and |a/|a| × b| at least 0.3.

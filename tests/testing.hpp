@@ -3,7 +3,10 @@
 #include <doctest/doctest.h>
 
 #include <marionette/autograd/gradcheck.hpp>
+#include <algorithm>
+#include <cmath>
 #include <string>
+#include <vector>
 
 namespace mt_test {
 using namespace marionette;
@@ -27,6 +30,54 @@ void expect_gradcheck(F&& fn, std::vector<Var<double>> inputs, GradcheckOptions 
   INFO(r.message);
   CHECK(r.ok);
   CHECK(r.checked > 0);
+}
+
+// Full Jacobian check (flashlight's jacobianTestImpl): row o of every input's analytic Jacobian comes from
+// one backward seeded with the one-hot e_o; column j from central differences on element j. Entries must
+// agree within the gradcheck tolerances.
+template <class F>
+void expect_full_jacobian(F&& fn, std::vector<Var<double>> inputs, double eps = 1e-6) {
+  Var<double> y0 = fn(inputs);
+  const index_t m = y0.numel();
+  std::vector<std::vector<double>> ana(inputs.size());
+  for (std::size_t i = 0; i < inputs.size(); ++i) ana[i].assign(std::size_t(m * inputs[i].numel()), 0.0);
+  for (index_t o = 0; o < m; ++o) {
+    for (auto& v : inputs) v.zero_grad(true);
+    Var<double> y = fn(inputs);
+    Tensor<double> seed = Tensor<double>::zeros(y.shape());
+    seed[o] = 1;
+    y.backward(seed);
+    for (std::size_t i = 0; i < inputs.size(); ++i)
+      if (inputs[i].requires_grad() && inputs[i].has_grad())
+        for (index_t j = 0; j < inputs[i].numel(); ++j) ana[i][std::size_t(o * inputs[i].numel() + j)] = inputs[i].grad()[j];
+  }
+  for (auto& v : inputs) v.zero_grad(true);
+  double worst = 0;
+  int bad = 0;
+  for (std::size_t i = 0; i < inputs.size(); ++i) {
+    if (!inputs[i].requires_grad()) continue;
+    Tensor<double>& x = inputs[i].value();
+    for (index_t j = 0; j < x.numel(); ++j) {
+      const double orig = x[j];
+      Tensor<double> yp, ym;
+      {
+        NoGrad ng;
+        x[j] = orig + eps;
+        yp = fn(inputs).value().clone();
+        x[j] = orig - eps;
+        ym = fn(inputs).value().clone();
+        x[j] = orig;
+      }
+      for (index_t o = 0; o < m; ++o) {
+        const double num = (yp[o] - ym[o]) / (2 * eps), a = ana[i][std::size_t(o * x.numel() + j)];
+        const double err = std::abs(num - a);
+        worst = std::max(worst, err);
+        if (!(err <= tol::kGradcheckAtol + tol::kGradcheckRtol * std::abs(num))) ++bad;
+      }
+    }
+  }
+  INFO("full Jacobian: ", bad, " entries off, worst abs err ", worst);
+  CHECK(bad == 0);
 }
 
 // max |a-b| / max(1, max |b|)
