@@ -11,27 +11,6 @@ using namespace mt_test;
 namespace {
 constexpr double kCoordRoundTrip = 1e-9;
 
-// A two-part body: a static block and a bar swinging about its end, in metres, offset from the origin.
-Sequence swinging_bar(int frames, std::uint64_t seed) {
-  Rng rng(seed);
-  Sequence s;
-  s.source = "swinging_bar";
-  for (int t = 0; t < frames; ++t) {
-    Points p(600, 3);
-    const double a = 0.6 * std::sin(0.5 * t);
-    for (int i = 0; i < 600; ++i) {
-      if (i < 300) {
-        p.row(i) << float(10 + rng.uniform(0, 0.4)), float(2 + rng.uniform(0, 0.4)), float(-3 + rng.uniform(0, 0.4));
-      } else {
-        double r = rng.uniform(0, 0.8), w = rng.uniform(-0.05, 0.05);
-        p.row(i) << float(10.4 + r * std::cos(a)), float(2.2 + r * std::sin(a) + w), float(-2.8 + w);
-      }
-    }
-    s.frames.push_back(p);
-  }
-  return s;
-}
-
 pipeline::Stage1Options tiny_options() {
   pipeline::Stage1Options o = tiny_stage1_options(3, 4);
   o.checkpoint_every = 2;

@@ -134,26 +134,6 @@ TEST_CASE("train_stage2_on_keypoints: a tiny run learns a pendulum; generation c
 }
 
 namespace {
-// A two-part body in metres (a block and a swinging bar), as test_stage1_pipeline's.
-Sequence swinging_bar(int frames, std::uint64_t seed) {
-  Rng rng(seed);
-  Sequence s;
-  s.source = "swinging_bar";
-  for (int t = 0; t < frames; ++t) {
-    Points p(600, 3);
-    const double a = 0.6 * std::sin(0.5 * t);
-    for (int i = 0; i < 600; ++i) {
-      if (i < 300) {
-        p.row(i) << float(10 + rng.uniform(0, 0.4)), float(2 + rng.uniform(0, 0.4)), float(-3 + rng.uniform(0, 0.4));
-      } else {
-        double r = rng.uniform(0, 0.8), w = rng.uniform(-0.05, 0.05);
-        p.row(i) << float(10.4 + r * std::cos(a)), float(2.2 + r * std::sin(a) + w), float(-2.8 + w);
-      }
-    }
-    s.frames.push_back(p);
-  }
-  return s;
-}
 pipeline::Stage1Options tiny_stage1() { return tiny_stage1_options(3, 1); }
 pipeline::Stage2Options tiny_stage2() {
   pipeline::Stage2Options o;
