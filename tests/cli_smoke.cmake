@@ -150,3 +150,17 @@ foreach(d bad4 bad5 bad6 bad7 bad8 bad9 bad10 bad11 bad12)
     message(FATAL_ERROR "a failed command left ${d} behind")
   endif()
 endforeach()
+
+# Every BVH the commands wrote loads in Debian's assimp (package assimp-utils, installed by scripts/setup.sh):
+# `assimp info` exits 0 and reports one animation and the skeleton's joints as bones.
+find_program(ASSIMP assimp)
+if(ASSIMP)
+  foreach(f skel/skeleton.bvh gen/sample_00.bvh genpos/sample_00.bvh interp/model.bvh interp/slerp.bvh ret/retarget.bvh)
+    run(TRUE ${ASSIMP} info ${WORK}/${f})
+    if(NOT last_output MATCHES "Animations: +1\n" OR NOT last_output MATCHES "Bones: +[1-9]")
+      message(FATAL_ERROR "assimp info ${f}: expected one animation and the joints as bones")
+    endif()
+  endforeach()
+else()
+  message(STATUS "assimp not found (Debian's assimp-utils): the BVH files were not loaded by assimp")
+endif()
