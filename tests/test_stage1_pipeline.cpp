@@ -122,7 +122,13 @@ TEST_CASE("Stage1Options: loss-weight overrides apply after the preset; unknown 
   o.resolve();
   CHECK(o.weights.recon == 0.0);
   CHECK(o.weights.vol_reverse == 3.0);
-  CHECK(o.weights.vol == 0.1);  // the preset's, untouched
+  CHECK(o.weights.vol == 10.0);  // the fast configuration's L_vol weight, on every preset
+  o.detector = model::DetectorConfig::paper();
+  o.resolve();
+  CHECK(o.weights.vol == 0.1);  // the paper keeps HanCo's (spec 6.1)
+  CHECK(o.weights.recon == 0.0);
+  o.detector = model::DetectorConfig::fast();
+  o.resolve();
   CHECK(o.to_json().at("weights").at(0) == 0.0);
   o.weight_overrides = {{"volume", 1.0}};
   CHECK(error_message([&] { o.resolve(); }).find("unknown loss weight 'volume'") != std::string::npos);

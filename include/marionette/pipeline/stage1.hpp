@@ -136,12 +136,19 @@ struct Stage1Options {
   bool supervise_gt = false;
   std::vector<GroundTruth> ground_truth;  // data, not an option: not in to_json
 
+  static constexpr double kFastVolWeight = 10;  // L_vol's weight in the fast configuration, every preset
+
   // Applies the preset's K, sigma_g and weights to the detector config and the weights.
   void resolve() {
     model::Preset p = model::preset(preset);
     detector.keypoints = keypoints_override > 0 ? keypoints_override : p.keypoints;
     detector.sigma_g = p.sigma_g;
     weights = p.w;
+    // The fast configuration weighs L_vol by 10 on every preset, as spec 6.1 does on all but HanCo (0.1). With
+    // 0.1 a short CPU run never spreads the hand's keypoints over its fingers nor reconstructs its volume
+    // (hand, 2000 steps: SC 0.337, joint distance 24.8%, Chamfer 99.4; with 10: 0.435, 16.6%, 56.0;
+    // docs/QUALITY.md). --config paper keeps the spec's weights; --weight vol=... still applies after this.
+    if (detector.name != "paper") weights.vol = kFastVolWeight;
     weights.vol_reverse = vol_reverse >= 0 ? vol_reverse : (detector.name == "paper" ? 0.0 : 1.0);
     if (supervise_gt) {  // paper Table 2, "supervised": w_vol moves from L_vol to the MSE to the GT joints
       weights.joint = weights.vol;
