@@ -16,25 +16,15 @@ struct BarClip {
   Sequence seq;
   GroundTruth gt;
 };
-BarClip swinging_bar(int frames, std::uint64_t seed) {
-  Rng rng(seed);
+BarClip swinging_bar_gt(int frames, std::uint64_t seed) {
   BarClip c;
+  c.seq = swinging_bar(frames, seed);  // stage1_testing.hpp's body
   c.seq.source = "swinging_bar_gt";
   c.gt.joints = Tensor<float>({frames, 3, 3});
   c.gt.parents = {-1, 0, 1};
   c.gt.names = {"block", "pivot", "tip"};
   for (int t = 0; t < frames; ++t) {
-    Points p(600, 3);
-    const double a = 0.6 * std::sin(0.5 * t);
-    for (int i = 0; i < 600; ++i) {
-      if (i < 300) {
-        p.row(i) << float(10 + rng.uniform(0, 0.4)), float(2 + rng.uniform(0, 0.4)), float(-3 + rng.uniform(0, 0.4));
-      } else {
-        double r = rng.uniform(0, 0.8), w = rng.uniform(-0.05, 0.05);
-        p.row(i) << float(10.4 + r * std::cos(a)), float(2.2 + r * std::sin(a) + w), float(-2.8 + w);
-      }
-    }
-    c.seq.frames.push_back(p);
+    const double a = 0.6 * std::sin(0.5 * t);  // the bar's angle in swinging_bar
     const float j[9] = {10.2f, 2.2f, -2.8f, 10.4f, 2.2f, -2.8f, float(10.4 + 0.8 * std::cos(a)), float(2.2 + 0.8 * std::sin(a)),
                         -2.8f};
     std::copy(j, j + 9, c.gt.joints.data() + index_t(t) * 9);
@@ -59,7 +49,7 @@ std::string temp_dir(const std::string& name) {
 }  // namespace
 
 TEST_CASE("prepare_clip with GT: the joints take the clip's crop and normalization into the linspace frame") {
-  BarClip c = swinging_bar(12, 1);
+  BarClip c = swinging_bar_gt(12, 1);
   // Frame 11 made far larger: outside the crop it must not change the normalization.
   for (Eigen::Index i = 0; i < c.seq.frames[11].rows(); ++i) c.seq.frames[11].row(i) *= 3.0f;
   const std::vector<int> frames = {2, 4, 6, 6};
@@ -119,7 +109,7 @@ TEST_CASE("prepare_clip with GT: the joints take the clip's crop and normalizati
 }
 
 TEST_CASE("Stage1Options: supervise_gt moves w_vol to the joint MSE and turns L_vol off; to_json records it") {
-  BarClip c = swinging_bar(6, 2);
+  BarClip c = swinging_bar_gt(6, 2);
   pipeline::Stage1Options u = tiny_supervised(c);
   u.supervise_gt = false;
   pipeline::Stage1Options s = tiny_supervised(c);
@@ -146,7 +136,7 @@ TEST_CASE("Stage1Options: supervise_gt moves w_vol to the joint MSE and turns L_
 }
 
 TEST_CASE("train_stage1 supervise_gt: K < J, missing or mismatched ground truth are refused before any output") {
-  BarClip c = swinging_bar(8, 3);
+  BarClip c = swinging_bar_gt(8, 3);
   const std::string d = temp_dir("bad");
   auto o = tiny_supervised(c);
   o.keypoints_override = 2;  // J = 3
@@ -163,7 +153,7 @@ TEST_CASE("train_stage1 supervise_gt: K < J, missing or mismatched ground truth 
 }
 
 TEST_CASE("train_stage1 supervise_gt: trains on the joint MSE (K > J too), resumes to the same weights") {
-  BarClip c = swinging_bar(12, 4);
+  BarClip c = swinging_bar_gt(12, 4);
   auto o = tiny_supervised(c);
   o.keypoints_override = 4;  // K > J: keypoint 3 unsupervised
   const std::string a = temp_dir("full"), b = temp_dir("resumed");
@@ -197,7 +187,7 @@ TEST_CASE("train_stage1 supervise_gt: trains on the joint MSE (K > J too), resum
 
 TEST_CASE("train_stage1 supervise_gt: the joint MSE falls over a short run") {
   // The supervision has to reach the keypoints: at a raised LR the MSE of the last step is well below the first's.
-  BarClip c = swinging_bar(12, 6);
+  BarClip c = swinging_bar_gt(12, 6);
   auto o = tiny_supervised(c);
   o.lr = 1e-2;
   o.first_decay = o.second_decay = 1.0;
