@@ -70,9 +70,7 @@ void for_batches(index_t n, double macs_per_batch, bool distinct, const F& fn) {
     for (index_t o = 0; o < n; ++o) fn(o);
   }
 }
-}  // namespace gemm_detail
 
-namespace gemm_detail {
 // Eigen's GEMM packs panels of op(A) and op(B) into two blocks that it allocates per call: on the stack up
 // to 128 KiB, else with malloc. glibc gives such blocks back to the system on free (munmap, or trimming
 // the heap top), so every call page-faults them in again (~10 us per 4 KiB page here, PERF.md), and once

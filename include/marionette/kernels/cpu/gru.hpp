@@ -8,7 +8,7 @@
 // j0..j1 of each gate block, so it computes its gates, the elementwise math and its rows of dW_ih, dW_hh,
 // db_ih, db_hh without touching another chunk's memory. Only dx and dh (a sum over all 3H rows) need a
 // reduction: each chunk writes a partial (B, I) / (B, H) product that is summed in chunk order afterwards.
-// The products are gemm.hpp's single-threaded Eigen GEMM (see product()).
+// The products are gemm.hpp's single-threaded Eigen GEMM (cpu::gemm_serial).
 #pragma once
 #include <Eigen/Core>
 #include <algorithm>
@@ -34,10 +34,7 @@ using Strided = Eigen::Map<RowMat, 0, Stride>;
 
 // C (m x n) = op(A) op(B) [+ C] on the calling thread: gemm.hpp's single-threaded product, whose packing
 // buffers are kept per thread (malloc'ed per call, they were page-faulted in again on every step).
-inline void product(bool ta, bool tb, index_t m, index_t n, index_t k, const float* A, index_t lda, const float* B,
-                    index_t ldb, bool accumulate, float* C, index_t ldc) {
-  ::marionette::cpu::gemm_serial(ta, tb, m, n, k, A, lda, B, ldb, accumulate, C, ldc);
-}
+using ::marionette::cpu::gemm_serial;
 
 // Hidden units per chunk: at least this many, so small problems stay on one thread.
 inline index_t hidden_grain(const GruShape& s) {
@@ -64,8 +61,8 @@ inline void gru_cell_forward(float* h_new, float* saved, const float* x, const f
     Tensor<float> scratch(Shape{2, B, 3 * nj});
     Map gi(scratch.data(), B, 3 * nj), gh(scratch.data() + B * 3 * nj, B, 3 * nj);
     for (index_t g = 0; g < 3; ++g) {
-      product(false, true, B, nj, I, x, I, w_ih + (g * H + j0) * I, I, false, gi.data() + g * nj, 3 * nj);
-      product(false, true, B, nj, H, h, H, w_hh + (g * H + j0) * H, H, false, gh.data() + g * nj, 3 * nj);
+      gemm_serial(false, true, B, nj, I, x, I, w_ih + (g * H + j0) * I, I, false, gi.data() + g * nj, 3 * nj);
+      gemm_serial(false, true, B, nj, H, h, H, w_hh + (g * H + j0) * H, H, false, gh.data() + g * nj, 3 * nj);
     }
     // The gates, kLanes units at a time: sigmoid and tanh from the SIMD vocabulary's exp (about 1e-7 from
     // std::exp / std::tanh), which the scalar libm calls were ~35% of the interpolation's time before.
@@ -142,20 +139,20 @@ inline void gru_cell_backward(float* dx, float* dh, float* dw_ih, float* dw_hh, 
       const auto dgi_g = dgi.middleCols(g * nj, nj);
       const auto dgh_g = dgh.middleCols(g * nj, nj);
       const index_t row0 = g * H + j0;
-      if (dw_ih) product(true, false, nj, I, B, dgi.data() + g * nj, 3 * nj, x, I, true, dw_ih + row0 * I, I);
-      if (dw_hh) product(true, false, nj, H, B, dgh.data() + g * nj, 3 * nj, h, H, true, dw_hh + row0 * H, H);
+      if (dw_ih) gemm_serial(true, false, nj, I, B, dgi.data() + g * nj, 3 * nj, x, I, true, dw_ih + row0 * I, I);
+      if (dw_hh) gemm_serial(true, false, nj, H, B, dgh.data() + g * nj, 3 * nj, h, H, true, dw_hh + row0 * H, H);
       if (db_ih) Eigen::Map<Eigen::RowVectorXf>(db_ih + row0, nj) += dgi_g.colwise().sum();
       if (db_hh) Eigen::Map<Eigen::RowVectorXf>(db_hh + row0, nj) += dgh_g.colwise().sum();
     }
     if (dx) {
       float* pdx = part_dx.data() + std::size_t(chunk) * B * I;
       for (index_t g = 0; g < 3; ++g)
-        product(false, false, B, I, nj, dgi.data() + g * nj, 3 * nj, w_ih + (g * H + j0) * I, I, g > 0, pdx, I);
+        gemm_serial(false, false, B, I, nj, dgi.data() + g * nj, 3 * nj, w_ih + (g * H + j0) * I, I, g > 0, pdx, I);
     }
     if (dh) {
       float* pdh = part_dh.data() + std::size_t(chunk) * B * H;
       for (index_t g = 0; g < 3; ++g)
-        product(false, false, B, H, nj, dgh.data() + g * nj, 3 * nj, w_hh + (g * H + j0) * H, H, g > 0, pdh, H);
+        gemm_serial(false, false, B, H, nj, dgh.data() + g * nj, 3 * nj, w_hh + (g * H + j0) * H, H, g > 0, pdh, H);
       // The direct path h' = ... + z h, for this chunk's units (disjoint from other chunks' units).
       Strided pd(part_dh.data() + std::size_t(chunk) * B * H + j0, B, nj, Stride(H));
       pd += (CStrided(dh_new + j0, B, nj, Stride(H)).array() * CStrided(z + j0, B, nj, Stride(H)).array()).matrix();
