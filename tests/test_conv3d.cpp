@@ -145,6 +145,11 @@ TEST_CASE("conv3d fast float kernels match the reference") {
       {1, 5, 1, 4, 4, 7, 3, 1, 0, true},     // Co = 1 without padding
       {1, 3, 1, 5, 4, 16, 2, 1, 0, true},    // Co = 1, k2 s1, whole vectors
       {1, 2, 3, 6, 5, 19, 4, 1, 2, true},    // Co = 3, k4
+      // kLanes / 4 < Co <= kLanes / 2, stride 1: two output positions per vector in the weight gradient
+      {2, 4, 8, 4, 3, 21, 5, 1, 2, true},    // the fast encoder's first conv (4 -> 8, k5), an odd row
+      {1, 3, 7, 4, 4, 18, 3, 1, 0, true},    // no padding, even Wo = 16: x read in place
+      {1, 3, 8, 4, 4, 19, 3, 1, 0, true},    // no padding, odd Wo = 17: one position per vector
+      {1, 1, 6, 3, 3, 3, 3, 1, 1, false},    // Ci = 1, Wo = 3 (one pair and a half)
   };
   for (const Case& c : cases) fast_vs_reference(c, false);
 }

@@ -23,7 +23,9 @@
 //               registers over a group of output rows, broadcasting single floats of the zero-padded x.
 //               Threads take contiguous ranges of rows and add into their own partial buffer; the partials
 //               are summed in chunk order (deterministic for a fixed thread count). Pointwise convs with
-//               few output channels use dot products over positions instead.
+//               few output channels use dot products over positions instead; stride-1 convs with
+//               Co <= kLanes/4 vectorize over W, and with Co <= kLanes/2 put two output positions in one
+//               vector (lanes 2c + j), so that no vector is half padding.
 //
 // conv3d backward-data and conv_transpose3d forward use `transposed`; conv_transpose3d backward-data uses
 // `correlate`; both ops' weight gradients use `weight_grad` with the roles of x and dy swapped.
@@ -792,9 +794,14 @@ struct WgradArgs {
 // f = kh*Ci + ci (blocking over pairs rather than channels keeps the tile full when Ci is small).
 // part points at the partial gradient (k, k, Ci, k, Cp) at [kd][0][0][0][0], where pair f's entries start
 // at f*k*Cp; xrow0[r] + xoff is the zero-padded x of output row r at (ci 0, kd, kh 0).
-template <int CV, int CIB, int KW, int S>
+// Pairs (P, stride 1, Co <= kLanes / 2, so CV = 1 and half of every dyT vector is padding): one vector holds
+// two output positions 2m + j, lane 2c + j = zip_lo(dyT[2m], dyT[2m + 1]), times broadcast2 of the two x
+// columns 2m + q, 2m + 1 + q; the partial's lanes are then (channel, parity), folded by the reduction. An odd
+// row's last pair has a zero second half (its x read lands one column past the row: padding or the slack).
+template <int CV, int CIB, int KW, int S, bool P = false>
 void wgrad_tile(const WgradArgs& a, float* part, const float* const* xrow0, index_t xoff, index_t f0,
                 const float* const* dyrow, int nrows, index_t kw0, index_t c0) {
+  static_assert(!P || (CV == 1 && S == 1), "pairs need one vector of channels and stride 1");
   index_t xo[CIB];
   float* pp[CIB];
   for (int i = 0; i < CIB; ++i) {
@@ -810,14 +817,22 @@ void wgrad_tile(const WgradArgs& a, float* part, const float* const* xrow0, inde
     const float* d = dyrow[rr] + c0;
     const float* xs[CIB];
     for (int i = 0; i < CIB; ++i) xs[i] = xrow0[rr] + xo[i];
-    for (index_t ow = 0; ow < a.Wo; ++ow) {
-      VecF dv[CV];
-      for (int v = 0; v < CV; ++v) dv[v] = load(d + ow * a.Cp + v * kLanes);
-      for (int i = 0; i < CIB; ++i)
-        for (int q = 0; q < KW; ++q) {
-          const VecF xv = set1(xs[i][S * ow + q]);
-          for (int v = 0; v < CV; ++v) acc[i][q][v] = fma(xv, dv[v], acc[i][q][v]);
-        }
+    if constexpr (P) {
+      for (index_t ow = 0; ow < a.Wo; ow += 2) {
+        const VecF dv = zip_lo(load(d + ow * a.Cp), ow + 1 < a.Wo ? load(d + (ow + 1) * a.Cp) : zero());
+        for (int i = 0; i < CIB; ++i)
+          for (int q = 0; q < KW; ++q) acc[i][q][0] = fma(broadcast2(xs[i] + ow + q), dv, acc[i][q][0]);
+      }
+    } else {
+      for (index_t ow = 0; ow < a.Wo; ++ow) {
+        VecF dv[CV];
+        for (int v = 0; v < CV; ++v) dv[v] = load(d + ow * a.Cp + v * kLanes);
+        for (int i = 0; i < CIB; ++i)
+          for (int q = 0; q < KW; ++q) {
+            const VecF xv = set1(xs[i][S * ow + q]);
+            for (int v = 0; v < CV; ++v) acc[i][q][v] = fma(xv, dv[v], acc[i][q][v]);
+          }
+      }
     }
   }
   for (int i = 0; i < CIB; ++i)
@@ -828,28 +843,28 @@ void wgrad_tile(const WgradArgs& a, float* part, const float* const* xrow0, inde
 // All tiles of one (kd, W-tap group) over a group of rows: the (kh, ci) pairs [f, k*Ci) in blocks of CIB,
 // the remainder in blocks of CIB/2, CIB/4, ..., and within each block every block of CV vectors of output
 // channels.
-template <int CV, int KW, int S, int CIB = std::max(1, kAccBudget / (CV * KW))>
+template <int CV, int KW, int S, bool P = false, int CIB = std::max(1, kAccBudget / (CV * KW))>
 void wgrad_pairs(const WgradArgs& a, float* part_kd, const float* const* xrow0, index_t xoff,
                  const float* const* dyrow, int nrows, index_t kw0, index_t f = 0) {
   const index_t nv = a.Cp / kLanes, npairs = a.k * a.Ci;
   for (; f + CIB <= npairs; f += CIB)
     for (index_t v0 = 0; v0 < nv; v0 += CV)
-      wgrad_tile<CV, CIB, KW, S>(a, part_kd, xrow0, xoff, f, dyrow, nrows, kw0, v0 * kLanes);
+      wgrad_tile<CV, CIB, KW, S, P>(a, part_kd, xrow0, xoff, f, dyrow, nrows, kw0, v0 * kLanes);
   if constexpr (CIB > 1) {
-    if (f < npairs) wgrad_pairs<CV, KW, S, CIB / 2>(a, part_kd, xrow0, xoff, dyrow, nrows, kw0, f);
+    if (f < npairs) wgrad_pairs<CV, KW, S, P, CIB / 2>(a, part_kd, xrow0, xoff, dyrow, nrows, kw0, f);
   }
 }
 
 using WgradFn = void (*)(const WgradArgs&, float*, const float* const*, index_t, const float* const*, int, index_t,
                          index_t);
-template <int CV, int S>
+template <int CV, int S, bool P = false>
 WgradFn wgrad_pick_kw(int kw) {
   switch (kw) {
-    case 1: return &wgrad_pairs<CV, 1, S>;
-    case 2: return &wgrad_pairs<CV, 2, S>;
-    case 3: return &wgrad_pairs<CV, 3, S>;
-    case 4: return &wgrad_pairs<CV, 4, S>;
-    default: return &wgrad_pairs<CV, 5, S>;
+    case 1: return &wgrad_pairs<CV, 1, S, P>;
+    case 2: return &wgrad_pairs<CV, 2, S, P>;
+    case 3: return &wgrad_pairs<CV, 3, S, P>;
+    case 4: return &wgrad_pairs<CV, 4, S, P>;
+    default: return &wgrad_pairs<CV, 5, S, P>;
   }
 }
 template <int S>
@@ -999,6 +1014,9 @@ inline void weight_grad(float* dw, const float* dy, const float* x, const Conv3d
   a.k = k;
   const index_t nv = Cp / kLanes;
   const int cv = nv % 4 == 0 ? 4 : nv % 3 == 0 ? 3 : nv % 2 == 0 ? 2 : 1;
+  // Two output positions per vector when half of it would be padding (x must have a column past each row's
+  // end for an odd row: the padding, or an even Wo when x is read in place).
+  const bool pairs = s == 1 && 2 * Co <= kLanes && (g.p > 0 || g.Wo % 2 == 0);
   // W taps in groups of at most 5 (of 4 above that).
   std::vector<std::pair<index_t, int>> kw_groups;
   for (index_t kw0 = 0; kw0 < k; kw0 += (k <= 5 ? k : 4)) kw_groups.push_back({kw0, int(std::min<index_t>(k <= 5 ? k : 4, k - kw0))});
@@ -1021,7 +1039,7 @@ inline void weight_grad(float* dw, const float* dy, const float* x, const Conv3d
       }
       for (index_t kd = 0; kd < k; ++kd)
         for (const auto& [kw0, kw] : kw_groups) {
-          WgradFn fn = s == 1 ? wgrad_pick<1>(cv, kw) : wgrad_pick<2>(cv, kw);
+          WgradFn fn = pairs ? wgrad_pick_kw<1, 1, true>(kw) : s == 1 ? wgrad_pick<1>(cv, kw) : wgrad_pick<2>(cv, kw);
           fn(a, part + kd * k * Ci * k * Cp, xrow0.data(), kd * P.plane(), dyrow.data(), nr, kw0, 0);
         }
     }
@@ -1042,6 +1060,11 @@ inline void weight_grad(float* dw, const float* dy, const float* x, const Conv3d
         const index_t u = u0 + q, ci = u / taps, t = u % taps;
         const index_t src = ((t / k) * Ci + ci) * k * Cp + (t % k) * Cp + co0;
         for (int c = 0; c < nchunks; ++c) r[q] = add(r[q], load(pd + c * psize + src));
+        if (pairs) {  // lanes (2c, 2c + 1) -> lane c
+          VecF odd = zero();
+          unzip(r[q], odd);
+          r[q] = add(r[q], odd);
+        }
       }
       transpose_block(r);
       for (int j = 0; j < ncv; ++j) {

@@ -8,6 +8,7 @@
 //   round_nearest, scale_pow2(p, n) = p * 2^n; from them (below, once for every instruction set) exp,
 //   sigmoid and tanh
 //   zip_lo(a, b), zip_hi(a, b)       interleave: a0 b0 a1 b1 ... (low halves), then the high halves
+//   broadcast2(p)                     p[0] p[1] p[0] p[1] ... (lane l holds p[l % 2])
 // The instruction set is chosen at build time from the compiler's target macros; define
 // MARIONETTE_SIMD_NONE to force the one-lane scalar build (CMake: -DMARIONETTE_SIMD=none).
 // Intrinsics appear nowhere else in marionette.

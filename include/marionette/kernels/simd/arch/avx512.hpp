@@ -3,6 +3,8 @@
 #pragma once
 #include <immintrin.h>
 
+#include <cstring>
+
 namespace marionette::simd {
 
 constexpr int kLanes = 16;
@@ -14,6 +16,12 @@ struct VecF {
 
 inline VecF zero() { return {_mm512_setzero_ps()}; }
 inline VecF set1(float x) { return {_mm512_set1_ps(x)}; }
+// p[0] p[1] p[0] p[1] ...: the two floats at p (any alignment) as one 64-bit broadcast (a plain load).
+inline VecF broadcast2(const float* p) {
+  double d;
+  std::memcpy(&d, p, sizeof d);
+  return {_mm512_castpd_ps(_mm512_set1_pd(d))};
+}
 inline VecF load(const float* p) { return {_mm512_load_ps(p)}; }   // p 64-byte aligned
 inline VecF loadu(const float* p) { return {_mm512_loadu_ps(p)}; }
 inline void store(float* p, VecF a) { _mm512_store_ps(p, a.v); }

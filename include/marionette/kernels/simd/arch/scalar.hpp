@@ -15,6 +15,8 @@ struct VecF {
 
 inline VecF zero() { return {0.f}; }
 inline VecF set1(float x) { return {x}; }
+// Lane l holds p[l % 2]: with one lane, p[0].
+inline VecF broadcast2(const float* p) { return {p[0]}; }
 inline VecF load(const float* p) { return {*p}; }
 inline VecF loadu(const float* p) { return {*p}; }
 inline void store(float* p, VecF a) { *p = a.v; }
