@@ -14,7 +14,7 @@ using namespace mt_test;
 
 namespace {
 constexpr double kDecodeVsForward = 1e-5;  // the same decoder on another batch size: float rounding of the convs
-constexpr double kExactFloat = 0.0;        // the same computation, the same rows
+constexpr double kSameRowsExact = 0.0;        // the same computation, the same rows
 constexpr double kFkDriftRel = 1e-5;       // FK with fixed offsets: float rounding of rotations
 constexpr double kPositionDriftRel = 1e-2; // an untrained position decoder is nowhere near fixed lengths
 constexpr double kHandExact = 1e-9;
@@ -64,7 +64,7 @@ TEST_CASE("detector decode: keypoints + frame 1 give the forward pass's reconstr
   CHECK(m.terms == 2 * (T - 1));
   CHECK(m.skipped == ref.skipped);
   CHECK(m.value == doctest::Approx(ref.value).epsilon(kDecodeVsForward));
-  CHECK(max_diff(decoded, all) <= kExactFloat);
+  CHECK(max_diff(decoded, all) <= kSameRowsExact);
 }
 
 TEST_CASE("detector decode: bad shapes name the problem") {

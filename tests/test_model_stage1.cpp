@@ -4,6 +4,7 @@
 #include <marionette/model/keypoint_detector.hpp>
 #include <marionette/model/losses.hpp>
 
+#include "model_testing.hpp"
 #include "testing.hpp"
 
 using namespace marionette;
@@ -160,18 +161,6 @@ TEST_CASE("presets: spec 6.1 table") {
 }
 
 namespace {
-DetectorConfig tiny_config() {
-  DetectorConfig c = DetectorConfig::fast();
-  c.name = "tiny";
-  c.keypoints = 3;
-  c.width = 8;
-  c.context_width = 8;
-  c.hg_widths = {4, 4, 4};
-  c.dec_adjust = 4;
-  c.dec_mid = 4;
-  c.dec_out = 4;
-  return c;
-}
 template <class T>
 Tensor<T> blob_voxels(index_t B, index_t Tn, int G, std::uint64_t seed) {
   Rng rng(seed);
@@ -191,7 +180,7 @@ Tensor<T> blob_voxels(index_t B, index_t Tn, int G, std::uint64_t seed) {
 
 TEST_CASE("keypoint detector: shapes, keypoints in range, decoder starts by copying frame 1") {
   Rng rng(1);
-  DetectorConfig c = tiny_config();
+  DetectorConfig c = tiny_detector_config();
   KeypointDetector<float> det(rng, c);
   Var<float> vox(blob_voxels<float>(2, 3, c.grid, 5));
   auto o = det.forward(vox);
@@ -217,7 +206,7 @@ TEST_CASE("keypoint detector: shapes, keypoints in range, decoder starts by copy
 
 TEST_CASE("keypoint detector: gradient check (double) through decoder, heads and encoder") {
   Rng rng(2);
-  DetectorConfig c = tiny_config();
+  DetectorConfig c = tiny_detector_config();
   c.context_width = 4;
   KeypointDetector<double> det(rng, c);
   // Larger weights than the spec's 1e-3 init so that every path carries signal.

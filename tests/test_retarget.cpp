@@ -23,13 +23,6 @@ constexpr double kOrthonormal = 1e-5;  // R R^T = I for decoded float rotations
 constexpr double kInBox = 1e-3;        // clipped joints lie in the grid cube (target units, cube edge ~125)
 constexpr int K = 6;
 
-std::string temp_dir(const std::string& name) {
-  std::string d = std::filesystem::temp_directory_path().string() + "/marionette_test_retarget_" + name + "_" +
-                  std::to_string(::getpid());
-  std::filesystem::remove_all(d);
-  return d;
-}
-
 model::DetectorConfig tiny_detector() {
   model::DetectorConfig c = model::DetectorConfig::fast();
   c.keypoints = K;
@@ -219,7 +212,7 @@ TEST_CASE("retarget (VRNN rotations): decoded rotations, target bone lengths alo
   // glTF: a skinned mesh with K joints and the T frames.
   // MARIONETTE_GLTF_TEST_OUT=DIR keeps the file for tools/validate_gltf.sh.
   const char* keep = std::getenv("MARIONETTE_GLTF_TEST_OUT");
-  const std::string dir = keep ? std::string(keep) + "/retarget" : temp_dir("gltf");
+  const std::string dir = keep ? std::string(keep) + "/retarget" : temp_dir("retarget_gltf");
   std::filesystem::create_directories(dir);
   pipeline::write_retarget_gltf(dir + "/r.gltf", r);
   std::ifstream f(dir + "/r.gltf");
@@ -333,7 +326,7 @@ TEST_CASE("retarget: bad input gives clear errors") {
 }
 
 TEST_CASE("retarget_files: stage-1 and stage-2 run folders, source and target files; wrong stage and bad files") {
-  const std::string dir = temp_dir("files"), s1 = dir + "/s1", s2 = dir + "/s2";
+  const std::string dir = temp_dir("retarget_files"), s1 = dir + "/s1", s2 = dir + "/s2";
   std::filesystem::create_directories(dir);
   const std::vector<Sequence> data = {synthesize(Body::Robot, "wave", 8, 1500, 2).seq};
   pipeline::Stage1Options o1;

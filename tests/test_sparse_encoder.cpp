@@ -7,6 +7,7 @@
 #include <marionette/model/sparse_encoder.hpp>
 #include <marionette/ops/loss.hpp>
 
+#include "model_testing.hpp"
 #include "testing.hpp"
 
 using namespace marionette;
@@ -16,20 +17,6 @@ using namespace mt_test;
 namespace {
 constexpr double kSameAsDenseDouble = 1e-9;  // sparse vs dense encoder on a full grid, double
 constexpr double kSameAsDenseFloat = 2e-3;   // ... in float (fast kernels), values and gradients
-
-DetectorConfig tiny_config() {
-  DetectorConfig c = DetectorConfig::fast();
-  c.name = "tiny";
-  c.keypoints = 3;
-  c.width = 8;
-  c.context_width = 8;
-  c.hg_widths = {4, 4, 4};
-  c.dec_adjust = 4;
-  c.dec_mid = 4;
-  c.dec_out = 4;
-  c.encoder = "sparse";
-  return c;
-}
 
 // A ball of radius r at a seeded position in each of n frames (values `value`).
 template <class T>
@@ -55,7 +42,7 @@ void randomize(Enc& e, std::uint64_t seed) {
 }  // namespace
 
 TEST_CASE("sparse encoder: same parameters as the dense encoder, and the same output on a full grid") {
-  const DetectorConfig c = tiny_config();
+  const DetectorConfig c = tiny_detector_config("sparse");
   Rng r1(7), r2(7), r3(7);
   DenseEncoder<double> dense(r1, c, c.width);
   SparseEncoder<double> sp(r2, c, c.width);
@@ -81,7 +68,7 @@ TEST_CASE("sparse encoder: same parameters as the dense encoder, and the same ou
 }
 
 TEST_CASE("sparse encoder: on a full grid the fast float kernels give the dense encoder's output and gradients") {
-  const DetectorConfig c = tiny_config();
+  const DetectorConfig c = tiny_detector_config("sparse");
   Rng r1(17);
   DenseEncoder<float> dense(r1, c, c.width);
   SparseEncoder<float> sp(r1, c, c.width);
@@ -110,7 +97,7 @@ TEST_CASE("sparse encoder: on a full grid the fast float kernels give the dense 
 }
 
 TEST_CASE("sparse encoder: gradient check (double) through both tails, from the voxels to the deepest weights") {
-  const DetectorConfig c = tiny_config();
+  const DetectorConfig c = tiny_detector_config("sparse");
   Rng rng(11);
   SparseEncoder<double> a(rng, c, c.width);
   SparseEncoder<double, SparseTail::Sparse> b(rng, c, c.width);
@@ -137,7 +124,7 @@ TEST_CASE("sparse encoder: gradient check (double) through both tails, from the 
 }
 
 TEST_CASE("sparse encoder: empty frames, soft occupancy, bad shapes") {
-  const DetectorConfig c = tiny_config();
+  const DetectorConfig c = tiny_detector_config("sparse");
   Rng rng(21);
   SparseEncoder<float> e(rng, c, c.width);
   SparseEncoder<float, SparseTail::Sparse> f(rng, c, c.width);
@@ -162,7 +149,7 @@ TEST_CASE("sparse encoder: empty frames, soft occupancy, bad shapes") {
 }
 
 TEST_CASE("sparse encoder: the detector on a voxelized humanoid, forward and backward") {
-  DetectorConfig c = tiny_config();
+  DetectorConfig c = tiny_detector_config("sparse");
   SynthClip clip = synthesize(Body::Humanoid, "walk", 2, 3000, 5);
   ClipNormalization norm = ClipNormalization::fit(clip.seq);
   Tensor<float> v = voxelize(norm.to_normalized(clip.seq), c.grid);  // (T, 1, G, G, G)
@@ -187,7 +174,7 @@ TEST_CASE("sparse encoder: the detector on a voxelized humanoid, forward and bac
 }
 
 TEST_CASE("sparse encoder: ConfiguredEncoder picks the encoder from the config, with DenseEncoder's names") {
-  DetectorConfig c = tiny_config();
+  DetectorConfig c = tiny_detector_config("sparse");
   Var<float> vox(ball_voxels<float>(1, c.grid, 41, 6, 1.f));
   for (const std::string kind : {"dense", "sparse"}) {
     INFO(kind);

@@ -3,8 +3,8 @@
 // CPU-fast detector on it from scratch, detect keypoints, and score them against the links' centroids with
 // the paper's SC-score (Eq. 21). This is the one test that checks that training *works*, not only that it
 // runs. It runs on one thread (OMP_NUM_THREADS=1 in tests/CMakeLists.txt), so that its summation order, and
-// with it the trajectory of training, is the same on every run of this machine type; 800 steps take 2-4
-// minutes (labelled `slow`; the sanitizer preset does not build it).
+// with it the trajectory of training, is the same on every run of this machine type; 600 steps take about
+// 100 s (labelled `slow`; the sanitizer preset does not build it).
 #include <marionette/data/synth/body.hpp>
 #include <marionette/pipeline/evaluate.hpp>
 #include <marionette/pipeline/stage1.hpp>
@@ -63,13 +63,15 @@ TEST_CASE("stage 1 end to end: the fast detector learns keypoints that follow a 
   o.detector.dec_mid = 8;
   o.detector.dec_out = 8;
   o.preset = "panda";
-  o.keypoints_override = 4;  // the 3 links and one to spare
-  // Measured at one thread, seeds 1 and 2: 400 steps SC 0.86 and 0.83, 800 steps 0.925 (seed 1, this test) and
-  // 0.975 (at two threads seed 1 gave 0.89: another summation order), 1000 steps 0.90 (seed 1): SC moves by a
-  // few hundredths from one checkpoint to the next on 40 frames. T = 5 at 1000 steps gave 0.83 and 0.87.
-  // Since the small-Co weight gradient (2251c11; the first conv here is 4 -> 4) changed the summation order,
-  // this test (seed 1, 800 steps) gives 0.975 in 160 s.
-  o.steps = 800;
+  o.keypoints_override = 3;  // one per link
+  // SC on 40 frames moves by a few hundredths with the seed and with any change of summation order, so the
+  // margin matters more than any one number. History: K = 4 at 800 steps (one thread) gave 0.925 / 0.975 / 0.883
+  // (seed 1, as kernels changed) and 0.925 (seed 2) in 140-160 s. K = 3 at 600 steps, measured with the
+  // pair-vectorized weight gradient, in a standalone build of this file (seeds 1, 2, 3): 0.958, 0.883, 0.983 in
+  // 96-99 s with two runs side by side; at 80 frames seeds 1, 2 gave 0.971, 0.900; equal-sized links were worse
+  // (0.875, 0.875). This test is K = 3, 600 steps, seed 1: 0.967 in 78 s alone in test_pipeline, whose
+  // translation unit inlines (and so contracts multiply-adds) differently from the standalone build.
+  o.steps = 600;
   o.checkpoint_every = o.steps;
   o.quiet = true;
   o.seed = 1;

@@ -16,12 +16,6 @@ pipeline::Stage1Options tiny_options() {
   o.checkpoint_every = 2;
   return o;
 }
-std::string temp_dir(const std::string& name) {
-  std::string d = std::filesystem::temp_directory_path().string() + "/marionette_test_" + name + "_" +
-                  std::to_string(::getpid());
-  std::filesystem::remove_all(d);
-  return d;
-}
 }  // namespace
 
 TEST_CASE("linspace <-> normalized coordinates invert each other") {

@@ -40,12 +40,6 @@ pipeline::Stage1Options tiny_supervised(const BarClip& c) {
   o.ground_truth = {c.gt};
   return o;
 }
-std::string temp_dir(const std::string& name) {
-  std::string d = std::filesystem::temp_directory_path().string() + "/marionette_test_sup_" + name + "_" +
-                  std::to_string(::getpid());
-  std::filesystem::remove_all(d);
-  return d;
-}
 }  // namespace
 
 TEST_CASE("prepare_clip with GT: the joints take the clip's crop and normalization into the linspace frame") {
@@ -137,7 +131,7 @@ TEST_CASE("Stage1Options: supervise_gt moves w_vol to the joint MSE and turns L_
 
 TEST_CASE("train_stage1 supervise_gt: K < J, missing or mismatched ground truth are refused before any output") {
   BarClip c = swinging_bar_gt(8, 3);
-  const std::string d = temp_dir("bad");
+  const std::string d = temp_dir("sup_bad");
   auto o = tiny_supervised(c);
   o.keypoints_override = 2;  // J = 3
   std::string msg = error_message([&] { pipeline::train_stage1({c.seq}, o, d); });
@@ -156,7 +150,7 @@ TEST_CASE("train_stage1 supervise_gt: trains on the joint MSE (K > J too), resum
   BarClip c = swinging_bar_gt(12, 4);
   auto o = tiny_supervised(c);
   o.keypoints_override = 4;  // K > J: keypoint 3 unsupervised
-  const std::string a = temp_dir("full"), b = temp_dir("resumed");
+  const std::string a = temp_dir("sup_full"), b = temp_dir("sup_resumed");
   auto ra = pipeline::train_stage1({c.seq}, o, a);
   CHECK(ra.steps_done == 4);
   REQUIRE(ra.last_terms.contains("joint"));
@@ -193,7 +187,7 @@ TEST_CASE("train_stage1 supervise_gt: the joint MSE falls over a short run") {
   o.first_decay = o.second_decay = 1.0;
   o.checkpoint_every = 1000;
   o.steps = 1;
-  const std::string a = temp_dir("first"), b = temp_dir("long");
+  const std::string a = temp_dir("sup_first"), b = temp_dir("sup_long");
   const double first = pipeline::train_stage1({c.seq}, o, a).last_terms["joint"];
   o.steps = 30;
   const double last = pipeline::train_stage1({c.seq}, o, b).last_terms["joint"];

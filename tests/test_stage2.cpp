@@ -21,13 +21,6 @@ constexpr double kPendulumGenError = 0.1;   // mean joint error of generated fra
 constexpr double kHoldFactor = 0.4;         // ... and well below holding the last frame (error ~0.28)
 constexpr double kInBoxSlack = 0.05;        // detections lie in the clip's grid cube (input units, edge ~1.2)
 
-std::string temp_dir(const std::string& name) {
-  std::string d = std::filesystem::temp_directory_path().string() + "/marionette_test2_" + name + "_" +
-                  std::to_string(::getpid());
-  std::filesystem::remove_all(d);
-  return d;
-}
-
 Skeleton chain3() {
   Skeleton s;
   s.root = 0;
@@ -82,7 +75,7 @@ double mean_joint_error(const float* a, const float* b, index_t T, index_t K) {
 
 // One pendulum run shared by the pendulum, guard and interpolation tests (trained once per process, removed at exit).
 struct SharedPendulumRun {
-  std::string dir = temp_dir("shared_pendulum");
+  std::string dir = temp_dir("s2_shared_pendulum");
   pipeline::Stage2Result result;
   std::unique_ptr<pipeline::DynamicsModel> dm;
   SharedPendulumRun() {
@@ -155,7 +148,7 @@ TEST_CASE("train_stage2_on_keypoints: a resumed run equals the uninterrupted one
   o.steps = 6;
   o.checkpoint_every = 2;
   o.decoder = "position";  // the baseline trains through the same loop
-  const std::string a = temp_dir("full"), b = temp_dir("resumed");
+  const std::string a = temp_dir("s2_full"), b = temp_dir("s2_resumed");
   auto ra = pipeline::train_stage2_on_keypoints({track}, chain3(), o, a);
   auto o2 = o;
   o2.stop_after = 3;
@@ -179,9 +172,9 @@ TEST_CASE("train_stage2_on_keypoints: a resumed run equals the uninterrupted one
         std::string::npos);
   auto o4 = o;
   o4.vrnn.keypoints = 5;
-  CHECK(error_message([&] { pipeline::train_stage2_on_keypoints({track}, chain3(), o4, temp_dir("k5")); })
+  CHECK(error_message([&] { pipeline::train_stage2_on_keypoints({track}, chain3(), o4, temp_dir("s2_k5")); })
             .find("ask for K = 5 but the tracks have K = 3") != std::string::npos);
-  CHECK(error_message([&] { pipeline::train_stage2_on_keypoints({pendulum(30), Tensor<float>::zeros({9, 4, 4})}, chain3(), o, temp_dir("k4")); })
+  CHECK(error_message([&] { pipeline::train_stage2_on_keypoints({pendulum(30), Tensor<float>::zeros({9, 4, 4})}, chain3(), o, temp_dir("s2_k4")); })
             .find("track 1 has K = 4 keypoints but the skeleton has 3 joints") != std::string::npos);
   std::filesystem::remove_all(a);
   std::filesystem::remove_all(b);
@@ -192,7 +185,7 @@ TEST_CASE("train_stage2: a NaN loss stops the run and keeps the last good checkp
   auto o = pendulum_options();
   o.steps = 4;
   o.stop_after = 2;
-  const std::string d = temp_dir("nan");
+  const std::string d = temp_dir("s2_nan");
   pipeline::train_stage2_on_keypoints({track}, chain3(), o, d);
   {
     const std::string ck = d + "/checkpoint.ckpt";
@@ -217,7 +210,7 @@ TEST_CASE("train_stage2: a NaN loss stops the run and keeps the last good checkp
 
 TEST_CASE("stage 2 through a frozen stage-1 detector: train, load, generate, interpolate; stage guards") {
   std::vector<Sequence> data = {swinging_bar(12, 1)};
-  const std::string s1 = temp_dir("s1"), s2 = temp_dir("s2");
+  const std::string s1 = temp_dir("s2_s1"), s2 = temp_dir("s2_s2");
   pipeline::train_stage1(data, tiny_stage1(), s1);
   auto o = tiny_stage2();
   auto r = pipeline::train_stage2(data, s1, o, s2);
@@ -276,11 +269,11 @@ TEST_CASE("stage 2 through a frozen stage-1 detector: train, load, generate, int
         std::string::npos);
   CHECK(error_message([&] { pipeline::train_stage2(data, s1, o, s1); }).find("stage-1 (skeleton) checkpoint; the dynamics need") !=
         std::string::npos);
-  CHECK(error_message([&] { pipeline::train_stage2(data, s2, o, temp_dir("s3")); }).find("not a stage-1 (skeleton) checkpoint") !=
+  CHECK(error_message([&] { pipeline::train_stage2(data, s2, o, temp_dir("s2_s3")); }).find("not a stage-1 (skeleton) checkpoint") !=
         std::string::npos);
   auto o3 = o;
   o3.vrnn.keypoints = 24;
-  CHECK(error_message([&] { pipeline::train_stage2(data, s1, o3, temp_dir("s4")); }).find("K = 24 but the stage-1 detector has K = 12") !=
+  CHECK(error_message([&] { pipeline::train_stage2(data, s1, o3, temp_dir("s2_s4")); }).find("K = 24 but the stage-1 detector has K = 12") !=
         std::string::npos);
   const pipeline::DynamicsModel& pend = pendulum_model();
   CHECK(error_message([&] { pipeline::generate_motion(pend, *det, data[0], g); }).find("the dynamics model has K = 3 keypoints but the stage-1 model has K = 12") !=

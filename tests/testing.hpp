@@ -5,8 +5,11 @@
 #include <marionette/autograd/gradcheck.hpp>
 #include <algorithm>
 #include <cmath>
+#include <filesystem>
 #include <string>
 #include <vector>
+
+#include <unistd.h>
 
 namespace mt_test {
 using namespace marionette;
@@ -97,5 +100,14 @@ std::string error_message(F&& f) {
     return e.what();
   }
   return "";
+}
+
+// A fresh (removed if present) folder path under the system temp directory, unique to this process:
+// marionette_test_<name>_<pid>. Files built into one executable (test_pipeline) prefix their names.
+inline std::string temp_dir(const std::string& name) {
+  std::string d = std::filesystem::temp_directory_path().string() + "/marionette_test_" + name + "_" +
+                  std::to_string(::getpid());
+  std::filesystem::remove_all(d);
+  return d;
 }
 }  // namespace mt_test
