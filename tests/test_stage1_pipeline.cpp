@@ -130,6 +130,25 @@ TEST_CASE("Stage1Options: loss-weight overrides apply after the preset; unknown 
   CHECK(error_message([&] { o.resolve(); }).find("'sep' must be finite and >= 0") != std::string::npos);
 }
 
+TEST_CASE("Stage1Options: the LR steps default to the configuration's (paper 0.3 / 0.7, fast 0.9 / 0.97); set ones stay") {
+  pipeline::Stage1Options o;
+  o.detector = model::DetectorConfig::paper();
+  o.resolve();
+  CHECK(o.first_decay == 0.3);  // spec 6.2
+  CHECK(o.second_decay == 0.7);
+  pipeline::Stage1Options f;
+  f.resolve();
+  CHECK(f.first_decay == 0.9);
+  CHECK(f.second_decay == 0.97);
+  CHECK(f.to_json().at("first_decay") == 0.9);
+  pipeline::Stage1Options s;
+  s.detector = model::DetectorConfig::paper();
+  s.first_decay = 0.5;
+  s.resolve();
+  CHECK(s.first_decay == 0.5);
+  CHECK(s.second_decay == 0.7);
+}
+
 TEST_CASE("SkeletonModel: the encoder follows DetectorConfig::encoder, with the same parameter names") {
   model::DetectorConfig c = model::DetectorConfig::fast();
   c.keypoints = 4;

@@ -93,7 +93,7 @@ struct TrainArgs {
   std::optional<double> fusion_bias;  // overrides the config
   std::string encoder;                // non-empty overrides the config
   std::string block_init;             // non-empty overrides the config
-  std::optional<double> first_decay, second_decay;  // default: the config's (paper 0.3 / 0.7, fast 0.9 / 0.97)
+  std::optional<double> first_decay, second_decay;  // default: the config's (Stage1Options::resolve)
   std::vector<std::string> weight_args;  // NAME=VALUE loss-weight overrides
   std::vector<std::string> data;
   std::string preset = "panda", config = "fast", out;
@@ -108,7 +108,6 @@ pipeline::Stage1Result run_train(TrainArgs a) {
   if (a.fusion_bias) a.opt.detector.fusion_bias = *a.fusion_bias;
   if (!a.encoder.empty()) a.opt.detector.encoder = a.encoder;
   if (!a.block_init.empty()) a.opt.detector.block_init = a.block_init;
-  if (a.config == "paper") a.opt.first_decay = 0.3, a.opt.second_decay = 0.7;  // spec 6.2
   if (a.first_decay) a.opt.first_decay = *a.first_decay;
   if (a.second_decay) a.opt.second_decay = *a.second_decay;
   for (const auto& w : a.weight_args) {

@@ -111,10 +111,10 @@ struct Stage1Options {
   int batch = 1;                  // clips per step
   long long steps = 1500;
   double lr = 4e-4;
-  // LR/4 and LR/10 from these fractions of the run. The paper's 200 epochs step at 0.3 / 0.7 (spec 6.2, what
-  // `--config paper` uses); a run of a few thousand CPU steps is still far from converged at 30%, and stepping
-  // there stalls it (docs/QUALITY.md), so the default steps late.
-  double first_decay = 0.9, second_decay = 0.97;
+  // LR/4 and LR/10 from these fractions of the run; < 0: the configuration's, set by resolve(). The paper's 200
+  // epochs step at 0.3 / 0.7 (spec 6.2: the paper configuration's); a run of a few thousand CPU steps is still
+  // far from converged at 30%, and stepping there stalls it (docs/QUALITY.md), so the fast one steps at 0.9 / 0.97.
+  double first_decay = -1, second_decay = -1;
   bool reset_optimizer_each_epoch = false;
   double clip_grad_norm = 0;      // 0 = off
   long long checkpoint_every = 250;
@@ -138,7 +138,8 @@ struct Stage1Options {
 
   static constexpr double kFastVolWeight = 10;  // L_vol's weight in the fast configuration, every preset
 
-  // Applies the preset's K, sigma_g and weights to the detector config and the weights.
+  // Applies the preset's K, sigma_g and weights to the detector config and the weights, and the configuration's
+  // defaults to the LR steps and vol_reverse.
   void resolve() {
     model::Preset p = model::preset(preset);
     detector.keypoints = keypoints_override > 0 ? keypoints_override : p.keypoints;
@@ -150,6 +151,8 @@ struct Stage1Options {
     // docs/QUALITY.md). --config paper keeps the spec's weights; --weight vol=... still applies after this.
     if (detector.name != "paper") weights.vol = kFastVolWeight;
     weights.vol_reverse = vol_reverse >= 0 ? vol_reverse : (detector.name == "paper" ? 0.0 : 1.0);
+    if (first_decay < 0) first_decay = detector.name == "paper" ? 0.3 : 0.9;
+    if (second_decay < 0) second_decay = detector.name == "paper" ? 0.7 : 0.97;
     if (supervise_gt) {  // paper Table 2, "supervised": w_vol moves from L_vol to the MSE to the GT joints
       weights.joint = weights.vol;
       weights.vol = 0;
