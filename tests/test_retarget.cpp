@@ -12,6 +12,7 @@
 #include <cstdlib>
 #include <fstream>
 
+#include "model_testing.hpp"
 #include "testing.hpp"
 
 using namespace marionette;
@@ -24,14 +25,8 @@ constexpr double kInBox = 1e-3;        // clipped joints lie in the grid cube (t
 constexpr int K = 6;
 
 model::DetectorConfig tiny_detector() {
-  model::DetectorConfig c = model::DetectorConfig::fast();
+  model::DetectorConfig c = tiny_detector_config();
   c.keypoints = K;
-  c.width = 8;
-  c.context_width = 8;
-  c.hg_widths = {4, 4, 4};
-  c.dec_adjust = 4;
-  c.dec_mid = 4;
-  c.dec_out = 4;
   return c;
 }
 const pipeline::SkeletonModel<float>& detector() {
