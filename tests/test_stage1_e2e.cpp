@@ -67,10 +67,11 @@ TEST_CASE("stage 1 end to end: the fast detector learns keypoints that follow a 
   // SC on 40 frames moves by a few hundredths with the seed and with any change of summation order, so the
   // margin matters more than any one number. History: K = 4 at 800 steps (one thread) gave 0.925 / 0.975 / 0.883
   // (seed 1, as kernels changed) and 0.925 (seed 2) in 140-160 s. K = 3 at 600 steps, measured with the
-  // pair-vectorized weight gradient, in a standalone build of this file (seeds 1, 2, 3): 0.958, 0.883, 0.983 in
-  // 96-99 s with two runs side by side; at 80 frames seeds 1, 2 gave 0.971, 0.900; equal-sized links were worse
-  // (0.875, 0.875). This test is K = 3, 600 steps, seed 1: 0.967 in 78 s alone in test_pipeline, whose
-  // translation unit inlines (and so contracts multiply-adds) differently from the standalone build.
+  // pair-vectorized weight gradient, in a standalone build of a copy of this file that read these settings from
+  // the environment (seeds 1, 2, 3): 0.958, 0.883, 0.983 in 96-99 s with two runs side by side; at 80 frames seeds
+  // 1, 2 gave 0.971, 0.900; equal-sized links were worse (0.875, 0.875). This test is K = 3, 600 steps, seed 1:
+  // 0.967 in 78 s alone in test_pipeline, whose translation unit inlines (and so contracts multiply-adds)
+  // differently from that standalone build.
   o.steps = 600;
   o.checkpoint_every = o.steps;
   o.quiet = true;
