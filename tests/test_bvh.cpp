@@ -18,33 +18,6 @@ constexpr double kRotationTol = 1e-9;     // Euler round trips, double
 constexpr double kCmuUnitToMeters = 2.54 / 100 / 0.45;  // CMU ASF "length 0.45": 1 unit = 1/0.45 inch
 const char* kBvhDir = "/usr/share/assimp/models/BVH/";
 
-struct TempDir {
-  fs::path path;
-  explicit TempDir(const std::string& tag) {
-    path = fs::temp_directory_path() / ("marionette_test_bvh_" + tag + "_" + std::to_string(::getpid()));
-    fs::remove_all(path);
-    fs::create_directories(path);
-  }
-  ~TempDir() {
-    std::error_code ec;
-    fs::remove_all(path, ec);
-  }
-  std::string file(const std::string& name) const { return (path / name).string(); }
-};
-
-void write_text(const std::string& path, const std::string& s) {
-  std::ofstream f(path, std::ios::binary);
-  f << s;
-}
-
-template <class F>
-void expect_error(F&& f, std::initializer_list<std::string> parts) {
-  const std::string msg = error_message(std::forward<F>(f));
-  INFO("message: ", msg);
-  REQUIRE(!msg.empty());
-  for (const std::string& p : parts) CHECK(msg.find(p) != std::string::npos);
-}
-
 bool have_cmu() {
   if (fs::exists(std::string(kBvhDir) + "01_01.bvh")) return true;
   MESSAGE("skipped: ", kBvhDir, "01_01.bvh not found (install Debian's assimp-testmodels)");
@@ -93,7 +66,7 @@ TEST_CASE("CMU 01_01.bvh: structure, exact write/read round trip, a plausible sk
   CHECK(m.frame_time == doctest::Approx(1.0 / 120).epsilon(1e-3));
   CHECK(m.frames(0, 0) == 9.3722);
 
-  TempDir dir("cmu");
+  TempDir dir("bvh_cmu");
   write_bvh(dir.file("out.bvh"), m);
   check_same_motion(m, read_bvh(dir.file("out.bvh")));
 
@@ -132,16 +105,16 @@ TEST_CASE("Boxing_Toes.bvh (ZXY order, cm, one undeclared trailing row) reads an
   const auto P = bvh_joint_positions(m, 0);
   CHECK(P.col(1).maxCoeff() > 140);  // head joint, cm
   CHECK(P.col(1).maxCoeff() < 175);
-  TempDir dir("box");
+  TempDir dir("bvh_box");
   write_bvh(dir.file("b.bvh"), m);
   check_same_motion(m, read_bvh(dir.file("b.bvh")));
 }
 
 TEST_CASE("FK: T(offset + position) * R with rotations composed in the listed order") {
-  TempDir dir("fk");
+  TempDir dir("bvh_fk");
   // Root at (1, 2, 3), no rotation; child rotated Z 90 then X 90 in the order listed.
-  write_text(dir.file("zx.bvh"), two_joint_bvh("Zrotation Xrotation Yrotation", "1 2 3 0 0 0 90 90 0"));
-  write_text(dir.file("xz.bvh"), two_joint_bvh("Xrotation Zrotation Yrotation", "1 2 3 0 0 0 90 90 0"));
+  write_bytes(dir.file("zx.bvh"), two_joint_bvh("Zrotation Xrotation Yrotation", "1 2 3 0 0 0 90 90 0"));
+  write_bytes(dir.file("xz.bvh"), two_joint_bvh("Xrotation Zrotation Yrotation", "1 2 3 0 0 0 90 90 0"));
   const BvhMotion zx = read_bvh(dir.file("zx.bvh")), xz = read_bvh(dir.file("xz.bvh"));
   const auto pzx = bvh_joint_positions(zx, 0), pxz = bvh_joint_positions(xz, 0);
   CHECK((pzx.row(0) - Eigen::RowVector3d(1, 2, 3)).norm() < kFkTol);
@@ -152,7 +125,7 @@ TEST_CASE("FK: T(offset + position) * R with rotations composed in the listed or
   CHECK((G1 * zx.joints[1].end_site - Eigen::Vector3d(1, 3, 4)).norm() < kFkTol);
   CHECK((G2 * xz.joints[1].end_site - Eigen::Vector3d(0, 3, 3)).norm() < kFkTol);
   // A root rotation moves the child: Zrotation 90 turns offset (0,1,0) into (-1,0,0).
-  write_text(dir.file("rz.bvh"), two_joint_bvh("Zrotation Xrotation Yrotation", "0 0 0 90 0 0 0 0 0"));
+  write_bytes(dir.file("rz.bvh"), two_joint_bvh("Zrotation Xrotation Yrotation", "0 0 0 90 0 0 0 0 0"));
   const auto prz = bvh_joint_positions(read_bvh(dir.file("rz.bvh")), 0);
   CHECK((prz.row(1) - Eigen::RowVector3d(-1, 0, 0)).norm() < kFkTol);
 }
@@ -183,7 +156,7 @@ TEST_CASE("writer: non-depth-first joint order, multiple roots, no channels; rea
   m.frames.resize(4, C);
   for (Eigen::Index i = 0; i < m.frames.size(); ++i) m.frames.data()[i] = rng.uniform(-90, 90);
 
-  TempDir dir("order");
+  TempDir dir("bvh_order");
   write_bvh(dir.file("o.bvh"), m);
   const BvhMotion r = read_bvh(dir.file("o.bvh"));
   REQUIRE(r.joints.size() == m.joints.size());
@@ -243,13 +216,13 @@ TEST_CASE("euler_from_matrix / bvh_set_local_rotation: all six orders, including
 }
 
 TEST_CASE("read_bvh / write_bvh: malformed input throws naming the file and the problem") {
-  TempDir dir("bad");
+  TempDir dir("bvh_bad");
   const std::string missing = dir.file("missing.bvh");
   expect_error([&] { read_bvh(missing); }, {missing, "no such file"});
   const std::string good = two_joint_bvh("Zrotation Xrotation Yrotation", "1 2 3 0 0 0 90 90 0");
 
   auto bad = [&](const char* name, const std::string& text, std::initializer_list<std::string> parts) {
-    write_text(dir.file(name), text);
+    write_bytes(dir.file(name), text);
     std::vector<std::string> all{dir.file(name)};
     all.insert(all.end(), parts.begin(), parts.end());
     const std::string msg = error_message([&] { read_bvh(dir.file(name)); });
@@ -294,7 +267,7 @@ TEST_CASE("read_bvh / write_bvh: malformed input throws naming the file and the 
       else b[at] = rng.below(2) ? junk[rng.below(sizeof(junk))] : char(rng.below(256));
       if (b.empty()) break;
     }
-    write_text(dir.file("fuzz.bvh"), b);
+    write_bytes(dir.file("fuzz.bvh"), b);
     try {
       read_bvh(dir.file("fuzz.bvh"));
     } catch (const Error& err) {
@@ -304,7 +277,7 @@ TEST_CASE("read_bvh / write_bvh: malformed input throws naming the file and the 
   }
   CHECK(thrown > 0);
 
-  write_text(dir.file("g.bvh"), good);
+  write_bytes(dir.file("g.bvh"), good);
   BvhMotion m = read_bvh(dir.file("g.bvh"));
   m.frames.resize(1, 5);
   expect_error([&] { write_bvh(dir.file("w.bvh"), m); }, {dir.file("w.bvh"), "columns"});

@@ -72,14 +72,14 @@ void fake_grads(nn::Module<T>& m, std::uint64_t seed, bool skip_affinity = false
   }
 }
 
-struct TempDir {
+struct CheckpointDir {
   fs::path path;
-  TempDir() {
+  CheckpointDir() {
     path = fs::temp_directory_path() / ("mt_test_checkpoint_" + std::to_string(::getpid()));
     fs::remove_all(path);
     fs::create_directories(path);
   }
-  ~TempDir() {
+  ~CheckpointDir() {
     std::error_code ec;
     fs::remove_all(path, ec);
   }
@@ -93,14 +93,6 @@ struct TempDir {
   }
 };
 
-std::string read_bytes(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  return std::string((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
-}
-void write_bytes(const std::string& path, const std::string& bytes) {
-  std::ofstream out(path, std::ios::binary | std::ios::trunc);
-  out.write(bytes.data(), std::streamsize(bytes.size()));
-}
 // Rewrites the header's payload size and CRC to match `bytes` (a consistently re-sealed file).
 void reseal(std::string& bytes) {
   const std::string payload = bytes.substr(io::kCheckpointHeaderBytes);
@@ -117,7 +109,7 @@ const std::string kConfig = R"({"K":24,"width":128})";
 }  // namespace
 
 TEST_CASE_TEMPLATE("checkpoint: bit-exact round trip of weights, buffers, Adam state and extras", T, float, double) {
-  TempDir dir;
+  CheckpointDir dir;
   const std::string path = dir.file("a.ckpt");
   Rng r1(1), r2(2);
   Model<T> a(r1), b(r2);
@@ -201,7 +193,7 @@ TEST_CASE_TEMPLATE("checkpoint: bit-exact round trip of weights, buffers, Adam s
 }
 
 TEST_CASE("checkpoint: a float64 file loads into a float32 model; overwriting an existing file") {
-  TempDir dir;
+  CheckpointDir dir;
   const std::string path = dir.file("d.ckpt");
   Rng r1(1), r2(2);
   Model<double> d(r1);
@@ -223,7 +215,7 @@ TEST_CASE("checkpoint: a float64 file loads into a float32 model; overwriting an
 }
 
 TEST_CASE("checkpoint: a failed write leaves the existing checkpoint intact and no temporary file") {
-  TempDir dir;
+  CheckpointDir dir;
   const std::string path = dir.file("keep.ckpt");
   Rng r1(1), r2(2);
   Model<float> good(r1), other(r2);
@@ -277,7 +269,7 @@ TEST_CASE("checkpoint: a failed write leaves the existing checkpoint intact and 
 }
 
 TEST_CASE("checkpoint: every damaged or mismatched file gives an error naming the file and the problem") {
-  TempDir dir;
+  CheckpointDir dir;
   const std::string path = dir.file("runs_a.ckpt");
   Rng r1(1), r2(2);
   Model<float> saved(r1);

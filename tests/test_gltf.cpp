@@ -23,9 +23,7 @@ using namespace mt_test;
 using json = nlohmann::json;
 
 namespace {
-constexpr double kFloatExact = 1e-6;  // float storage of unit-sized values computed in double
 constexpr double kSkinning = 1e-5;    // glTF's matrix skinning vs our LBS, both float inputs, coordinates ~2
-constexpr double kWeightSum = 1e-6;   // written float weights sum to 1
 
 namespace fs = std::filesystem;
 
@@ -195,15 +193,13 @@ void check_structure(const Gltf& g, const std::string& bin_path) {
   const std::vector<float> w = g.read<float>(g.attribute("WEIGHTS_0"));
   const std::vector<std::uint16_t> j = g.read<std::uint16_t>(g.attribute("JOINTS_0"));
   for (std::size_t v = 0; v < w.size() / 4; ++v) {
-    CHECK(std::abs(double(w[4 * v]) + w[4 * v + 1] + w[4 * v + 2] + w[4 * v + 3] - 1) < kWeightSum);
+    CHECK(std::abs(double(w[4 * v]) + w[4 * v + 1] + w[4 * v + 2] + w[4 * v + 3] - 1) < tol::kWeightSum);
     for (int i = 0; i < 4; ++i)
       if (w[4 * v + std::size_t(i)] == 0.0f) CHECK(j[4 * v + std::size_t(i)] == 0);  // unused influences: joint 0
   }
 }
 
 // Joints root (0,0,0) -> elbow (0,1,0) -> tip (0,2,0) and a cylinder of radius 0.1 around them.
-const std::vector<int> kArmParents = {-1, 0, 1};
-Tensor<float> arm_keypoints() { return Tensor<float>::from({3, 4}, {0, 0, 0, 1, 0, 1, 0, 1, 0, 2, 0, 1}); }
 void cylinder(Points& p, Faces& f) {
   const int rings = 21, seg = 8;
   p.resize(rings * seg, 3);
@@ -305,8 +301,8 @@ TEST_CASE("write_gltf: a skinned, animated cylinder reads back, and glTF's skinn
                         s.rotations[(t * 3 + node) * 4 + 3]);
       b.normalize();
       if (a.dot(b) < 0) b = -b;
-      CHECK((a - b).norm() < kFloatExact);
-      CHECK(std::abs(a.norm() - 1) < kFloatExact);
+      CHECK((a - b).norm() < tol::kFloatExact);
+      CHECK(std::abs(a.norm() - 1) < tol::kFloatExact);
     }
   }
   // glTF's skinning (joint matrices x inverse bind matrices, JOINTS_0/WEIGHTS_0) is our LBS.

@@ -13,27 +13,7 @@ namespace fs = std::filesystem;
 
 namespace {
 
-constexpr double kAreaFractionTol = 0.03;  // sampling a 1:3 area split with 20k samples (about 10 sigma)
-
-// A fresh directory under the system temp dir, removed at scope exit.
-struct TempDir {
-  fs::path path;
-  explicit TempDir(const std::string& tag) {
-    path = fs::temp_directory_path() / ("marionette_test_io_" + tag + "_" + std::to_string(::getpid()));
-    fs::remove_all(path);
-    fs::create_directories(path);
-  }
-  ~TempDir() {
-    std::error_code ec;
-    fs::remove_all(path, ec);
-  }
-  std::string file(const std::string& name) const { return (path / name).string(); }
-};
-
-void write_text(const std::string& path, const std::string& s) {
-  std::ofstream f(path, std::ios::binary);
-  f << s;
-}
+constexpr double kPlyAreaFractionTol = 0.03;  // sampling a 1:3 area split with 20k samples (about 10 sigma)
 
 Points random_points(int n, std::uint64_t seed) {
   Rng rng(seed);
@@ -43,19 +23,10 @@ Points random_points(int n, std::uint64_t seed) {
   return p;
 }
 
-// The Error message of f, which must throw, checked to contain every part.
-template <class F>
-void expect_error(F&& f, std::initializer_list<std::string> parts) {
-  const std::string msg = error_message(std::forward<F>(f));
-  INFO("message: ", msg);
-  REQUIRE(!msg.empty());
-  for (const std::string& p : parts) CHECK(msg.find(p) != std::string::npos);
-}
-
 }  // namespace
 
 TEST_CASE("PLY: ascii and binary round trips with colors, faces and edges are exact") {
-  TempDir dir("ply");
+  TempDir dir("io_ply");
   const Points p = random_points(257, 1);
   PlyWriteOptions o;
   o.colors.resize(p.rows(), 3);
@@ -85,8 +56,8 @@ TEST_CASE("PLY: ascii and binary round trips with colors, faces and edges are ex
 }
 
 TEST_CASE("PLY: hand-written files: double coordinates, extra properties, quads, big-endian") {
-  TempDir dir("ply2");
-  write_text(dir.file("x.ply"),
+  TempDir dir("io_ply2");
+  write_bytes(dir.file("x.ply"),
              "ply\r\nformat ascii 1.0\r\ncomment made by hand\r\nelement vertex 4\r\nproperty double x\r\n"
              "property float nx\r\nproperty double y\r\nproperty double z\r\nproperty uchar alpha\r\n"
              "element face 1\r\nproperty list uchar uint vertex_indices\r\nelement material 2\r\nproperty int id\r\n"
@@ -112,7 +83,7 @@ TEST_CASE("PLY: hand-written files: double coordinates, extra properties, quads,
     for (int c = 0; c < 3; ++c) put_be(&vals[i * 3 + c], 4);
     put_be(&q, 2);
   }
-  write_text(dir.file("be.ply"), be);
+  write_bytes(dir.file("be.ply"), be);
   const Points b = read_ply_points(dir.file("be.ply"));
   REQUIRE(b.rows() == 2);
   CHECK(b(0, 1) == -2.25f);
@@ -120,32 +91,32 @@ TEST_CASE("PLY: hand-written files: double coordinates, extra properties, quads,
 }
 
 TEST_CASE("PLY: malformed files throw errors naming the file and the problem") {
-  TempDir dir("plybad");
+  TempDir dir("io_plybad");
   const std::string missing = dir.file("missing.ply");
   expect_error([&] { read_ply(missing); }, {missing, "no such file"});
 
-  write_text(dir.file("nothdr.ply"), "plx\nformat ascii 1.0\nend_header\n");
+  write_bytes(dir.file("nothdr.ply"), "plx\nformat ascii 1.0\nend_header\n");
   expect_error([&] { read_ply(dir.file("nothdr.ply")); }, {dir.file("nothdr.ply"), "wrong header"});
 
-  write_text(dir.file("noend.ply"), "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\n");
+  write_bytes(dir.file("noend.ply"), "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\n");
   expect_error([&] { read_ply(dir.file("noend.ply")); }, {dir.file("noend.ply"), "end_header"});
 
-  write_text(dir.file("fmt.ply"), "ply\nformat binary_middle_endian 1.0\nend_header\n");
+  write_bytes(dir.file("fmt.ply"), "ply\nformat binary_middle_endian 1.0\nend_header\n");
   expect_error([&] { read_ply(dir.file("fmt.ply")); }, {dir.file("fmt.ply"), "unknown format"});
 
-  write_text(dir.file("noxyz.ply"), "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nend_header\n1 2\n");
+  write_bytes(dir.file("noxyz.ply"), "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nend_header\n1 2\n");
   expect_error([&] { read_ply(dir.file("noxyz.ply")); }, {dir.file("noxyz.ply"), "x, y and z"});
 
-  write_text(dir.file("empty.ply"), "ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\nproperty float z\nend_header\n");
+  write_bytes(dir.file("empty.ply"), "ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\nproperty float z\nend_header\n");
   expect_error([&] { read_ply_points(dir.file("empty.ply")); }, {dir.file("empty.ply"), "empty frame"});
 
-  write_text(dir.file("nan.ply"), "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 nan 2\n");
+  write_bytes(dir.file("nan.ply"), "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 nan 2\n");
   expect_error([&] { read_ply_points(dir.file("nan.ply")); }, {dir.file("nan.ply"), "point 1", "non-finite"});
 
-  write_text(dir.file("short.ply"), "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 2\n");
+  write_bytes(dir.file("short.ply"), "ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n1 2\n");
   expect_error([&] { read_ply_points(dir.file("short.ply")); }, {dir.file("short.ply"), "truncated"});
 
-  write_text(dir.file("word.ply"), "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 zero 0\n");
+  write_bytes(dir.file("word.ply"), "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 zero 0\n");
   expect_error([&] { read_ply_points(dir.file("word.ply")); }, {dir.file("word.ply"), "'zero' is not a number"});
 
   // Truncated binary: a valid file cut short, and a huge declared count (must fail before allocating).
@@ -155,9 +126,9 @@ TEST_CASE("PLY: malformed files throw errors naming the file and the problem") {
     std::ifstream f(dir.file("ok.ply"), std::ios::binary);
     full.assign(std::istreambuf_iterator<char>(f), std::istreambuf_iterator<char>());
   }
-  write_text(dir.file("cut.ply"), full.substr(0, full.size() - 5));
+  write_bytes(dir.file("cut.ply"), full.substr(0, full.size() - 5));
   expect_error([&] { read_ply(dir.file("cut.ply")); }, {dir.file("cut.ply"), "truncated"});
-  write_text(dir.file("huge.ply"), "ply\nformat binary_little_endian 1.0\nelement vertex 4000000000000\nproperty float x\n"
+  write_bytes(dir.file("huge.ply"), "ply\nformat binary_little_endian 1.0\nelement vertex 4000000000000\nproperty float x\n"
                                    "property float y\nproperty float z\nend_header\n0123456789ab");
   expect_error([&] { read_ply(dir.file("huge.ply")); }, {dir.file("huge.ply"), "truncated"});
 
@@ -166,7 +137,7 @@ TEST_CASE("PLY: malformed files throw errors naming the file and the problem") {
   std::string nanfile = "ply\nformat binary_little_endian 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n";
   const float nanv[3] = {0.0f, std::numeric_limits<float>::quiet_NaN(), 1.0f};
   nanfile.append(reinterpret_cast<const char*>(nanv), sizeof(nanv));
-  write_text(dir.file("bnan.ply"), nanfile);
+  write_bytes(dir.file("bnan.ply"), nanfile);
   expect_error([&] { read_ply(dir.file("bnan.ply")); }, {dir.file("bnan.ply"), "non-finite"});
 
   // The writer refuses what the reader would refuse.
@@ -180,7 +151,7 @@ TEST_CASE("PLY: malformed files throw errors naming the file and the problem") {
 }
 
 TEST_CASE("OBJ: round trip, corner syntaxes, negative indices, quads; errors") {
-  TempDir dir("obj");
+  TempDir dir("io_obj");
   Mesh m{random_points(6, 5), Faces(2, 3)};
   m.faces << 0, 1, 2, 3, 4, 5;
   write_obj(dir.file("m.obj"), m);
@@ -188,7 +159,7 @@ TEST_CASE("OBJ: round trip, corner syntaxes, negative indices, quads; errors") {
   CHECK(r.vertices == m.vertices);
   CHECK(r.faces == m.faces);
 
-  write_text(dir.file("h.obj"), "# hand made\no thing\nv 0 0 0\nv 1 0 0 1.0\nv 1 1 0 0.5 0.5 0.5\nv 0 1 0\nvn 0 0 1\n"
+  write_bytes(dir.file("h.obj"), "# hand made\no thing\nv 0 0 0\nv 1 0 0 1.0\nv 1 1 0 0.5 0.5 0.5\nv 0 1 0\nvn 0 0 1\n"
                                 "vt 0 0\ng g1\nusemtl x\nf 1/1/1 2/1/1 3/1/1 4/1/1\nf -4//1 -2//1 -1//1 # tail comment\nl 1 2\n");
   const Mesh h = read_obj(dir.file("h.obj"));
   REQUIRE(h.vertices.rows() == 4);
@@ -196,41 +167,41 @@ TEST_CASE("OBJ: round trip, corner syntaxes, negative indices, quads; errors") {
   CHECK(h.faces.row(1) == Eigen::RowVector3i(0, 2, 3));
   CHECK(h.faces.row(2) == Eigen::RowVector3i(0, 2, 3));
 
-  write_text(dir.file("pts.obj"), "v 1 2 3\nv 4 5 6\n");
+  write_bytes(dir.file("pts.obj"), "v 1 2 3\nv 4 5 6\n");
   CHECK(read_obj(dir.file("pts.obj")).faces.rows() == 0);
 
-  write_text(dir.file("bad1.obj"), "v 1 2\n");
+  write_bytes(dir.file("bad1.obj"), "v 1 2\n");
   expect_error([&] { read_obj(dir.file("bad1.obj")); }, {dir.file("bad1.obj"), "line 1", "3 coordinates"});
-  write_text(dir.file("bad2.obj"), "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 7\n");
+  write_bytes(dir.file("bad2.obj"), "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 7\n");
   expect_error([&] { read_obj(dir.file("bad2.obj")); }, {dir.file("bad2.obj"), "line 4", "vertex 7"});
-  write_text(dir.file("bad3.obj"), "v 0 inf 0\n");
+  write_bytes(dir.file("bad3.obj"), "v 0 inf 0\n");
   expect_error([&] { read_obj(dir.file("bad3.obj")); }, {dir.file("bad3.obj"), "non-finite"});
-  write_text(dir.file("bad4.obj"), "v 0 0 0\nf 1 x 1\n");
+  write_bytes(dir.file("bad4.obj"), "v 0 0 0\nf 1 x 1\n");
   expect_error([&] { read_obj(dir.file("bad4.obj")); }, {dir.file("bad4.obj"), "bad face corner"});
 }
 
 TEST_CASE("XYZ: round trip, extra columns, comments, commas; errors") {
-  TempDir dir("xyz");
+  TempDir dir("io_xyz");
   const Points p = random_points(50, 6);
   write_xyz(dir.file("p.xyz"), p);
   CHECK(read_xyz(dir.file("p.xyz")) == p);
 
-  write_text(dir.file("h.xyz"), "# x y z nx ny nz\n\n1 2 3 0 0 1\n4,5,6\n  7\t8 9 10\n// done\n");
+  write_bytes(dir.file("h.xyz"), "# x y z nx ny nz\n\n1 2 3 0 0 1\n4,5,6\n  7\t8 9 10\n// done\n");
   const Points h = read_xyz(dir.file("h.xyz"));
   REQUIRE(h.rows() == 3);
   CHECK(h(1, 2) == 6.0f);
   CHECK(h(2, 0) == 7.0f);
 
-  write_text(dir.file("two.xyz"), "1 2 3\n4 5\n");
+  write_bytes(dir.file("two.xyz"), "1 2 3\n4 5\n");
   expect_error([&] { read_xyz(dir.file("two.xyz")); }, {dir.file("two.xyz"), "line 2", "at least 3"});
-  write_text(dir.file("empty.xyz"), "# nothing\n\n");
+  write_bytes(dir.file("empty.xyz"), "# nothing\n\n");
   expect_error([&] { read_xyz(dir.file("empty.xyz")); }, {dir.file("empty.xyz"), "empty frame"});
-  write_text(dir.file("nan.xyz"), "1 2 3\nnan 0 0\n");
+  write_bytes(dir.file("nan.xyz"), "1 2 3\nnan 0 0\n");
   expect_error([&] { read_xyz(dir.file("nan.xyz")); }, {dir.file("nan.xyz"), "line 2", "non-finite"});
 }
 
 TEST_CASE(".anime: round trip, load_sequence samples the surface, malformed files") {
-  TempDir dir("anime");
+  TempDir dir("io_anime");
   // A unit square (two triangles) that translates along z and stretches along x.
   AnimeMesh a;
   a.faces.resize(2, 3);
@@ -269,21 +240,21 @@ TEST_CASE(".anime: round trip, load_sequence samples the surface, malformed file
     std::ifstream in(f, std::ios::binary);
     bytes.assign(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
   }
-  write_text(dir.file("cut.anime"), bytes.substr(0, bytes.size() - 4));
+  write_bytes(dir.file("cut.anime"), bytes.substr(0, bytes.size() - 4));
   expect_error([&] { read_anime(dir.file("cut.anime")); }, {dir.file("cut.anime"), "truncated"});
-  write_text(dir.file("long.anime"), bytes + "xxxx");
+  write_bytes(dir.file("long.anime"), bytes + "xxxx");
   expect_error([&] { read_anime(dir.file("long.anime")); }, {dir.file("long.anime"), "trailing bytes"});
-  write_text(dir.file("tiny.anime"), "abc");
+  write_bytes(dir.file("tiny.anime"), "abc");
   expect_error([&] { read_anime(dir.file("tiny.anime")); }, {dir.file("tiny.anime"), "truncated"});
   std::string neg = bytes;
   const std::int32_t minus = -3;
   std::memcpy(&neg[4], &minus, 4);
-  write_text(dir.file("neg.anime"), neg);
+  write_bytes(dir.file("neg.anime"), neg);
   expect_error([&] { read_anime(dir.file("neg.anime")); }, {dir.file("neg.anime"), "wrong header"});
   std::string badface = bytes;
   const std::int32_t nine = 9;
   std::memcpy(&badface[12 + 4 * 12], &nine, 4);  // first face index
-  write_text(dir.file("face.anime"), badface);
+  write_bytes(dir.file("face.anime"), badface);
   expect_error([&] { read_anime(dir.file("face.anime")); }, {dir.file("face.anime"), "face 0", "vertex 9"});
 }
 
@@ -305,7 +276,7 @@ TEST_CASE("sample_surface: on the surface, area-weighted, seeded") {
       CHECK(p(i, 0) / 1.0f + p(i, 1) / 2.0f <= 1.0f + 1e-5f);  // inside triangle 0
     }
   }
-  CHECK(double(first) / n == doctest::Approx(0.25).epsilon(kAreaFractionTol / 0.25));
+  CHECK(double(first) / n == doctest::Approx(0.25).epsilon(kPlyAreaFractionTol / 0.25));
   Rng a(3), b(3);
   CHECK(sample_surface(v, f, 10, a) == sample_surface(v, f, 10, b));
   Faces degenerate(1, 3);
@@ -314,7 +285,7 @@ TEST_CASE("sample_surface: on the surface, area-weighted, seeded") {
 }
 
 TEST_CASE("corrupted files (random byte edits and truncations) read or throw marionette::Error, never crash") {
-  TempDir dir("fuzz");
+  TempDir dir("io_fuzz");
   const Points p = random_points(40, 21);
   PlyWriteOptions o;
   o.faces.resize(2, 3);
@@ -348,7 +319,7 @@ TEST_CASE("corrupted files (random byte edits and truncations) read or throw mar
         if (b.empty()) break;
       }
       const std::string f = dir.file(std::string("fuzz_") + name);
-      write_text(f, b);
+      write_bytes(f, b);
       try {
         const std::string ext = fs::path(name).extension().string();
         if (ext == ".ply") read_ply(f);
@@ -367,12 +338,12 @@ TEST_CASE("corrupted files (random byte edits and truncations) read or throw mar
 }
 
 TEST_CASE("load_sequence: folders in natural order, mixed formats, .npy, single files") {
-  TempDir dir("seq");
+  TempDir dir("io_seq");
   const Points a = random_points(10, 11), b = random_points(20, 12), c = random_points(30, 13);
   write_ply(dir.file("frame_2.ply"), b);
   write_xyz(dir.file("frame_10.xyz"), c);
   write_obj(dir.file("frame_1.obj"), a);  // no faces: read as points
-  write_text(dir.file("README.txt"), "not a frame\n");
+  write_bytes(dir.file("README.txt"), "not a frame\n");
   const Sequence s = load_sequence(dir.path.string());
   REQUIRE(s.frames.size() == 3);
   CHECK(s.frames[0] == a);
@@ -383,7 +354,7 @@ TEST_CASE("load_sequence: folders in natural order, mixed formats, .npy, single 
   CHECK(load_sequence(dir.file("frame_2.ply")).frames.size() == 1);
 
   // An OBJ mesh in a folder is surface-sampled.
-  TempDir mdir("seqmesh");
+  TempDir mdir("io_seqmesh");
   Mesh m{Points(3, 3), Faces(1, 3)};
   m.vertices << 0, 0, 0, 1, 0, 0, 0, 1, 0;
   m.faces << 0, 1, 2;
@@ -408,18 +379,18 @@ TEST_CASE("load_sequence: folders in natural order, mixed formats, .npy, single 
 }
 
 TEST_CASE("load_sequence / validate_sequence: malformed input names the file or frame") {
-  TempDir dir("seqbad");
+  TempDir dir("io_seqbad");
   const std::string nowhere = dir.file("nowhere");
   expect_error([&] { load_sequence(nowhere); }, {nowhere, "no such file"});
-  TempDir empty("seqempty");
-  write_text(empty.file("notes.txt"), "x");
+  TempDir empty("io_seqempty");
+  write_bytes(empty.file("notes.txt"), "x");
   expect_error([&] { load_sequence(empty.path.string()); }, {empty.path.string(), "no .ply, .obj or .xyz"});
-  write_text(dir.file("a.csv"), "1 2 3\n");
+  write_bytes(dir.file("a.csv"), "1 2 3\n");
   expect_error([&] { load_sequence(dir.file("a.csv")); }, {dir.file("a.csv"), "unknown input type"});
 
-  TempDir withbad("seqframe");
+  TempDir withbad("io_seqframe");
   write_xyz(withbad.file("f0.xyz"), random_points(5, 1));
-  write_text(withbad.file("f1.xyz"), "\n");
+  write_bytes(withbad.file("f1.xyz"), "\n");
   expect_error([&] { load_sequence(withbad.path.string()); }, {withbad.file("f1.xyz"), "empty frame"});
 
   write_npy(dir.file("rank2.npy"), Tensor<float>::zeros({4, 3}));

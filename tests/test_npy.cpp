@@ -13,6 +13,8 @@
 
 namespace {
 using namespace marionette;
+using mt_test::read_bytes;
+using mt_test::write_bytes;
 namespace fs = std::filesystem;
 
 // A scratch directory per test process, removed at exit.
@@ -33,14 +35,6 @@ ScratchDir& scratch() {
   return d;
 }
 
-void write_bytes(const std::string& path, const std::string& bytes) {
-  std::ofstream f(path, std::ios::binary);
-  f.write(bytes.data(), std::streamsize(bytes.size()));
-}
-std::string read_bytes(const std::string& path) {
-  std::ifstream f(path, std::ios::binary);
-  return std::string((std::istreambuf_iterator<char>(f)), std::istreambuf_iterator<char>());
-}
 
 // A .npy image with the given version and header dict text (padded with spaces and '\n' to 64 bytes).
 std::string npy_image(int major, const std::string& dict, const std::string& data) {

@@ -31,7 +31,7 @@ using namespace marionette;
 struct Tol {
   double dbl, flt;
 };
-namespace tol {
+namespace ptol {
 constexpr Tol kConv3d{1e-12, 1e-5};
 constexpr Tol kConvTranspose3d{1e-12, 1e-5};
 constexpr Tol kGroupNorm{1e-12, 5e-6};
@@ -43,7 +43,7 @@ constexpr Tol kBce{1e-13, 1e-6};
 // to its own size. PyTorch's 1e-12 floor is a float constant (9.9999998e-13), so a double 1e-12 differs
 // from it by 4e-9 relative.
 constexpr Tol kBceConfidentMiss{1e-7, 1e-5};
-}  // namespace tol
+}  // namespace ptol
 
 template <class T>
 std::string type_name() {
@@ -126,10 +126,10 @@ TEST_CASE_TEMPLATE("parity: conv3d against torch.nn.functional.conv3d", T, doubl
       cp.padding = int(p[1]);
       if (p[2]) {
         run_case<T>(g, {"x", "w", "b"}, [&](const std::vector<Var<T>>& v) { return conv3d(v[0], v[1], v[2], cp); },
-                    tol::kConv3d);
+                    ptol::kConv3d);
       } else {
         run_case<T>(g, {"x", "w"}, [&](const std::vector<Var<T>>& v) { return conv3d(v[0], v[1], Var<T>(), cp); },
-                    tol::kConv3d);
+                    ptol::kConv3d);
       }
     }
   }
@@ -146,7 +146,7 @@ TEST_CASE_TEMPLATE("parity: conv_transpose3d against torch.nn.functional.conv_tr
       cp.output_padding = int(p[2]);
       run_case<T>(g, {"x", "w", "b"},
                   [&](const std::vector<Var<T>>& v) { return conv_transpose3d(v[0], v[1], v[2], cp); },
-                  tol::kConvTranspose3d);
+                  ptol::kConvTranspose3d);
     }
   }
 }
@@ -158,7 +158,7 @@ TEST_CASE_TEMPLATE("parity: group_norm against torch.nn.functional.group_norm", 
       const int groups = int(g.params()[0]);
       run_case<T>(g, {"x", "gamma", "beta"},
                   [&](const std::vector<Var<T>>& v) { return group_norm(v[0], groups, v[1], v[2], T(1e-5)); },
-                  tol::kGroupNorm);
+                  ptol::kGroupNorm);
     }
   }
 }
@@ -168,19 +168,19 @@ TEST_CASE_TEMPLATE("parity: upsample_trilinear2x against F.interpolate(trilinear
   for (const char* name : {"upsample_trilinear2x", "upsample_trilinear2x_thin"}) {
     SUBCASE(name) {
       run_case<T>(Golden{name}, {"x"}, [](const std::vector<Var<T>>& v) { return upsample_trilinear2x(v[0]); },
-                  tol::kUpsample);
+                  ptol::kUpsample);
     }
   }
 }
 
 TEST_CASE_TEMPLATE("parity: gru_cell against torch.nn.GRUCell", T, double, float) {
   run_case<T>(Golden{"gru_cell"}, {"x", "h", "w_ih", "w_hh", "b_ih", "b_hh"},
-              [](const std::vector<Var<T>>& v) { return gru_cell(v[0], v[1], v[2], v[3], v[4], v[5]); }, tol::kGru);
+              [](const std::vector<Var<T>>& v) { return gru_cell(v[0], v[1], v[2], v[3], v[4], v[5]); }, ptol::kGru);
 }
 
 TEST_CASE_TEMPLATE("parity: linear against torch.nn.functional.linear", T, double, float) {
   run_case<T>(Golden{"linear"}, {"x", "w", "b"},
-              [](const std::vector<Var<T>>& v) { return linear(v[0], v[1], v[2]); }, tol::kLinear);
+              [](const std::vector<Var<T>>& v) { return linear(v[0], v[1], v[2]); }, ptol::kLinear);
 }
 
 TEST_CASE_TEMPLATE("parity: bce against torch.nn.functional.binary_cross_entropy", T, double, float) {
@@ -188,24 +188,24 @@ TEST_CASE_TEMPLATE("parity: bce against torch.nn.functional.binary_cross_entropy
     const Golden g{"bce"};
     Var<T> pred = g.input<T>("pred"), target = g.input<T>("target");
     Var<T> out = bce(pred, target);
-    compare(g, "out", out.value(), tol::kBce);
+    compare(g, "out", out.value(), ptol::kBce);
     out.backward(read_npy_tensor<T>(g.path("probe")));
     REQUIRE(pred.has_grad());
-    compare(g, "dpred", pred.grad(), tol::kBce);
-    if (target.has_grad()) compare(g, "dtarget", target.grad(), tol::kBce);
+    compare(g, "dpred", pred.grad(), ptol::kBce);
+    if (target.has_grad()) compare(g, "dtarget", target.grad(), ptol::kBce);
     else MESSAGE((std::string("       bce dtarget ") + type_name<T>() + ": not computed by marionette (target is data)"));
   }
   SUBCASE("bce_edges: pred exactly 0 and 1, each log clamped at -100") {
     const Golden g{"bce_edges"};
     Var<T> pred = g.input<T>("pred"), target = g.input<T>("target", false);
     Var<T> out = bce(pred, target);
-    compare(g, "out", out.value(), tol::kBce);
+    compare(g, "out", out.value(), ptol::kBce);
     out.backward(read_npy_tensor<T>(g.path("probe")));
     REQUIRE(pred.has_grad());
     // At a confident miss PyTorch's gradient is +-1e12/numel (times the probe): it divides by
     // max(p (1 - p), 1e-12). Those elements are compared relative to their own size, the rest as usual.
     const Tensor<double> ref = g.ref("dpred");
-    const double limit = std::is_same<T, float>::value ? tol::kBceConfidentMiss.flt : tol::kBceConfidentMiss.dbl;
+    const double limit = std::is_same<T, float>::value ? ptol::kBceConfidentMiss.flt : ptol::kBceConfidentMiss.dbl;
     std::vector<bool> ordinary(std::size_t(ref.numel()));
     for (index_t i = 0; i < ref.numel(); ++i) {
       ordinary[std::size_t(i)] = std::abs(ref[i]) < 1e6;
@@ -217,7 +217,7 @@ TEST_CASE_TEMPLATE("parity: bce against torch.nn.functional.binary_cross_entropy
       MESSAGE(line.str());
       CHECK(rel <= limit);
     }
-    compare(g, "dpred", pred.grad(), tol::kBce, &ordinary);
+    compare(g, "dpred", pred.grad(), ptol::kBce, &ordinary);
   }
 }
 

@@ -438,13 +438,6 @@ SkeletonFile sample_file() {
   return f;
 }
 
-std::filesystem::path fresh_dir(const std::string& name) {
-  const auto d = std::filesystem::temp_directory_path() / ("marionette_" + name + "_" + std::to_string(::getpid()));
-  std::filesystem::remove_all(d);
-  std::filesystem::create_directories(d);
-  return d;
-}
-
 // The error message of parsing `text` after replacing the field `key` of a valid file by `value`
 // (a JSON literal, or "" to delete the field).
 std::string edited_error(const std::string& key, const std::string& value) {
@@ -459,7 +452,8 @@ std::string edited_error(const std::string& key, const std::string& value) {
 }  // namespace
 
 TEST_CASE("skeleton_json: write then read gives back every field exactly") {
-  const auto dir = fresh_dir("skeleton_json");
+  const mt_test::TempDir tmp("skeleton_json");
+  const std::filesystem::path& dir = tmp.path;
   const std::string path = (dir / "skeleton.json").string();
   const SkeletonFile f = sample_file();
   write_skeleton_json(path, f);

@@ -12,16 +12,9 @@ using namespace marionette;
 using namespace mt_test;
 
 namespace {
-constexpr double kFloatExact = 1e-6;   // float storage of values computed in double (unit-sized coordinates)
-constexpr double kWeightSum = 1e-6;    // rows of float weights sum to 1
 constexpr double kRigidNearChild = 0.01;  // vertices past 0.82 of the child bone: w_parent < 5e-3 times a displacement ~1.2
 constexpr double kDirection = 1e-5;    // bone directions recovered through float rotations
 
-// Joints root (0,0,0) -> elbow (0,1,0) -> tip (0,2,0), all bright.
-Tensor<float> arm_keypoints(float tip_alpha = 1.0f) {
-  return Tensor<float>::from({3, 4}, {0, 0, 0, 1, 0, 1, 0, 1, 0, 2, 0, tip_alpha});
-}
-const std::vector<int> kArmParents = {-1, 0, 1};
 
 // A cylinder of radius 0.1 along y from 0 to 2: rings of 12 vertices every 0.05.
 Tensor<float> cylinder() {
@@ -72,7 +65,7 @@ TEST_CASE("skin_weights: two influences per vertex, rows sum to 1, the root and 
       s += d[v * 3 + k];
       nonzero += d[v * 3 + k] > 0;
     }
-    CHECK(std::abs(s - 1) < kWeightSum);
+    CHECK(std::abs(s - 1) < tol::kWeightSum);
     CHECK(nonzero <= 2);
     const double y = p[3 * v + 1];
     // Nearest bone point: (0, 0.5, 0) below y = 1 (child 1, parent 0), (0, 1.5, 0) above (child 2, parent 1).
@@ -87,10 +80,10 @@ TEST_CASE("skin_weights: two influences per vertex, rows sum to 1, the root and 
   // The formula for one vertex: w_c = e^{-H d_c} / (e^{-H d_c} + e^{-H d_p}).
   const index_t v = 30 * 12;  // ring at y = 1.5, angle 0: (0.1, 1.5, 0)
   const double dc = std::hypot(0.1, 0.5), dp = std::hypot(0.1, 0.5);
-  CHECK(std::abs(w.weights[2 * v] - std::exp(-8 * dc) / (std::exp(-8 * dc) + std::exp(-8 * dp))) < kFloatExact);
+  CHECK(std::abs(w.weights[2 * v] - std::exp(-8 * dc) / (std::exp(-8 * dc) + std::exp(-8 * dp))) < tol::kFloatExact);
   const index_t u = 36 * 12;  // y = 1.8: d_c to the tip 0.2236, d_p to the elbow 0.806
   const double uc = std::hypot(0.1, 0.2), up = std::hypot(0.1, 0.8);
-  CHECK(std::abs(w.weights[2 * u] - std::exp(-8 * uc) / (std::exp(-8 * uc) + std::exp(-8 * up))) < kFloatExact);
+  CHECK(std::abs(w.weights[2 * u] - std::exp(-8 * uc) / (std::exp(-8 * uc) + std::exp(-8 * up))) < tol::kFloatExact);
 }
 
 TEST_CASE("skin_weights: keypoints below the 0.2 threshold are never a bone's child") {
@@ -139,7 +132,7 @@ TEST_CASE("skin_weights: guards the code lacks (dim root, nothing valid, far ver
   const Tensor<float> far = Tensor<float>::from({1, 3}, {1000, 0.5f, 0});
   const SkinWeights f = skin_weights(far, arm_keypoints(), kArmParents);
   CHECK(std::isfinite(f.weights[0]));
-  CHECK(std::abs(f.weights[0] + f.weights[1] - 1) < kWeightSum);
+  CHECK(std::abs(f.weights[0] + f.weights[1] - 1) < tol::kWeightSum);
 }
 
 TEST_CASE("LBS: turning the child bone 90 degrees moves the vertices near it rigidly and leaves the root half in place") {
@@ -152,14 +145,14 @@ TEST_CASE("LBS: turning the child bone 90 degrees moves the vertices near it rig
   const Tensor<float> offsets = Tensor<float>::from({3, 3}, {0, 0, 0, 0, 1, 0, 0, 1, 0});
   const Tensor<float> root = Tensor<float>::zeros({1, 3});
   const Tensor<float> mu = fk_joint_positions(root, rot, offsets, kArmParents);
-  CHECK((row3(mu, 2) - Eigen::Vector3d(-1, 1, 0)).norm() < kFloatExact);
+  CHECK((row3(mu, 2) - Eigen::Vector3d(-1, 1, 0)).norm() < tol::kFloatExact);
   const Tensor<float> out = linear_blend_skinning(p, w, kp, identity_rotations(3), mu, rot);
   REQUIRE(out.shape() == Shape({1, p.dim(0), 3}));
   int near_child = 0, near_root = 0;
   for (index_t v = 0; v < p.dim(0); ++v) {
     const Eigen::Vector3d x = row3(p, v), y = row3(out, v);
     if (x.y() < 0.99) {  // weights only on joints 0 and 1, which did not move
-      CHECK((y - x).norm() < kFloatExact);
+      CHECK((y - x).norm() < tol::kFloatExact);
       ++near_root;
     } else if (x.y() > 1.82) {  // the rigid rotation about the elbow
       const Eigen::Vector3d e = Eigen::Vector3d(0, 1, 0) + rot_z(90) * (x - Eigen::Vector3d(0, 1, 0));
@@ -187,7 +180,7 @@ TEST_CASE("LBS: identity motion reproduces the mesh, whatever the rest rotations
   for (index_t t = 0; t < 4; ++t) std::copy_n(kp.data(), 12, joints.data() + 12 * t);
   const Tensor<float> out = linear_blend_skinning(p, w, kp, rest_rot, joints, rotations_of(R, 4));
   for (index_t t = 0; t < 4; ++t)
-    for (index_t v = 0; v < p.dim(0); ++v) CHECK((row3(out, t * p.dim(0) + v) - row3(p, v)).norm() < kFloatExact);
+    for (index_t v = 0; v < p.dim(0); ++v) CHECK((row3(out, t * p.dim(0) + v) - row3(p, v)).norm() < tol::kFloatExact);
 }
 
 TEST_CASE("bone_rotations: FK with the rest bones reproduces the motion's bone directions (spec 5 convention)") {
@@ -222,14 +215,14 @@ TEST_CASE("joint_motion_from_keypoints: BVH-style local rotations; the rest fram
   const Tensor<float> kp = Tensor<float>::uniform({5, 4, 4}, rng);  // C = 4: the intensity column is ignored
   const JointMotion m = joint_motion_from_keypoints(kp, par, 2);
   REQUIRE(m.rotations.shape() == Shape({5, 4, 4}));
-  for (index_t j = 0; j < 4; ++j) CHECK(std::abs(std::abs(m.rotations[(2 * 4 + j) * 4 + 3]) - 1) < kFloatExact);
+  for (index_t j = 0; j < 4; ++j) CHECK(std::abs(std::abs(m.rotations[(2 * 4 + j) * 4 + 3]) - 1) < tol::kFloatExact);
   for (index_t t = 0; t < 5; ++t) {
     // FK in BVH's convention: x_c = x_j + G_j offset_c, G_j = G_parent * local_j.
     std::vector<Eigen::Matrix3d> G(4);
     std::vector<Eigen::Vector3d> x(4);
     for (int j = 0; j < 4; ++j) {
       const float* q = m.rotations.data() + (t * 4 + j) * 4;
-      CHECK(std::abs(Eigen::Vector4d(q[0], q[1], q[2], q[3]).norm() - 1) < kFloatExact);
+      CHECK(std::abs(Eigen::Vector4d(q[0], q[1], q[2], q[3]).norm() - 1) < tol::kFloatExact);
       if (t > 0) {  // sign continuity
         const float* r = q - 16;
         CHECK(q[0] * r[0] + q[1] * r[1] + q[2] * r[2] + q[3] * r[3] >= 0);
@@ -246,7 +239,7 @@ TEST_CASE("joint_motion_from_keypoints: BVH-style local rotations; the rest fram
       const Eigen::Vector3d b = (row3(kp, t * 4 + j) - row3(kp, t * 4 + p)).normalized();
       CHECK((a - b).norm() < kDirection);
     }
-    CHECK((x[0] - row3(kp, t * 4)).norm() < kFloatExact);
+    CHECK((x[0] - row3(kp, t * 4)).norm() < tol::kFloatExact);
   }
 }
 

@@ -52,18 +52,6 @@ Clip make_clip(int T, std::uint64_t seed) {
 
 bool is_white(viz::Rgb c) { return c.r == 255 && c.g == 255 && c.b == 255; }
 
-std::string read_bytes(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  return std::string(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
-}
-
-std::filesystem::path fresh_dir(const std::string& name) {
-  const auto d = std::filesystem::temp_directory_path() / ("marionette_" + name + "_" + std::to_string(::getpid()));
-  std::filesystem::remove_all(d);
-  std::filesystem::create_directories(d);
-  return d;
-}
-
 }  // namespace
 
 TEST_CASE("viz: the same clip renders to the same pixels, and draws points, bones and joints") {
@@ -156,7 +144,8 @@ TEST_CASE("viz: camera framing, perspective, plain lines, points only") {
 }
 
 TEST_CASE("viz: write_preview_png writes a PNG atomically, byte-identical across runs") {
-  const auto dir = fresh_dir("viz");
+  const mt_test::TempDir tmp("viz");
+  const std::filesystem::path& dir = tmp.path;
   const Clip c = make_clip(4, 3);
   viz::PreviewOptions opt;
   opt.columns = 2;
@@ -164,12 +153,12 @@ TEST_CASE("viz: write_preview_png writes a PNG atomically, byte-identical across
   const std::string p1 = (dir / "a.png").string(), p2 = (dir / "b.png").string();
   viz::write_preview_png(p1, c.points, &c.skeleton, opt);
   viz::write_preview_png(p2, c.points, &c.skeleton, opt);
-  const std::string a = read_bytes(p1), b = read_bytes(p2);
+  const std::string a = mt_test::read_bytes(p1), b = mt_test::read_bytes(p2);
   REQUIRE(a.size() > 8);
   CHECK(a.compare(0, 8, "\x89PNG\r\n\x1a\n") == 0);
   CHECK(a == b);
   viz::write_preview_png(p1, c.points, &c.skeleton, opt);  // overwrite in place
-  CHECK(read_bytes(p1) == a);
+  CHECK(mt_test::read_bytes(p1) == a);
   int files = 0;
   for (const auto& e : std::filesystem::directory_iterator(dir)) {
     ++files;

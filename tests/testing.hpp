@@ -6,6 +6,9 @@
 #include <algorithm>
 #include <cmath>
 #include <filesystem>
+#include <fstream>
+#include <initializer_list>
+#include <iterator>
 #include <string>
 #include <vector>
 
@@ -20,6 +23,8 @@ constexpr double kExactDouble = 1e-12;  // reorderings of the same double sums
 constexpr double kGradcheckAtol = 1e-7; // central differences in double, eps 1e-6
 constexpr double kGradcheckRtol = 1e-5;
 constexpr double kFastVsRefFloat = 1e-4; // fast float kernels vs reference float kernels (relative to max |ref|)
+constexpr double kFloatExact = 1e-6;    // float storage of unit-sized values computed in double
+constexpr double kWeightSum = 1e-6;     // rows of float weights sum to 1
 }  // namespace tol
 
 inline Var<double> rand_var(const Shape& s, std::uint64_t seed, bool requires_grad = true, double lo = -1, double hi = 1) {
@@ -110,4 +115,43 @@ inline std::string temp_dir(const std::string& name) {
   std::filesystem::remove_all(d);
   return d;
 }
+
+// temp_dir(tag), created, and removed with its contents at the end of the scope.
+struct TempDir {
+  std::filesystem::path path;
+  explicit TempDir(const std::string& tag) : path(temp_dir(tag)) { std::filesystem::create_directories(path); }
+  ~TempDir() {
+    std::error_code ec;
+    std::filesystem::remove_all(path, ec);
+  }
+  TempDir(const TempDir&) = delete;
+  TempDir& operator=(const TempDir&) = delete;
+  std::string file(const std::string& name) const { return (path / name).string(); }
+};
+
+// The whole file as bytes, and bytes as the whole file (created or truncated).
+inline std::string read_bytes(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  return std::string((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+}
+inline void write_bytes(const std::string& path, const std::string& bytes) {
+  std::ofstream out(path, std::ios::binary | std::ios::trunc);
+  out.write(bytes.data(), std::streamsize(bytes.size()));
+}
+
+// f must throw a marionette::Error whose message contains every part.
+template <class F>
+void expect_error(F&& f, std::initializer_list<std::string> parts) {
+  const std::string msg = error_message(std::forward<F>(f));
+  INFO("message: ", msg);
+  REQUIRE(!msg.empty());
+  for (const std::string& p : parts) CHECK(msg.find(p) != std::string::npos);
+}
+
+// A three-joint arm for the skinning and glTF tests: root (0,0,0) -> elbow (0,1,0) -> tip (0,2,0), as
+// (3, 4) keypoints (x, y, z, intensity), all bright unless tip_alpha says otherwise.
+inline Tensor<float> arm_keypoints(float tip_alpha = 1.0f) {
+  return Tensor<float>::from({3, 4}, {0, 0, 0, 1, 0, 1, 0, 1, 0, 2, 0, tip_alpha});
+}
+inline const std::vector<int> kArmParents = {-1, 0, 1};
 }  // namespace mt_test

@@ -58,6 +58,8 @@ struct DetectorConfig {
   // Measured (docs/QUALITY.md): not better on the robot arm at 1000 steps, so no configuration defaults to it.
   std::string block_init = "paper";
 
+  // The spec's configuration (paper()), whose training defaults follow spec 6 too (Stage1Options::resolve).
+  bool is_paper() const { return name == "paper"; }
   int heat_grid() const { return grid / 4; }
   // sigma_g / 16 in normalized [-1, 1] units at g = 16 (spec 2.4); the same cell-relative width on
   // other heatmap grids.

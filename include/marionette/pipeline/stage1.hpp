@@ -149,10 +149,11 @@ struct Stage1Options {
     // 0.1 a short CPU run never spreads the hand's keypoints over its fingers nor reconstructs its volume
     // (hand, 2000 steps: SC 0.337, joint distance 24.8%, Chamfer 99.4; with 10: 0.435, 16.6%, 56.0;
     // docs/QUALITY.md). --config paper keeps the spec's weights; --weight vol=... still applies after this.
-    if (detector.name != "paper") weights.vol = kFastVolWeight;
-    weights.vol_reverse = vol_reverse >= 0 ? vol_reverse : (detector.name == "paper" ? 0.0 : 1.0);
-    if (first_decay < 0) first_decay = detector.name == "paper" ? 0.3 : 0.9;
-    if (second_decay < 0) second_decay = detector.name == "paper" ? 0.7 : 0.97;
+    const bool paper = detector.is_paper();
+    if (!paper) weights.vol = kFastVolWeight;
+    weights.vol_reverse = vol_reverse >= 0 ? vol_reverse : (paper ? 0.0 : 1.0);
+    if (first_decay < 0) first_decay = paper ? 0.3 : 0.9;
+    if (second_decay < 0) second_decay = paper ? 0.7 : 0.97;
     if (supervise_gt) {  // paper Table 2, "supervised": w_vol moves from L_vol to the MSE to the GT joints
       weights.joint = weights.vol;
       weights.vol = 0;
