@@ -16,20 +16,37 @@ usage: tools/skeleton_quality.sh [options] [-- extra train-skeleton flags]
   --bin PATH        the marionette binary (default: build/release/tools/marionette)
   --threads N       OpenMP threads (default: all cores)
   --seed N          seed of synthesis and training (default: 0)
+  --train-seeds L   comma-separated training seeds, each trained on the same sequence (synthesized with
+                    --seed); the table gets a row per seed and a mean row per body (default: --seed alone).
+                    SC moves by ~0.05-0.1 with the training seed at a few thousand steps (docs/QUALITY.md),
+                    so compare changes over several.
   -h, --help        this text
 
 Everything after -- goes to every `marionette train-skeleton` call (e.g. -- --config paper --encoder sparse).
-Writes DIR/quality.md (the table) and DIR/<body>/eval.json.
+Writes DIR/quality.md (the table) and DIR/<body>/eval.json (DIR/<body>/seed<N>/eval.json with several seeds).
 EOF
 }
 
-script=skeleton_quality.sh; steps=1200; out="out/quality"
+script=skeleton_quality.sh; steps=1200; out="out/quality"; train_seeds=""
+args=()
+while [[ $# -gt 0 ]]; do  # --train-seeds is this script's; the rest is quality_common.sh's
+  case "$1" in
+    --train-seeds) train_seeds="$2"; shift 2 ;;
+    --) args+=("$@"); break ;;
+    *) args+=("$1"); shift ;;
+  esac
+done
 source "$(dirname "${BASH_SOURCE[0]}")/quality_common.sh"
-quality_parse_args "$@"
+quality_parse_args "${args[@]}"
+[[ -n "$train_seeds" ]] || train_seeds="$seed"
+IFS=, read -ra seeds <<< "$train_seeds"
+for s in "${seeds[@]}"; do
+  [[ "$s" =~ ^[0-9]+$ ]] || { echo "$script: --train-seeds: '$s' is not a seed (comma-separated integers)" >&2; exit 2; }
+done
 table="$out/quality.md"
 {
-  echo "| body | preset | steps | SC-score | target | joint distance / body size | Chamfer x1e4 | train s |"
-  echo "|---|---|---|---|---|---|---|---|"
+  echo "| body | preset | steps | train seed | SC-score | target | joint distance / body size | Chamfer x1e4 | train s |"
+  echo "|---|---|---|---|---|---|---|---|---|"
 } > "$table.tmp"
 IFS=, read -ra list <<< "$bodies"
 for body in "${list[@]}"; do
@@ -39,20 +56,30 @@ for body in "${list[@]}"; do
     hand) target=0.90 ;;
     *) target=0.85 ;;
   esac
-  d="$out/$body"
-  rm -rf "$d"; mkdir -p "$d"
-  echo "== $body: synth ($frames frames), train $steps steps (preset $preset) ${extra[*]:-}"
-  "${mk[@]}" synth --body "$body" --frames "$frames" --points 3000 --seed "$seed" --out "$d/data" > "$d/log.txt" 2>&1
-  t0=$(date +%s)
-  "${mk[@]}" train-skeleton --data "$d/data" --preset "$preset" --steps "$steps" --seed "$seed" --out "$d/run" \
-    "${extra[@]}" >> "$d/log.txt" 2>&1
-  t1=$(date +%s)
-  "${mk[@]}" skeleton --model "$d/run" --input "$d/data" --out "$d/skeleton" >> "$d/log.txt" 2>&1
-  "${mk[@]}" eval --pred "$d/skeleton" --gt "$d/data" --json "$d/eval.json" | tee -a "$d/log.txt"
-  sc=$(field "$d/eval.json" sc_score | awk '{printf "%.3f", $1}')
-  fr=$(field "$d/eval.json" mean_joint_distance_fraction | awk '{printf "%.1f%%", 100 * $1}')
-  ch=$(field "$d/eval.json" chamfer_x1e4 | awk '{printf "%.1f", $1}')
-  echo "| $body | $preset | $steps | $sc | $target | $fr | $ch | $((t1 - t0)) |" >> "$table.tmp"
+  data="$out/$body/data"
+  rm -rf "$out/$body"; mkdir -p "$out/$body"
+  "${mk[@]}" synth --body "$body" --frames "$frames" --points 3000 --seed "$seed" --out "$data" > "$out/$body/synth_log.txt" 2>&1
+  sums="0 0 0"
+  for ts in "${seeds[@]}"; do
+    d="$out/$body"; [[ ${#seeds[@]} -gt 1 ]] && d="$out/$body/seed$ts"
+    mkdir -p "$d"
+    echo "== $body: $frames frames (synth seed $seed), train $steps steps with seed $ts (preset $preset) ${extra[*]:-}"
+    t0=$(date +%s)
+    "${mk[@]}" train-skeleton --data "$data" --preset "$preset" --steps "$steps" --seed "$ts" --out "$d/run" \
+      "${extra[@]}" > "$d/log.txt" 2>&1
+    t1=$(date +%s)
+    "${mk[@]}" skeleton --model "$d/run" --input "$data" --out "$d/skeleton" >> "$d/log.txt" 2>&1
+    "${mk[@]}" eval --pred "$d/skeleton" --gt "$data" --json "$d/eval.json" | tee -a "$d/log.txt"
+    sc=$(field "$d/eval.json" sc_score); fr=$(field "$d/eval.json" mean_joint_distance_fraction)
+    ch=$(field "$d/eval.json" chamfer_x1e4)
+    sums=$(echo "$sums $sc $fr $ch" | awk '{print $1 + $4, $2 + $5, $3 + $6}')
+    echo "$body $preset $steps $ts $sc $target $fr $ch $((t1 - t0))" |
+      awk '{printf "| %s | %s | %s | %s | %.3f | %s | %.1f%% | %.1f | %s |\n", $1, $2, $3, $4, $5, $6, 100 * $7, $8, $9}' >> "$table.tmp"
+  done
+  if [[ ${#seeds[@]} -gt 1 ]]; then
+    echo "$sums ${#seeds[@]}" | awk -v b="$body" -v p="$preset" -v st="$steps" -v t="$target" \
+      '{printf "| %s | %s | %s | mean of %d | %.3f | %s | %.1f%% | %.1f | |\n", b, p, st, $4, $1 / $4, t, 100 * $2 / $4, $3 / $4}' >> "$table.tmp"
+  fi
 done
 mv "$table.tmp" "$table"
 echo "== $table"
