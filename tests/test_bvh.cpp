@@ -3,7 +3,6 @@
 #include <marionette/io/bvh.hpp>
 
 #include <filesystem>
-#include <fstream>
 
 #include "testing.hpp"
 

@@ -3,7 +3,6 @@
 #include <marionette/io/sequence.hpp>
 
 #include <filesystem>
-#include <fstream>
 
 #include "testing.hpp"
 
@@ -13,7 +12,7 @@ namespace fs = std::filesystem;
 
 namespace {
 
-constexpr double kPlyAreaFractionTol = 0.03;  // sampling a 1:3 area split with 20k samples (about 10 sigma)
+constexpr double kSurfaceAreaFractionTol = 0.03;  // sampling a 1:3 area split with 20k samples (about 10 sigma)
 
 Points random_points(int n, std::uint64_t seed) {
   Rng rng(seed);
@@ -58,10 +57,10 @@ TEST_CASE("PLY: ascii and binary round trips with colors, faces and edges are ex
 TEST_CASE("PLY: hand-written files: double coordinates, extra properties, quads, big-endian") {
   TempDir dir("io_ply2");
   write_bytes(dir.file("x.ply"),
-             "ply\r\nformat ascii 1.0\r\ncomment made by hand\r\nelement vertex 4\r\nproperty double x\r\n"
-             "property float nx\r\nproperty double y\r\nproperty double z\r\nproperty uchar alpha\r\n"
-             "element face 1\r\nproperty list uchar uint vertex_indices\r\nelement material 2\r\nproperty int id\r\n"
-             "end_header\r\n0 9 0 0 255\r\n1 9 0 0 255\r\n1 9 1 0 255\r\n0 9 1 +0.5e0 255\r\n4 0 1 2 3\r\n7\r\n8\r\n");
+              "ply\r\nformat ascii 1.0\r\ncomment made by hand\r\nelement vertex 4\r\nproperty double x\r\n"
+              "property float nx\r\nproperty double y\r\nproperty double z\r\nproperty uchar alpha\r\n"
+              "element face 1\r\nproperty list uchar uint vertex_indices\r\nelement material 2\r\nproperty int id\r\n"
+              "end_header\r\n0 9 0 0 255\r\n1 9 0 0 255\r\n1 9 1 0 255\r\n0 9 1 +0.5e0 255\r\n4 0 1 2 3\r\n7\r\n8\r\n");
   const PlyData d = read_ply(dir.file("x.ply"));
   REQUIRE(d.vertices.rows() == 4);
   CHECK(d.vertices(3, 2) == 0.5f);
@@ -121,15 +120,11 @@ TEST_CASE("PLY: malformed files throw errors naming the file and the problem") {
 
   // Truncated binary: a valid file cut short, and a huge declared count (must fail before allocating).
   write_ply(dir.file("ok.ply"), random_points(100, 2));
-  std::string full;
-  {
-    std::ifstream f(dir.file("ok.ply"), std::ios::binary);
-    full.assign(std::istreambuf_iterator<char>(f), std::istreambuf_iterator<char>());
-  }
+  const std::string full = read_bytes(dir.file("ok.ply"));
   write_bytes(dir.file("cut.ply"), full.substr(0, full.size() - 5));
   expect_error([&] { read_ply(dir.file("cut.ply")); }, {dir.file("cut.ply"), "truncated"});
   write_bytes(dir.file("huge.ply"), "ply\nformat binary_little_endian 1.0\nelement vertex 4000000000000\nproperty float x\n"
-                                   "property float y\nproperty float z\nend_header\n0123456789ab");
+                                    "property float y\nproperty float z\nend_header\n0123456789ab");
   expect_error([&] { read_ply(dir.file("huge.ply")); }, {dir.file("huge.ply"), "truncated"});
 
   // A binary NaN.
@@ -160,7 +155,7 @@ TEST_CASE("OBJ: round trip, corner syntaxes, negative indices, quads; errors") {
   CHECK(r.faces == m.faces);
 
   write_bytes(dir.file("h.obj"), "# hand made\no thing\nv 0 0 0\nv 1 0 0 1.0\nv 1 1 0 0.5 0.5 0.5\nv 0 1 0\nvn 0 0 1\n"
-                                "vt 0 0\ng g1\nusemtl x\nf 1/1/1 2/1/1 3/1/1 4/1/1\nf -4//1 -2//1 -1//1 # tail comment\nl 1 2\n");
+                                 "vt 0 0\ng g1\nusemtl x\nf 1/1/1 2/1/1 3/1/1 4/1/1\nf -4//1 -2//1 -1//1 # tail comment\nl 1 2\n");
   const Mesh h = read_obj(dir.file("h.obj"));
   REQUIRE(h.vertices.rows() == 4);
   REQUIRE(h.faces.rows() == 3);
@@ -235,11 +230,7 @@ TEST_CASE(".anime: round trip, load_sequence samples the surface, malformed file
   opt.mesh_samples = 0;
   CHECK(load_sequence(f, opt).frames[3].isApprox(a.frames[3]));  // the vertices themselves
 
-  std::string bytes;
-  {
-    std::ifstream in(f, std::ios::binary);
-    bytes.assign(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
-  }
+  const std::string bytes = read_bytes(f);
   write_bytes(dir.file("cut.anime"), bytes.substr(0, bytes.size() - 4));
   expect_error([&] { read_anime(dir.file("cut.anime")); }, {dir.file("cut.anime"), "truncated"});
   write_bytes(dir.file("long.anime"), bytes + "xxxx");
@@ -276,7 +267,7 @@ TEST_CASE("sample_surface: on the surface, area-weighted, seeded") {
       CHECK(p(i, 0) / 1.0f + p(i, 1) / 2.0f <= 1.0f + 1e-5f);  // inside triangle 0
     }
   }
-  CHECK(double(first) / n == doctest::Approx(0.25).epsilon(kPlyAreaFractionTol / 0.25));
+  CHECK(double(first) / n == doctest::Approx(0.25).epsilon(kSurfaceAreaFractionTol / 0.25));
   Rng a(3), b(3);
   CHECK(sample_surface(v, f, 10, a) == sample_surface(v, f, 10, b));
   Faces degenerate(1, 3);
@@ -304,11 +295,7 @@ TEST_CASE("corrupted files (random byte edits and truncations) read or throw mar
   const char junk[] = {'\0', '\n', ' ', '-', '9', 'e', 'x', '\xff', '/'};
   int thrown = 0, read = 0;
   for (const char* name : names) {
-    std::string bytes;
-    {
-      std::ifstream in(dir.file(name), std::ios::binary);
-      bytes.assign(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
-    }
+    const std::string bytes = read_bytes(dir.file(name));
     for (int trial = 0; trial < 150; ++trial) {
       std::string b = bytes;
       const int edits = 1 + int(rng.below(4));

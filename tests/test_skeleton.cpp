@@ -4,7 +4,6 @@
 #include <marionette/model/skeleton.hpp>
 
 #include <filesystem>
-#include <fstream>
 #include <set>
 #include <unistd.h>
 

@@ -3,7 +3,6 @@
 #include <marionette/viz/preview.hpp>
 
 #include <filesystem>
-#include <fstream>
 #include <unistd.h>
 
 #include "testing.hpp"
