@@ -1,6 +1,7 @@
 # tools/quality_common.sh: what tools/skeleton_quality.sh and tools/table2.sh share. Sourced, not run.
 # The caller defines usage() and sets `script` (its name for messages), `steps` and `out` (its defaults)
-# before sourcing; then quality_parse_args "$@" sets bodies, steps, frames, out, bin, threads, seed, extra
+# before sourcing, and may define script_option NAME VALUE for options of its own (return 1 for a name it
+# does not know); then quality_parse_args "$@" sets bodies, steps, frames, out, bin, threads, seed, extra
 # (the arguments after --, for every train-skeleton call) and mk (the marionette command line), and
 # creates out.
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -20,7 +21,9 @@ quality_parse_args() {
       --seed) seed="$2"; shift 2 ;;
       -h|--help) usage; exit 0 ;;
       --) shift; extra=("$@"); break ;;
-      *) echo "$script: unknown argument '$1' (see --help)" >&2; exit 2 ;;
+      *)  # the caller's own options, one value each: script_option NAME VALUE succeeds if it took them
+        if [[ $# -ge 2 ]] && declare -F script_option > /dev/null && script_option "$1" "$2"; then shift 2; continue; fi
+        echo "$script: unknown argument '$1' (see --help)" >&2; exit 2 ;;
     esac
   done
   [[ -x "$bin" ]] || { echo "$script: $bin not found: build first (bash scripts/test.sh) or pass --bin" >&2; exit 1; }

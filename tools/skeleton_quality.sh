@@ -28,16 +28,14 @@ EOF
 }
 
 script=skeleton_quality.sh; steps=1200; out="out/quality"; train_seeds=""
-args=()
-while [[ $# -gt 0 ]]; do  # --train-seeds is this script's; the rest is quality_common.sh's
+script_option() {
   case "$1" in
-    --train-seeds) train_seeds="$2"; shift 2 ;;
-    --) args+=("$@"); break ;;
-    *) args+=("$1"); shift ;;
+    --train-seeds) train_seeds="$2" ;;
+    *) return 1 ;;
   esac
-done
+}
 source "$(dirname "${BASH_SOURCE[0]}")/quality_common.sh"
-quality_parse_args "${args[@]}"
+quality_parse_args "$@"
 [[ -n "$train_seeds" ]] || train_seeds="$seed"
 IFS=, read -ra seeds <<< "$train_seeds"
 for s in "${seeds[@]}"; do
