@@ -88,6 +88,7 @@ void run_synth(const SynthArgs& a) {
 // ---- train-skeleton ---------------------------------------------------------------------------------
 struct TrainArgs {
   int keypoints = 0;         // > 0 overrides the preset
+  int grid = 0;              // > 0 overrides the config's voxel grid G
   double fusion_init = -1;   // >= 0 overrides the config
   double heat_init_std = -1; // > 0 overrides the config
   std::optional<double> fusion_bias;  // overrides the config
@@ -103,6 +104,7 @@ struct TrainArgs {
 pipeline::Stage1Result run_train(TrainArgs a) {
   a.opt.detector = a.config == "paper" ? model::DetectorConfig::paper() : model::DetectorConfig::fast();
   a.opt.preset = a.preset;
+  if (a.grid > 0) a.opt.detector.grid = a.grid;
   if (a.fusion_init >= 0) a.opt.detector.fusion_init = a.fusion_init;
   if (a.heat_init_std > 0) a.opt.detector.heat_init_std = a.heat_init_std;
   if (a.fusion_bias) a.opt.detector.fusion_bias = *a.fusion_bias;
@@ -122,6 +124,7 @@ pipeline::Stage1Result run_train(TrainArgs a) {
     a.opt.weight_overrides.emplace_back(w.substr(0, eq), v);
   }
   a.opt.keypoints_override = a.keypoints;
+  a.opt.detector.validate();  // a bad --grid fails here, before the run folder exists
   std::vector<Sequence> seqs;
   for (const auto& p : a.data) seqs.push_back(load_data(p));
   if (a.opt.supervise_gt) {  // paper Table 2's GT-supervised variant: the joints of each synth folder
@@ -241,6 +244,8 @@ int main(int argc, char** argv) {
   train->add_option("--second-decay", ta.second_decay, "fraction of the run after which the LR is divided by 10 (paper 0.7, fast 0.97)")
       ->check(CLI::Range(0.0, 1.0));
   train->add_option("--keypoints", keypoints_override, "override the preset's K");
+  train->add_option("--grid", ta.grid, "override the config's voxel grid G (a multiple of 32; the heat map is G/4)")
+      ->check(CLI::PositiveNumber);
   train->add_option("--fusion-init", fusion_init, "fusion weights init (0 = the paper's N(0, 0.02^2))");
   train->add_option("--heat-init-std", heat_init_std, "std of the heat heads' init (paper 0.02)");
   train->add_option("--fusion-bias", ta.fusion_bias, "init of the fusion's bias c (paper 0)");
