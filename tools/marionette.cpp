@@ -124,7 +124,6 @@ pipeline::Stage1Result run_train(TrainArgs a) {
     a.opt.weight_overrides.emplace_back(w.substr(0, eq), v);
   }
   a.opt.keypoints_override = a.keypoints;
-  a.opt.detector.validate();  // a bad --grid fails here, before the run folder exists
   std::vector<Sequence> seqs;
   for (const auto& p : a.data) seqs.push_back(load_data(p));
   if (a.opt.supervise_gt) {  // paper Table 2's GT-supervised variant: the joints of each synth folder

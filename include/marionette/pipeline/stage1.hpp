@@ -301,6 +301,7 @@ inline std::string stage1_identity(const Stage1Options& o) {
 inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Options opt, const std::string& run_dir) {
   MARIONETTE_CHECK(!data.empty(), "train_stage1: no training sequences");
   opt.resolve();
+  opt.detector.validate();  // before the run folder exists, as every check here
   for (const Sequence& s : data) validate_sequence(s, 2);
   MARIONETTE_CHECK(opt.clip_len >= 3, "train_stage1: clip_len ", opt.clip_len, " must be >= 3 (the trajectory loss)");
   MARIONETTE_CHECK(opt.batch >= 1 && opt.steps >= 1, "train_stage1: batch and steps must be >= 1");
