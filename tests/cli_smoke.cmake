@@ -56,7 +56,17 @@ file(READ ${WORK}/skel64/voxels.npy hdr OFFSET 10 LIMIT 100)  # past the magic, 
 if(NOT hdr MATCHES "'shape': \\(12, 64, 64, 64\\)")
   message(FATAL_ERROR "--grid 64 did not reach the detector: voxels.npy header ${hdr}")
 endif()
-foreach(d badsup1 badsup2 badgrid)
+# --decoder-widths: a width GroupNorm cannot split is refused before the run folder exists; a good one reaches the
+# model (the checkpoint stores the detector config as JSON) and the skeleton command rebuilds it from there.
+run(FALSE ${CLI} train-skeleton --data ${WORK}/data --decoder-widths 32,20,8 --steps 1 --out ${WORK}/baddec)
+expect_in("${last_output}" "decoder widths 32,20,8 must each be 1-16 or a multiple of 16")
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --decoder-widths 32,32,16 --steps 1 --quiet --out ${WORK}/rundec)
+file(STRINGS ${WORK}/rundec/checkpoint.ckpt dec REGEX "dec_mid")
+if(NOT dec MATCHES "dec_mid[^0-9,]*32[^0-9]" OR NOT dec MATCHES "dec_out[^0-9,]*16[^0-9]")
+  message(FATAL_ERROR "--decoder-widths 32,32,16 did not reach the saved config: ${dec}")
+endif()
+run(TRUE ${CLI} skeleton --model ${WORK}/rundec --input ${WORK}/data --out ${WORK}/skeldec --no-volumes)
+foreach(d badsup1 badsup2 badgrid baddec)
   if(EXISTS ${WORK}/${d})
     message(FATAL_ERROR "a failed command left ${d} behind")
   endif()

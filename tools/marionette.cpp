@@ -89,6 +89,7 @@ void run_synth(const SynthArgs& a) {
 struct TrainArgs {
   int keypoints = 0;         // > 0 overrides the preset
   int grid = 0;              // > 0 overrides the config's voxel grid G
+  std::vector<int> decoder_widths;  // non-empty: the decoder's widths at g, 2g, 4g
   double fusion_init = -1;   // >= 0 overrides the config
   double heat_init_std = -1; // > 0 overrides the config
   std::optional<double> fusion_bias;  // overrides the config
@@ -105,6 +106,11 @@ pipeline::Stage1Result run_train(TrainArgs a) {
   a.opt.detector = a.config == "paper" ? model::DetectorConfig::paper() : model::DetectorConfig::fast();
   a.opt.preset = a.preset;
   if (a.grid > 0) a.opt.detector.grid = a.grid;
+  if (!a.decoder_widths.empty()) {
+    a.opt.detector.dec_adjust = a.decoder_widths[0];
+    a.opt.detector.dec_mid = a.decoder_widths[1];
+    a.opt.detector.dec_out = a.decoder_widths[2];
+  }
   if (a.fusion_init >= 0) a.opt.detector.fusion_init = a.fusion_init;
   if (a.heat_init_std > 0) a.opt.detector.heat_init_std = a.heat_init_std;
   if (a.fusion_bias) a.opt.detector.fusion_bias = *a.fusion_bias;
@@ -245,6 +251,11 @@ int main(int argc, char** argv) {
   train->add_option("--keypoints", keypoints_override, "override the preset's K");
   train->add_option("--grid", ta.grid, "override the config's voxel grid G (a multiple of 32; the heat map is G/4)")
       ->check(CLI::PositiveNumber);
+  train->add_option("--decoder-widths", ta.decoder_widths,
+                    "override the decoder's widths at the heat-map grid, 2x and 4x it: three numbers, each 1-16 or a "
+                    "multiple of 16 (fast 32 16 8, paper 128 64 32)")
+      ->expected(3)
+      ->delimiter(',');
   train->add_option("--fusion-init", fusion_init, "fusion weights init (0 = the paper's N(0, 0.02^2))");
   train->add_option("--heat-init-std", heat_init_std, "std of the heat heads' init (paper 0.02)");
   train->add_option("--fusion-bias", ta.fusion_bias, "init of the fusion's bias c (paper 0)");

@@ -88,6 +88,9 @@ struct DetectorConfig {
     MARIONETTE_CHECK(width >= 4 && width % 4 == 0, "DetectorConfig '", name, "': width ", width, " must be a multiple of 4");
     MARIONETTE_CHECK(context_width == 0 || context_width % 4 == 0, "DetectorConfig '", name, "': context_width ",
                      context_width, " must be 0 or a multiple of 4");
+    for (index_t w : {dec_adjust, dec_mid, dec_out})
+      MARIONETTE_CHECK(w >= 1 && (w <= 16 || w % 16 == 0), "DetectorConfig '", name, "': decoder widths ", dec_adjust, ",",
+                       dec_mid, ",", dec_out, " must each be 1-16 or a multiple of 16 (GroupNorm of 16 channels a group)");
     MARIONETTE_CHECK(block_init == "paper" || block_init == "kaiming", "DetectorConfig '", name,
                      "': block_init must be paper or kaiming, got '", block_init, "'");
     MARIONETTE_CHECK(encoder == "dense" || encoder == "sparse", "DetectorConfig '", name, "': encoder must be dense or sparse, got '",
