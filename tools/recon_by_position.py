@@ -65,12 +65,13 @@ def main():
         counts = np.zeros(T)
         for f in range(L):
             p = f - start_of[f]
-            a, b, first = (cells_to_points(m, n) for m in (gt[f], recon[f], gt[f - p]))
+            a, b = cells_to_points(gt[f], n), cells_to_points(recon[f], n)
             if len(a) == 0 or len(b) == 0:
                 continue  # Chamfer undefined (marionette eval skips such frames too)
             ab, ba = nearest_sq(a, b), nearest_sq(b, a)
+            first = gt[f - p]
             sums[p] += [len(b) / len(a), (ab.mean() + ba.mean()) * 1e4, (ab <= one_cell).mean(), (ba <= one_cell).mean(),
-                        (nearest_sq(a, first) < 1e-9).mean(), (nearest_sq(b, first) < 1e-9).mean()]
+                        (gt[f] & first).sum() / len(a), (recon[f] & first).sum() / len(b)]
             counts[p] += 1
         print(f"== {folder} (G = {n}, window {T})")
         print("position " + " ".join(f"{s:>9}" for s in names))
