@@ -81,6 +81,33 @@ TEST_CASE("joint supervision loss (GT-supervised variant): hand-computed value, 
             .find("need shape (B, T, J, 3)") != std::string::npos);
 }
 
+TEST_CASE("window consistency loss (not the paper's): hand-computed value, gradient check, shapes refused") {
+  // N = 2 clips, T = 2, K = 2. Pair 0: clip 0 frame 1 <-> clip 1 frame 0, where clip 1's frame is clip 0's
+  // scaled by 2 and shifted by (1, 0, -1); pair 1: clip 0 frame 0 <-> clip 1 frame 1 with the identity map.
+  Var<double> mu(Tensor<double>::from({2, 2, 2, 3}, {0, 0, 0, 1, 1, 1,      // clip 0, t = 0
+                                                     1, 2, 3, 0, 0, 0,      // clip 0, t = 1
+                                                     0, 1, 1, 0, 0, 0,      // clip 1, t = 0
+                                                     0, 0, 1, 1, 1, 1}),    // clip 1, t = 1
+                 true);
+  Tensor<double> scale = Tensor<double>::from({2, 1, 3}, {2, 2, 2, 1, 1, 1});
+  Tensor<double> shift = Tensor<double>::from({2, 1, 3}, {1, 0, -1, 0, 0, 0});
+  Var<double> L = window_consistency_loss(mu, {1, 0}, {2, 3}, scale, shift);
+  // Pair 0: k0 (1,2,3) - (2*(0,1,1) + (1,0,-1)) = (0,0,2) -> 4; k1 (0,0,0) - (1,0,-1) -> 2.
+  // Pair 1: k0 (0,0,0) - (0,0,1) -> 1; k1 (1,1,1) - (1,1,1) -> 0. Mean over 4 (pair, keypoint) rows.
+  CHECK(L.item() == doctest::Approx(7.0 / 4).epsilon(kLossExact));
+  L.backward();
+  CHECK(mu.grad().at({0, 1, 0, 2}) == doctest::Approx(2 * 2 / 4.0).epsilon(kLossExact));     // d/d a = 2 d / 4
+  CHECK(mu.grad().at({1, 0, 0, 2}) == doctest::Approx(-2 * 2 * 2 / 4.0).epsilon(kLossExact)); // d/d b = -2 s d / 4
+  CHECK(mu.grad().at({1, 1, 1, 0}) == 0.0);
+  Rng rng(31);
+  Tensor<double> s3 = Tensor<double>::uniform({3, 1, 3}, rng), t3 = Tensor<double>::uniform({3, 1, 3}, rng);
+  expect_gradcheck([&](const auto& in) { return window_consistency_loss(in[0], {0, 2, 4}, {3, 5, 1}, s3, t3); },
+                   {rand_var({2, 3, 4, 3}, 32)});
+  CHECK(window_consistency_loss(mu, {}, {}, Tensor<double>::zeros({0, 1, 3}), Tensor<double>::zeros({0, 1, 3})).item() == 0.0);
+  CHECK(error_message([&] { window_consistency_loss(mu, {0}, {1}, s3, t3); }).find("1 pairs need (1, 1, 3)") !=
+        std::string::npos);
+}
+
 TEST_CASE("graph losses: hand-computed on two keypoints") {
   // B=1, T=3, K=2: keypoint 0 fixed at the origin, keypoint 1 at x = 1, 2, 3.
   Tensor<double> m = Tensor<double>::zeros({1, 3, 2, 3});

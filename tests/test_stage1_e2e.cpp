@@ -81,7 +81,7 @@ TEST_CASE("stage 1 end to end: the fast detector learns keypoints that follow a 
   const auto t0 = std::chrono::steady_clock::now();
   pipeline::train_stage1({arm.seq}, o, d);
   auto m = pipeline::load_skeleton_model(d);
-  Tensor<float> kp = pipeline::detect_keypoints(*m, arm.seq, o.clip_len);
+  Tensor<float> kp = pipeline::detect_keypoints(*m, arm.seq, {o.clip_len});
   pipeline::EvalReport r = pipeline::evaluate_keypoints(arm.gt, kp);
   const double secs = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   std::printf("stage-1 e2e: %lld steps in %.1f s, SC-score %.3f, joint distance %.1f%% of the arm's size\n", o.steps, secs,

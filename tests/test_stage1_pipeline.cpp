@@ -2,6 +2,8 @@
 // input's coordinates.
 #include <marionette/pipeline/stage1.hpp>
 
+#include <set>
+
 #include "stage1_testing.hpp"
 #include "testing.hpp"
 
@@ -90,7 +92,7 @@ TEST_CASE("detect_keypoints: keypoints come back in the input's coordinates") {
   const std::string d = temp_dir("detect");
   pipeline::train_stage1(data, o, d);
   auto m = pipeline::load_skeleton_model(d);
-  Tensor<float> kp = pipeline::detect_keypoints(*m, data[0], o.clip_len);
+  Tensor<float> kp = pipeline::detect_keypoints(*m, data[0], {o.clip_len});
   CHECK(kp.shape() == Shape({9, 12, 4}));
   // The body lives in x in [10, 11.2], y in [1.6, 3], z in [-3, -2.6]: keypoints are expectations over
   // the clip's box, so they must lie inside the clip's bounding box (in input units).
@@ -106,6 +108,53 @@ TEST_CASE("detect_keypoints: keypoints come back in the input's coordinates") {
     }
   Skeleton s = pipeline::skeleton_of(*m);
   CHECK(s.size() == 12);
+
+  // Overlapping windows: with stride 1 (the default) a frame's keypoints are the mean over every 4-frame
+  // window that contains it, each window normalized on its own; recomputed here window by window.
+  const int G = m->cfg.grid, T = o.clip_len, L = 9;
+  auto window = [&](int s) {  // (T, K, 4) of the window starting at s, in input coordinates
+    std::vector<int> frames;
+    for (int i = 0; i < T; ++i) frames.push_back(s + i);
+    pipeline::PreparedClip c = pipeline::prepare_clip(data[0], frames, G);
+    NoGrad ng;
+    Tensor<float> k4 = m->detector.forward(Var<float>(c.vox.reshape(std::vector<index_t>{1, T, 1, G, G, G})), false)
+                           .keypoints.value();
+    Tensor<double> out({T, 12, 4});
+    for (index_t i = 0; i < T * 12; ++i) {
+      const float* q = k4.data() + i * 4;
+      Eigen::Vector3d p = c.norm.from_normalized(Eigen::Vector3d(pipeline::linspace_to_normalized(q[0], G),
+                                                                 pipeline::linspace_to_normalized(q[1], G),
+                                                                 pipeline::linspace_to_normalized(q[2], G)));
+      for (int e = 0; e < 3; ++e) out.data()[i * 4 + e] = p[e];
+      out.data()[i * 4 + 3] = q[3];
+    }
+    return out;
+  };
+  std::vector<Tensor<double>> w;
+  for (int s = 0; s + T <= L; ++s) w.push_back(window(s));
+  double worst = 0;
+  for (int f = 0; f < L; ++f)
+    for (index_t j = 0; j < 12 * 4; ++j) {
+      double mean = 0;
+      int n = 0;
+      for (int s = std::max(0, f - T + 1); s <= std::min(f, L - T); ++s, ++n) mean += w[std::size_t(s)].data()[(f - s) * 48 + j];
+      worst = std::max(worst, std::abs(mean / n - double(kp.data()[f * 48 + j])));
+    }
+  CHECK(worst < 1e-5);  // float keypoints of magnitude ~10 (metres from the origin)
+  // stride = clip_len: the disjoint tiling (starts 0 and 4) plus the window aligned to the end (start 5),
+  // so frames 0-4 come from one window each and frames 5-7 are the mean of two.
+  Tensor<float> kt = pipeline::detect_keypoints(*m, data[0], {T, T});
+  worst = 0;
+  for (index_t j = 0; j < 48; ++j) {
+    worst = std::max(worst, std::abs(w[0].data()[2 * 48 + j] - kt.data()[2 * 48 + j]));
+    worst = std::max(worst, std::abs(w[4].data()[0 * 48 + j] - kt.data()[4 * 48 + j]));
+    worst = std::max(worst, std::abs(0.5 * (w[4].data()[2 * 48 + j] + w[5].data()[1 * 48 + j]) - kt.data()[6 * 48 + j]));
+    worst = std::max(worst, std::abs(w[5].data()[3 * 48 + j] - kt.data()[8 * 48 + j]));
+  }
+  CHECK(worst < 1e-5);
+  CHECK(max_abs_diff(kt, kp) > 1e-4);  // the two really differ
+  for (int bad : {0, T + 1})
+    CHECK(error_message([&] { pipeline::detect_keypoints(*m, data[0], {T, bad}); }).find("stride") != std::string::npos);
   std::filesystem::remove_all(d);
 }
 
@@ -161,4 +210,52 @@ TEST_CASE("SkeletonModel: the encoder follows DetectorConfig::encoder, with the 
   for (std::size_t i = 0; i < a.size(); ++i) CHECK(a[i].first == b[i].first);
   CHECK(!dense.detector.enc.is_sparse());
   CHECK(sparse.detector.enc.is_sparse());
+}
+
+TEST_CASE("consistency term: partner windows, the map between two windows' frames, and a run that uses them") {
+  // shifted_window: the same window moved by 1 <= |d| <= T-1 frames (times the sample rate), inside the sequence.
+  Rng rng(5);
+  std::set<int> seen;
+  for (int n = 0; n < 200; ++n) {
+    const std::vector<int> a = {6, 8, 10, 12}, b = pipeline::detail::shifted_window(a, 20, 2, rng);
+    const int d = (b[0] - a[0]) / 2;
+    CHECK(d != 0);
+    CHECK(std::abs(d) <= 3);
+    CHECK(b.front() >= 0);
+    CHECK(b.back() <= 19);
+    for (std::size_t i = 0; i < a.size(); ++i) CHECK(b[i] - a[i] == 2 * d);
+    seen.insert(d);
+  }
+  CHECK(seen.size() == 6);  // -3..-1 and 1..3 all fit
+  CHECK(pipeline::detail::shifted_window({0, 1, 2}, 3, 1, rng) == std::vector<int>({0, 1, 2}));  // nothing fits
+  // linspace_between: a point of one window's frame lands on the same input point through the other's.
+  Sequence s = swinging_bar(12, 1);
+  const int G = 32;
+  ClipNormalization na = ClipNormalization::fit(select_frames(s, {0, 1, 2, 3})),
+                    nb = ClipNormalization::fit(select_frames(s, {5, 6, 7, 8}));
+  const Eigen::Vector3d c(-0.3, 0.1, 0.8), m = pipeline::detail::linspace_between(nb, na, c, G);
+  auto input_of = [&](const ClipNormalization& n, const Eigen::Vector3d& x) {
+    Eigen::Vector3d q;
+    for (int d = 0; d < 3; ++d) q[d] = pipeline::linspace_to_normalized(x[d], G);
+    return Eigen::Vector3d(n.from_normalized(q));
+  };
+  CHECK((input_of(na, m) - input_of(nb, c)).norm() < 1e-9);
+  CHECK((m - c).norm() > 1e-3);  // the two windows' boxes differ
+  // A run with the term reports it (finite, > 0: random keypoints disagree between windows); the identity of a
+  // run without it has no "consistency" key, so runs from before the option resume as they did.
+  std::vector<Sequence> data = {swinging_bar(12, 3)};
+  auto o = tiny_stage1_options(3, 2);
+  CHECK(o.to_json().dump().find("consistency") == std::string::npos);
+  o.consistency = 10;
+  const std::string d = temp_dir("consistency");
+  auto r = pipeline::train_stage1(data, o, d);
+  REQUIRE(r.last_terms.contains("consistency"));
+  const double c_term = r.last_terms["consistency"].get<double>();
+  CHECK(std::isfinite(c_term));
+  CHECK(c_term > 0);
+  CHECK(o.to_json()["consistency"].get<double>() == 10.0);
+  o.consistency = -1;
+  CHECK(error_message([&] { pipeline::train_stage1(data, o, d + "_bad"); }).find("consistency weight") != std::string::npos);
+  CHECK(!std::filesystem::exists(d + "_bad"));
+  std::filesystem::remove_all(d);
 }

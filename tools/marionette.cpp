@@ -155,6 +155,7 @@ pipeline::Stage1Result run_train(TrainArgs a) {
 struct SkeletonArgs {
   std::string model, input, out;
   pipeline::ExportOptions exp;
+  pipeline::DetectOptions detect;
   bool volumes = true;
 };
 
@@ -175,7 +176,7 @@ void run_skeleton(const SkeletonArgs& a) {
   seq.frame_time = frame_time_of(a.input, seq.frame_time);
   std::vector<pipeline::PreparedClip> clips;
   Tensor<float> recon;
-  Tensor<float> kp = pipeline::detect_keypoints(*m, seq, 10, &clips, a.volumes ? &recon : nullptr);
+  Tensor<float> kp = pipeline::detect_keypoints(*m, seq, a.detect, &clips, a.volumes ? &recon : nullptr);
   SkeletonReport rep;
   Skeleton s = pipeline::skeleton_of(*m, &rep);
   pipeline::ExportOptions eo = a.exp;
@@ -265,6 +266,10 @@ int main(int argc, char** argv) {
   train->add_option("--block-init", ta.block_init, "init of the encoders' block convs: paper (N(0, 0.001^2), spec 2.6; the default of both configs) or kaiming (He init, docs/DESIGN.md)")
       ->check(CLI::IsMember({"paper", "kaiming"}));
   train->add_option("--vol-reverse", ta.opt.vol_reverse, "weight of the keypoint-to-voxel term (default: 0 paper, 1 fast)");
+  train->add_option("--consistency", ta.opt.consistency,
+                    "weight of the cross-window consistency term (not the paper's; 0 = off): each clip gets a "
+                    "shifted partner window whose keypoints on the shared frames must agree, 2x the work per step")
+      ->capture_default_str()->check(CLI::NonNegativeNumber);
   train->add_option("--checkpoint-every", ta.opt.checkpoint_every, "steps between checkpoints")->capture_default_str();
   train->add_option("--seed", ta.opt.seed, "random seed (init and data order)")->capture_default_str();
   train->add_flag("--reset-optimizer-each-epoch", ta.opt.reset_optimizer_each_epoch,
@@ -284,6 +289,10 @@ int main(int argc, char** argv) {
   skel->add_option("--rest-frame", ka.exp.rest_frame, "frame used as the BVH rest pose")->capture_default_str();
   skel->add_option("--threshold", ka.exp.intensity_threshold, "drop keypoints with mean intensity below this")
       ->capture_default_str();
+  skel->add_option("--stride", ka.detect.stride,
+                   "a 10-frame detector window starts every N frames and each frame's keypoints are the mean over "
+                   "its windows (10: disjoint windows, a tenth of the work)")
+      ->capture_default_str()->check(CLI::Range(1, 10));
   skel->add_flag("!--no-volumes", ka.volumes, "do not write voxels.npy / recon.npy");
 
   std::string ep, eg, ej;

@@ -211,6 +211,29 @@ Var<T> pairwise_cosine(const Var<T>& v) {
   return dot / sqrt(clamp(prod, eps2, std::numeric_limits<T>::max()));
 }
 
+// Not in the paper: cross-window consistency. A frame seen in two overlapping windows of one sequence is
+// normalized differently in each (spec 1.4 fits each window's box), and nothing in spec 3 ties keypoint k
+// of one window to keypoint k of another, so the detector may place it differently (docs/QUALITY.md
+// measures the jumps where exported windows meet). mu (N, T, K, 3) in each clip's linspace frame; row r
+// of the pairs says that clip-frame rows_a[r] and rows_b[r] (indices into N*T) show the same input frame,
+// and that p -> scale[r] * p + shift[r] (per axis) maps clip b's linspace frame to clip a's.
+//   L_cons = mean over (r, k) of |mu[rows_a[r], k] - (scale[r] * mu[rows_b[r], k] + shift[r])|^2
+// Gradients reach both windows. With no pairs it is 0.
+template <class T>
+Var<T> window_consistency_loss(const Var<T>& mu, const std::vector<index_t>& rows_a, const std::vector<index_t>& rows_b,
+                               const Tensor<T>& scale, const Tensor<T>& shift) {
+  MARIONETTE_CHECK(mu.rank() == 4 && mu.dim(3) == 3, "window_consistency_loss: mu must be (N, T, K, 3), got ", mu.shape());
+  const index_t R = index_t(rows_a.size()), K = mu.dim(2);
+  MARIONETTE_CHECK(rows_b.size() == rows_a.size() && scale.shape() == Shape({R, 1, 3}) && shift.shape() == Shape({R, 1, 3}),
+                   "window_consistency_loss: ", R, " pairs need (", R, ", 1, 3) scale and shift, got ", scale.shape(),
+                   " and ", shift.shape());
+  if (R == 0) return Var<T>(Tensor<T>::scalar(0));
+  Var<T> rows = reshape(mu, {mu.dim(0) * mu.dim(1), K, 3});
+  Var<T> a = index_select(rows, 0, rows_a), b = index_select(rows, 0, rows_b);
+  Var<T> d = a - (b * Var<T>(scale) + Var<T>(shift));
+  return mean(sum(square(d), {2}));
+}
+
 template <class T>
 struct Stage1Losses {
   Var<T> total, recon, sparse, sep, vol, local, time, complex, traj, vol_reverse;

@@ -19,6 +19,7 @@
 #pragma once
 #include <sys/stat.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstring>
 #include <filesystem>
@@ -135,6 +136,10 @@ struct Stage1Options {
   // are supervised when K > J).
   bool supervise_gt = false;
   std::vector<GroundTruth> ground_truth;  // data, not an option: not in to_json
+  // Not in the paper: > 0 adds model::window_consistency_loss with this weight. Each of the `batch` clips
+  // then comes with a partner: the same sequence's window shifted by 1 to T-1 frames (either way, drawn
+  // with the clip), normalized on its own, so a step runs 2 * batch clips; every other loss sees all of them.
+  double consistency = 0;
 
   static constexpr double kFastVolWeight = 10;  // L_vol's weight in the fast configuration, every preset
 
@@ -178,7 +183,7 @@ struct Stage1Options {
     }
   }
   json to_json() const {
-    return {{"stage", 1},
+    json j = {{"stage", 1},
             {"detector", detector_to_json(detector)},
             {"preset", preset},
             {"weights",
@@ -195,6 +200,8 @@ struct Stage1Options {
             {"reset_optimizer_each_epoch", reset_optimizer_each_epoch},
             {"clip_grad_norm", clip_grad_norm},
             {"seed", seed}};
+    if (consistency > 0) j["consistency"] = consistency;  // absent when off, so older runs keep their identity
+    return j;
   }
 };
 
@@ -279,6 +286,31 @@ inline int sequence_of_sample(long long i, int nseq, std::uint64_t seed) {
   return perm[std::size_t(i % nseq)];
 }
 inline std::string checkpoint_path(const std::string& run_dir) { return run_dir + "/checkpoint.ckpt"; }
+
+// The consistency term's partner of a clip (frames of a sequence of L frames, every `rate`-th): the same
+// window shifted by d frames of the clip, d drawn uniformly from the shifts 1 <= |d| <= T-1 that stay inside
+// the sequence; the clip itself when none does (a sequence of T frames or fewer).
+inline std::vector<int> shifted_window(const std::vector<int>& frames, int L, int rate, Rng& rng) {
+  const int T = int(frames.size());
+  std::vector<int> shifts;
+  for (int d = -(T - 1); d <= T - 1; ++d)
+    if (d != 0 && frames.front() + d * rate >= 0 && frames.back() + d * rate <= L - 1) shifts.push_back(d);
+  std::vector<int> out = frames;
+  if (shifts.empty()) return out;
+  const int d = shifts[std::size_t(rng.below(std::uint64_t(shifts.size())))];
+  for (int& f : out) f += d * rate;
+  return out;
+}
+
+// A point of clip b's linspace frame (grid G) in clip a's linspace frame, through the input's coordinates.
+inline Eigen::Vector3d linspace_between(const ClipNormalization& from, const ClipNormalization& to,
+                                        const Eigen::Vector3d& c, int G) {
+  Eigen::Vector3d q;
+  for (int d = 0; d < 3; ++d) q[d] = linspace_to_normalized(c[d], G);
+  Eigen::Vector3d r = to.to_normalized(from.from_normalized(q));
+  for (int d = 0; d < 3; ++d) r[d] = normalized_to_linspace(r[d], G);
+  return r;
+}
 }  // namespace detail
 
 struct Stage1Result {
@@ -305,6 +337,8 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
   for (const Sequence& s : data) validate_sequence(s, 2);
   MARIONETTE_CHECK(opt.clip_len >= 3, "train_stage1: clip_len ", opt.clip_len, " must be >= 3 (the trajectory loss)");
   MARIONETTE_CHECK(opt.batch >= 1 && opt.steps >= 1, "train_stage1: batch and steps must be >= 1");
+  MARIONETTE_CHECK(std::isfinite(opt.consistency) && opt.consistency >= 0, "train_stage1: the consistency weight ",
+                   opt.consistency, " must be finite and >= 0");
   index_t gt_J = 0;
   if (opt.supervise_gt) {
     MARIONETTE_CHECK(opt.ground_truth.size() == data.size(), "train_stage1: supervise_gt needs the ground truth of "
@@ -352,6 +386,8 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
   };
 
   const int G = opt.detector.grid, T = opt.clip_len, B = opt.batch;
+  const bool with_partner = opt.consistency > 0;
+  const index_t NB = index_t(B) * (with_partner ? 2 : 1);
   const int nseq = int(data.size());
   const long long samples_per_epoch = nseq;
   optim::StepSchedule sched{opt.lr, std::int64_t(opt.first_decay * double(opt.steps)),
@@ -362,21 +398,48 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
   const long long stop = opt.stop_after > 0 ? std::min(opt.stop_after, opt.steps) : opt.steps;
   while (step < stop) {
     // ---- the batch of this step, fully determined by (seed, step) ----
-    Tensor<float> vox({B, T, 1, G, G, G});
+    // NB clips: the B drawn ones, each followed by its shifted partner when the consistency term is on.
+    Tensor<float> vox({NB, T, 1, G, G, G});
     std::vector<Tensor<float>> points;
-    Tensor<float> gt_joints;  // (B, T, J, 3), linspace frame; supervise_gt only
-    if (opt.supervise_gt) gt_joints = Tensor<float>({B, T, gt_J, 3});
+    Tensor<float> gt_joints;  // (NB, T, J, 3), linspace frame; supervise_gt only
+    if (opt.supervise_gt) gt_joints = Tensor<float>({NB, T, gt_J, 3});
+    std::vector<index_t> rows_a, rows_b;  // window_consistency_loss's pairs
+    std::vector<float> pair_scale, pair_shift;
     for (int b = 0; b < B; ++b) {
       const long long i = step * B + b;
       const int si = detail::sequence_of_sample(i, nseq, opt.seed);
       const Sequence& s = data[std::size_t(si)];
       Rng crop_rng(detail::mix(opt.seed, std::uint64_t(i) * 2 + 2));
       const std::vector<int> frames = crop_indices(int(s.frames.size()), T, opt.sample_rate, crop_rng);
-      PreparedClip c = opt.supervise_gt ? prepare_clip(s, opt.ground_truth[std::size_t(si)], frames, G)
-                                        : prepare_clip(s, frames, G);
-      if (opt.supervise_gt) std::copy(c.joints.begin(), c.joints.end(), gt_joints.data() + index_t(b) * c.joints.numel());
-      std::copy(c.vox.begin(), c.vox.end(), vox.data() + index_t(b) * c.vox.numel());
-      points.insert(points.end(), c.points.begin(), c.points.end());
+      std::vector<std::vector<int>> clip_frames = {frames};
+      if (with_partner) clip_frames.push_back(detail::shifted_window(frames, int(s.frames.size()), opt.sample_rate, crop_rng));
+      std::vector<ClipNormalization> norms;
+      for (const std::vector<int>& f : clip_frames) {
+        const index_t n = index_t(b) * (with_partner ? 2 : 1) + index_t(norms.size());
+        PreparedClip c = opt.supervise_gt ? prepare_clip(s, opt.ground_truth[std::size_t(si)], f, G) : prepare_clip(s, f, G);
+        if (opt.supervise_gt) std::copy(c.joints.begin(), c.joints.end(), gt_joints.data() + n * c.joints.numel());
+        std::copy(c.vox.begin(), c.vox.end(), vox.data() + n * c.vox.numel());
+        points.insert(points.end(), c.points.begin(), c.points.end());
+        norms.push_back(c.norm);
+      }
+      if (!with_partner) continue;
+      // Pairs: each frame of the clip (first occurrence) and the partner's frame showing the same input frame.
+      const index_t na = index_t(b) * 2 * T, nb = na + T;
+      const Eigen::Vector3d m0 = detail::linspace_between(norms[1], norms[0], Eigen::Vector3d::Zero(), G);
+      const Eigen::Vector3d m1 = detail::linspace_between(norms[1], norms[0], Eigen::Vector3d::Ones(), G);
+      for (int ta = 0; ta < T; ++ta) {
+        if (ta > 0 && frames[std::size_t(ta)] == frames[std::size_t(ta - 1)]) continue;  // padding
+        for (int tb = 0; tb < T; ++tb)
+          if (clip_frames[1][std::size_t(tb)] == frames[std::size_t(ta)]) {
+            rows_a.push_back(na + ta);
+            rows_b.push_back(nb + tb);
+            for (int d = 0; d < 3; ++d) {
+              pair_scale.push_back(float(m1[d] - m0[d]));
+              pair_shift.push_back(float(m0[d]));
+            }
+            break;
+          }
+      }
     }
     const long long epoch = (step * B) / samples_per_epoch;
     if (opt.reset_optimizer_each_epoch && epoch != last_epoch) adam.reset();
@@ -400,11 +463,19 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
       stop_nonfinite("the network output is not finite (NaN or Inf), so the loss is NaN,");
     auto L = model::stage1_losses(out.mu, out.raw_alpha, out.recon, v, model.affinity.combined(),
                                   model.affinity.decomposed(), points, opt.weights, gt_joints);
+    Var<float> cons(Tensor<float>::scalar(0));
+    if (with_partner) {
+      const index_t R = index_t(rows_a.size());
+      cons = model::window_consistency_loss(out.mu, rows_a, rows_b, Tensor<float>::from({R, 1, 3}, pair_scale),
+                                            Tensor<float>::from({R, 1, 3}, pair_shift));
+      L.total = L.total + scale(cons, float(opt.consistency));
+    }
     const double total = L.total.item();
     json terms = {{"recon", L.recon.item()}, {"sparse", L.sparse.item()}, {"sep", L.sep.item()},
                   {"vol", L.vol.item()},     {"local", L.local.item()},   {"time", L.time.item()},
                   {"complex", L.complex.item()}, {"traj", L.traj.item()}};
     if (opt.supervise_gt) terms["joint"] = L.joint.item();
+    if (with_partner) terms["consistency"] = cons.item();
     if (!std::isfinite(total)) stop_nonfinite("the loss is " + std::to_string(total) + " (terms " + terms.dump() + ")");
     model.zero_grad();
     L.total.backward();
@@ -419,6 +490,7 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
                   L.vol.item(), L.vol_reverse.item(), L.sep.item(), L.traj.item());
     if (opt.supervise_gt)
       std::snprintf(text + std::strlen(text), sizeof text - std::strlen(text), " joint %.4f", L.joint.item());
+    if (with_partner) std::snprintf(text + std::strlen(text), sizeof text - std::strlen(text), " cons %.4f", cons.item());
     progress.update(step, text);
     if (step % opt.checkpoint_every == 0 || step == stop) save(step);
   }
@@ -445,46 +517,76 @@ inline std::unique_ptr<SkeletonModel<float>> load_skeleton_model(const std::stri
   return m;
 }
 
+// How detect_keypoints cuts a sequence into the detector's clips.
+struct DetectOptions {
+  int clip_len = 10;  // frames per window: the training clip length T (the context branch sees their mean)
+  // A window starts every `stride` frames, and each frame's keypoints (position in the input's coordinates
+  // and intensity) are the mean over the windows that contain it. stride = clip_len is one pass per frame
+  // (disjoint windows); the default 1 averages clip_len passes, each with its own normalization and
+  // temporal mean, which removes most of the keypoints' jumps at window boundaries (docs/QUALITY.md).
+  int stride = 1;
+  void validate() const {
+    MARIONETTE_CHECK(clip_len >= 1, "detect_keypoints: clip_len ", clip_len, " must be >= 1");
+    MARIONETTE_CHECK(stride >= 1 && stride <= clip_len, "detect_keypoints: stride ", stride, " must be in [1, clip_len = ",
+                     clip_len, "]");
+  }
+};
+
 // Keypoints of a whole sequence, (L, K, 4): x, y, z in the input's coordinates and intensity. The
-// sequence is cut into windows of clip_len frames (the last one aligned to the end, overlapping the
-// one before; a shorter sequence is padded with its last frame); each window is normalized on its
-// own, as in training, and its keypoints are mapped back through that window's normalization.
-inline Tensor<float> detect_keypoints(const SkeletonModel<float>& m, const Sequence& seq, int clip_len = 10,
+// sequence is covered by windows of clip_len frames: the disjoint tiling (starts 0, clip_len, 2 clip_len,
+// ..., the last one aligned to the end, overlapping the one before; a shorter sequence is padded with its
+// last frame) plus one window every `stride` frames. Each window is normalized on its own, as in
+// training, its keypoints are mapped back through that window's normalization, and a frame's keypoints
+// are the mean over its windows. `clips` and `recon` (the decoder's output, (L, 1, G, G, G)) come from the
+// tiling's windows only, so a frame's position in its decoding window is f % clip_len as before.
+inline Tensor<float> detect_keypoints(const SkeletonModel<float>& m, const Sequence& seq, const DetectOptions& opt = {},
                                       std::vector<PreparedClip>* clips = nullptr, Tensor<float>* recon = nullptr) {
   validate_sequence(seq, 1);
-  const int L = int(seq.frames.size()), K = m.cfg.keypoints, G = m.cfg.grid;
-  Tensor<float> kp({L, K, 4});
+  opt.validate();
+  const int L = int(seq.frames.size()), K = m.cfg.keypoints, G = m.cfg.grid, T = opt.clip_len;
+  Tensor<double> sum = Tensor<double>::zeros({L, K, 4});
+  std::vector<int> count(std::size_t(L), 0);
   if (recon) *recon = Tensor<float>({L, 1, G, G, G});
-  std::vector<int> starts;
-  for (int s = 0; s + clip_len <= L; s += clip_len) starts.push_back(s);
-  if (starts.empty() || starts.back() + clip_len < L) starts.push_back(std::max(0, L - clip_len));
+  std::vector<int> tiling, starts;
+  for (int s = 0; s + T <= L; s += T) tiling.push_back(s);
+  if (tiling.empty() || tiling.back() + T < L) tiling.push_back(std::max(0, L - T));
+  for (int s = 0; s + T <= L; s += opt.stride) starts.push_back(s);
+  starts.insert(starts.end(), tiling.begin(), tiling.end());
+  std::sort(starts.begin(), starts.end());
+  starts.erase(std::unique(starts.begin(), starts.end()), starts.end());
   NoGrad ng;
   for (int s : starts) {
+    const bool tile = std::binary_search(tiling.begin(), tiling.end(), s);
     std::vector<int> frames;
-    for (int i = 0; i < clip_len; ++i) frames.push_back(std::min(s + i, L - 1));
+    for (int i = 0; i < T; ++i) frames.push_back(std::min(s + i, L - 1));
     PreparedClip c = prepare_clip(seq, frames, G);
-    Var<float> v(c.vox.reshape(std::vector<index_t>{1, clip_len, 1, G, G, G}));
-    auto out = m.detector.forward(v, recon != nullptr);
+    Var<float> v(c.vox.reshape(std::vector<index_t>{1, T, 1, G, G, G}));
+    auto out = m.detector.forward(v, recon != nullptr && tile);
     const Tensor<float>& k4 = out.keypoints.value();  // (1, T, K, 4)
-    for (int i = 0; i < clip_len; ++i) {
+    for (int i = 0; i < T; ++i) {
       const int f = frames[std::size_t(i)];
       if (i > 0 && frames[std::size_t(i)] == frames[std::size_t(i - 1)]) continue;  // padding
+      ++count[std::size_t(f)];
       for (int k = 0; k < K; ++k) {
         const float* src = k4.data() + (index_t(i) * K + k) * 4;
         Eigen::Vector3d q(linspace_to_normalized(src[0], G), linspace_to_normalized(src[1], G),
                           linspace_to_normalized(src[2], G));
         Eigen::Vector3d p = c.norm.from_normalized(q);
-        float* dst = kp.data() + (index_t(f) * K + k) * 4;
-        for (int d = 0; d < 3; ++d) dst[d] = float(p[d]);
-        dst[3] = src[3];
+        double* dst = sum.data() + (index_t(f) * K + k) * 4;
+        for (int d = 0; d < 3; ++d) dst[d] += p[d];
+        dst[3] += src[3];
       }
-      if (recon) {
+      if (recon && tile) {
         const index_t G3 = index_t(G) * G * G;
         std::copy(out.recon.value().data() + i * G3, out.recon.value().data() + (i + 1) * G3, recon->data() + f * G3);
       }
     }
-    if (clips) clips->push_back(std::move(c));
+    if (clips && tile) clips->push_back(std::move(c));
   }
+  Tensor<float> kp({L, K, 4});
+  for (index_t f = 0; f < L; ++f)
+    for (index_t j = 0; j < index_t(K) * 4; ++j)
+      kp.data()[f * K * 4 + j] = float(sum.data()[f * K * 4 + j] / count[std::size_t(f)]);
   return kp;
 }
 
