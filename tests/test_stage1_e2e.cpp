@@ -72,7 +72,8 @@ TEST_CASE("stage 1 end to end: the fast detector learns keypoints that follow a 
   // 1, 2 gave 0.971, 0.900; equal-sized links were worse (0.875, 0.875). This test is K = 3, 600 steps, seed 1:
   // 0.958 in 92 s alone on one thread (the same as the standalone build; at two threads 0.967 in 78 s), 118 s in
   // the CI's ctest run beside the other tests. Those SC-scores used disjoint 10-frame windows; detect_keypoints's
-  // default since a5d1c34 averages overlapping ones, with which this test gives 0.950 (122 s on one thread).
+  // default since a5d1c34 averages overlapping ones, with which this test gives 0.950 (108-122 s on one thread,
+  // two runs on a quiet machine).
   o.steps = 600;
   o.checkpoint_every = o.steps;
   o.quiet = true;
