@@ -150,6 +150,13 @@ TEST_CASE("conv3d fast float kernels match the reference") {
       {1, 3, 7, 4, 4, 18, 3, 1, 0, true},    // no padding, even Wo = 16: x read in place
       {1, 3, 8, 4, 4, 19, 3, 1, 0, true},    // no padding, odd Wo = 17: one position per vector
       {1, 1, 6, 3, 3, 3, 3, 1, 1, false},    // Ci = 1, Wo = 3 (one pair and a half)
+      // k3 s1 p1 with 16+ channels: Winograd F(2x2x2, 3x3x3) for the forward and the input gradient
+      {1, 16, 16, 5, 3, 7, 3, 1, 1, true},   // odd D, H, W: partial tiles on every axis
+      {2, 17, 19, 4, 5, 35, 3, 1, 1, false}, // 18 tiles per row: a full segment and a 2-tile one; Co % 4 = 3
+      {1, 16, 20, 3, 4, 64, 3, 1, 1, true},  // 32 tiles per row: two full segments
+      {2, 24, 16, 3, 2, 16, 3, 1, 1, true},  // 8 tiles per row (the 16^3 layers): 12 rows per block
+      {1, 16, 16, 1, 1, 1, 3, 1, 1, true},   // a single voxel
+      {1, 20, 16, 2, 3, 18, 3, 1, 1, true},  // 9 tiles per row: a block of 10 segments, 6 vectors
   };
   for (const Case& c : cases) fast_vs_reference(c, false);
 }
@@ -163,6 +170,7 @@ TEST_CASE("conv_transpose3d fast float kernels match the reference") {
       {1, 4, 3, 3, 4, 8, 3, 2, 1, true, 0},    // k3 s2 p1
       {1, 3, 2, 4, 3, 6, 4, 2, 1, true},       // k4 s2 p1 (PERF.md's upsample shape)
       {1, 3, 4, 5, 4, 7, 3, 1, 1, true},       // stride 1
+      {1, 16, 17, 5, 4, 19, 3, 1, 1, true},    // stride 1 with 16+ channels: Winograd both ways
       {2, 1, 1, 2, 2, 2, 2, 2, 0, true},       // 1 channel in and out
       {2, 32, 17, 8, 8, 8, 2, 2, 0, true},     // channels-last k2 s2 path, big enough to run in parallel
       {1, 2, 3, 3, 3, 4, 3, 3, 0, true, 2},    // stride 3: reference fallback
@@ -189,6 +197,50 @@ TEST_CASE("conv3d and conv_transpose3d give the same results on one and two thre
     }
   }
   set_num_threads(prev);
+}
+
+TEST_CASE("Winograd F(2x2x2, 3x3x3) agrees with the direct kernels, both ways, written and accumulated") {
+  // The kernels called directly: the op-level cases above cannot tell which path ran. The shapes have tails
+  // on every axis (odd sizes, a 2-tile segment, Co % 4 = 3, Ci not a multiple of the lanes).
+  struct S { index_t N, Ci, Co, D, H, W; };
+  for (const S& c : {S{2, 17, 19, 5, 3, 35}, S{1, 32, 16, 4, 4, 16}, S{1, 16, 24, 3, 5, 9}}) {
+    INFO("N" << c.N << " Ci" << c.Ci << " Co" << c.Co << " " << c.D << "x" << c.H << "x" << c.W);
+    Conv3dShape g;
+    g.N = c.N, g.Ci = c.Ci, g.Co = c.Co, g.D = g.Do = c.D, g.H = g.Ho = c.H, g.W = g.Wo = c.W;
+    g.k = 3, g.s = 1, g.p = 1;
+    REQUIRE(cpu::conv_detail::winograd_applies(g));
+    Rng rng(31);
+    const auto x = Tensor<float>::uniform({g.N, g.Ci, g.D, g.H, g.W}, rng, -1, 1);
+    const auto w = Tensor<float>::uniform({g.Co, g.Ci, 3, 3, 3}, rng, -1, 1);
+    const auto b = Tensor<float>::uniform({g.Co}, rng, -1, 1);
+    const auto dy = Tensor<float>::uniform({g.N, g.Co, g.D, g.H, g.W}, rng, -1, 1);
+    for (bool accumulate : {false, true}) {
+      INFO("accumulate " << accumulate);
+      // Both kernels add the bias only when writing (not when accumulating).
+      const float* bias = accumulate ? nullptr : b.data();
+      Tensor<float> y0 = Tensor<float>::full(dy.shape(), 0.25f), y1 = y0.clone();
+      cpu::conv_detail::correlate(y0.data(), x.data(), w.data(), bias, g, accumulate);
+      cpu::conv_detail::winograd_forward(y1.data(), x.data(), w.data(), bias, g, accumulate);
+      CHECK(rel_max_diff(y1, y0) <= tol::kFastVsRefFloat);
+      Tensor<float> dx0 = Tensor<float>::full(x.shape(), 0.25f), dx1 = dx0.clone();
+      cpu::conv_detail::transposed(dx0.data(), dy.data(), w.data(), nullptr, g, accumulate);
+      cpu::conv_detail::winograd_transposed(dx1.data(), dy.data(), w.data(), nullptr, g, accumulate);
+      CHECK(rel_max_diff(dx1, dx0) <= tol::kFastVsRefFloat);
+    }
+  }
+  // Where it is not used: other kernels, strides, paddings, and few channels.
+  Conv3dShape g;
+  g.N = 1, g.Ci = g.Co = 32, g.D = g.H = g.W = g.Do = g.Ho = g.Wo = 8, g.k = 3, g.s = 1, g.p = 1;
+  CHECK(cpu::conv_detail::winograd_applies(g));
+  Conv3dShape f = g;
+  f.Ci = 8;
+  CHECK_FALSE(cpu::conv_detail::winograd_applies(f));
+  f = g, f.k = 5, f.p = 2;
+  CHECK_FALSE(cpu::conv_detail::winograd_applies(f));
+  f = g, f.s = 2, f.Do = f.Ho = f.Wo = 4;
+  CHECK_FALSE(cpu::conv_detail::winograd_applies(f));
+  f = g, f.p = 0, f.Do = f.Ho = f.Wo = 6;
+  CHECK_FALSE(cpu::conv_detail::winograd_applies(f));
 }
 
 TEST_CASE("conv3d backward computes only the gradients that are needed") {

@@ -1105,10 +1105,28 @@ inline Conv3dShape adjoint_conv(const Conv3dShape& t) {
 }
 
 }  // namespace conv_detail
+}  // namespace marionette::cpu
+
+#include "conv3d_winograd.hpp"  // uses conv_detail's Padded, pad_split and put
+
+namespace marionette::cpu {
+
+// Whether the 3^3 stride-1 convs with 16+ channels use Winograd (conv3d_winograd.hpp) or the direct
+// `correlate` / `transposed` kernels; on by default. The switch exists for benchmarks and tests that compare
+// the two; it is not thread-safe against running convs.
+inline bool& winograd_enabled() {
+  static bool on = true;
+  return on;
+}
+
+namespace conv_detail {
+inline bool use_winograd(const Conv3dShape& g) { return winograd_enabled() && winograd_applies(g); }
+}  // namespace conv_detail
 
 // ---- the four entry points (same contracts as the reference kernels) ------------------------------------
 // y (N,Co,Do,Ho,Wo) = conv3d(x (N,Ci,D,H,W), w (Co,Ci,k,k,k)) + b (Co, may be null); y is overwritten.
 inline void conv3d_forward(float* y, const float* x, const float* w, const float* b, const Conv3dShape& g) {
+  if (conv_detail::use_winograd(g)) return conv_detail::winograd_forward(y, x, w, b, g, false);
   conv_detail::correlate(y, x, w, b, g, false);
 }
 
@@ -1120,7 +1138,8 @@ inline void conv3d_backward(float* dx, float* dw, float* db, const float* dy, co
     if (dx && !accumulate_dx) std::fill(dx, dx + g.N * g.Ci * g.D * g.H * g.W, 0.f);
     conv3d_backward_ref<float>(dx, dw, nullptr, dy, x, w, g);
   } else {
-    if (dx) conv_detail::transposed(dx, dy, w, nullptr, g, accumulate_dx);
+    if (dx && conv_detail::use_winograd(g)) conv_detail::winograd_transposed(dx, dy, w, nullptr, g, accumulate_dx);
+    else if (dx) conv_detail::transposed(dx, dy, w, nullptr, g, accumulate_dx);
     if (dw) conv_detail::weight_grad(dw, dy, x, g);
   }
   if (db) conv_detail::bias_grad(db, dy, g.N, g.Co, g.Do * g.Ho * g.Wo);
@@ -1130,7 +1149,9 @@ inline void conv3d_backward(float* dx, float* dw, float* db, const float* dy, co
 inline void conv_transpose3d_forward(float* y, const float* x, const float* w, const float* b,
                                      const Conv3dShape& g) {
   if (g.s > 2) return conv_transpose3d_forward_ref<float>(y, x, w, b, g);
-  conv_detail::transposed(y, x, w, b, conv_detail::adjoint_conv(g), false);
+  const Conv3dShape c = conv_detail::adjoint_conv(g);
+  if (conv_detail::use_winograd(c)) return conv_detail::winograd_transposed(y, x, w, b, c, false);
+  conv_detail::transposed(y, x, w, b, c, false);
 }
 
 // dx (N,Ci,D,H,W) +=, dw (Ci,Co,k,k,k) +=, db (Co) += from dy (N,Co,Do,Ho,Wo) and the saved x, w.
@@ -1138,7 +1159,8 @@ inline void conv_transpose3d_forward(float* y, const float* x, const float* w, c
 inline void conv_transpose3d_backward(float* dx, float* dw, float* db, const float* dy, const float* x,
                                       const float* w, const Conv3dShape& g, bool accumulate_dx = true) {
   const Conv3dShape c = conv_detail::adjoint_conv(g);
-  if (dx) conv_detail::correlate(dx, dy, w, nullptr, c, accumulate_dx);
+  if (dx && conv_detail::use_winograd(c)) conv_detail::winograd_forward(dx, dy, w, nullptr, c, accumulate_dx);
+  else if (dx) conv_detail::correlate(dx, dy, w, nullptr, c, accumulate_dx);
   if (dw) {
     if (g.s > 2) conv_transpose3d_backward_ref<float>(nullptr, dw, nullptr, dy, x, w, g);
     else conv_detail::weight_grad(dw, x, dy, c);
