@@ -157,6 +157,8 @@ TEST_CASE("conv3d fast float kernels match the reference") {
       {2, 24, 16, 3, 2, 16, 3, 1, 1, true},  // 8 tiles per row (the 16^3 layers): 12 rows per block
       {1, 16, 16, 1, 1, 1, 3, 1, 1, true},   // a single voxel
       {1, 20, 16, 2, 3, 18, 3, 1, 1, true},  // 9 tiles per row: a block of 10 segments, 6 vectors
+      {1, 32, 33, 2, 3, 64, 3, 1, 1, true},  // 32+ channels and 64-wide rows: the Winograd weight gradient too
+      {1, 16, 16, 3, 2, 31, 3, 1, 1, true},  // odd W with a full 16-tile segment (a 15-lane store)
   };
   for (const Case& c : cases) fast_vs_reference(c, false);
 }
@@ -171,6 +173,7 @@ TEST_CASE("conv_transpose3d fast float kernels match the reference") {
       {1, 3, 2, 4, 3, 6, 4, 2, 1, true},       // k4 s2 p1 (PERF.md's upsample shape)
       {1, 3, 4, 5, 4, 7, 3, 1, 1, true},       // stride 1
       {1, 16, 17, 5, 4, 19, 3, 1, 1, true},    // stride 1 with 16+ channels: Winograd both ways
+      {2, 33, 34, 3, 2, 37, 3, 1, 1, true},    // and with 32+ channels, W >= 32: the Winograd weight gradient
       {2, 1, 1, 2, 2, 2, 2, 2, 0, true},       // 1 channel in and out
       {2, 32, 17, 8, 8, 8, 2, 2, 0, true},     // channels-last k2 s2 path, big enough to run in parallel
       {1, 2, 3, 3, 3, 4, 3, 3, 0, true, 2},    // stride 3: reference fallback
@@ -187,7 +190,8 @@ TEST_CASE("conv3d and conv_transpose3d give the same results on one and two thre
       std::vector<Tensor<float>> res[2];
       for (int t = 0; t < 2; ++t) {
         set_num_threads(t + 1);
-        Var<float> x = rand_fvar({2, 16, 8, 8, 32}, 21), w = rand_fvar({16, 16, 3, 3, 3}, 22), b = rand_fvar({16}, 23);
+        // 32 channels, W = 32: at stride 1 every Winograd kernel (weight gradient included) runs.
+        Var<float> x = rand_fvar({2, 32, 6, 8, 32}, 21), w = rand_fvar({32, 32, 3, 3, 3}, 22), b = rand_fvar({32}, 23);
         Var<float> y = transposed ? conv_transpose3d(x, w, b, {s, 1, s - 1}) : conv3d(x, w, b, {s, 1});
         Rng rng(5);
         y.backward(Tensor<float>::uniform(y.shape(), rng, -1, 1));
@@ -199,11 +203,13 @@ TEST_CASE("conv3d and conv_transpose3d give the same results on one and two thre
   set_num_threads(prev);
 }
 
-TEST_CASE("Winograd F(2x2x2, 3x3x3) agrees with the direct kernels, both ways, written and accumulated") {
+TEST_CASE("Winograd F(2x2x2, 3x3x3) agrees with the direct kernels: forward, input and weight gradients") {
   // The kernels called directly: the op-level cases above cannot tell which path ran. The shapes have tails
   // on every axis (odd sizes, a 2-tile segment, Co % 4 = 3, Ci not a multiple of the lanes).
   struct S { index_t N, Ci, Co, D, H, W; };
-  for (const S& c : {S{2, 17, 19, 5, 3, 35}, S{1, 32, 16, 4, 4, 16}, S{1, 16, 24, 3, 5, 9}}) {
+  // 2x8x14x7: 4-tile rows, several full blocks of 24 segments (kR * kLanes / 4 on AVX-512).
+  for (const S& c : {S{2, 17, 19, 5, 3, 35}, S{1, 32, 16, 4, 4, 16}, S{1, 16, 24, 3, 5, 9},
+                     S{2, 16, 16, 8, 14, 7}, S{1, 100, 20, 2, 2, 31}}) {  // Ci > kR * kLanes: two R blocks
     INFO("N" << c.N << " Ci" << c.Ci << " Co" << c.Co << " " << c.D << "x" << c.H << "x" << c.W);
     Conv3dShape g;
     g.N = c.N, g.Ci = c.Ci, g.Co = c.Co, g.D = g.Do = c.D, g.H = g.Ho = c.H, g.W = g.Wo = c.W;
@@ -227,6 +233,11 @@ TEST_CASE("Winograd F(2x2x2, 3x3x3) agrees with the direct kernels, both ways, w
       cpu::conv_detail::winograd_transposed(dx1.data(), dy.data(), w.data(), nullptr, g, accumulate);
       CHECK(rel_max_diff(dx1, dx0) <= tol::kFastVsRefFloat);
     }
+    // The weight gradient (it always accumulates), against the direct one.
+    Tensor<float> dw0 = Tensor<float>::full(w.shape(), 0.25f), dw1 = dw0.clone();
+    cpu::conv_detail::weight_grad(dw0.data(), dy.data(), x.data(), g);
+    cpu::conv_detail::winograd_weight_grad(dw1.data(), dy.data(), x.data(), g);
+    CHECK(rel_max_diff(dw1, dw0) <= tol::kFastVsRefFloat);
   }
   // Where it is not used: other kernels, strides, paddings, and few channels.
   Conv3dShape g;
@@ -241,6 +252,12 @@ TEST_CASE("Winograd F(2x2x2, 3x3x3) agrees with the direct kernels, both ways, w
   CHECK_FALSE(cpu::conv_detail::winograd_applies(f));
   f = g, f.p = 0, f.Do = f.Ho = f.Wo = 6;
   CHECK_FALSE(cpu::conv_detail::winograd_applies(f));
+  // The weight gradient: 32+ channels both ways and 32+ columns.
+  CHECK_FALSE(cpu::conv_detail::winograd_wgrad_applies(g));
+  f = g, f.W = f.Wo = 32;
+  CHECK(cpu::conv_detail::winograd_wgrad_applies(f));
+  f.Ci = 16;
+  CHECK_FALSE(cpu::conv_detail::winograd_wgrad_applies(f));
 }
 
 TEST_CASE("conv3d backward computes only the gradients that are needed") {

@@ -1,7 +1,9 @@
 // marionette/kernels/cpu/conv3d.hpp: fast float conv3d / conv_transpose3d, forward and backward.
 //
-// Three direct, register-blocked primitives, written against the SIMD vocabulary, do all the work
-// (g is a conv3d geometry: x (N,Ci,D,H,W) -> y (N,Co,Do,Ho,Wo), w (Co,Ci,k,k,k)):
+// Three direct, register-blocked primitives, written against the SIMD vocabulary, do the work
+// (g is a conv3d geometry: x (N,Ci,D,H,W) -> y (N,Co,Do,Ho,Wo), w (Co,Ci,k,k,k)), except for the 3^3
+// stride-1 pad-1 convs with 16+ channels, which use Winograd F(2x2x2, 3x3x3) (conv3d_winograd.hpp) for
+// the forward, the input gradient and (on the shapes where it measured faster) the weight gradient:
 //
 //   correlate   y = conv(x, w) (+ b, or += into y). The lanes of a vector are kLanes consecutive output
 //               positions along W, so y is written in place in NCDHW. The input is first copied into a
@@ -28,7 +30,8 @@
 //               vector (lanes 2c + j), so that no vector is half padding.
 //
 // conv3d backward-data and conv_transpose3d forward use `transposed`; conv_transpose3d backward-data uses
-// `correlate`; both ops' weight gradients use `weight_grad` with the roles of x and dy swapped.
+// `correlate`; both ops' weight gradients use `weight_grad` with the roles of x and dy swapped (the
+// Winograd kernels take the same three roles: the entry points at the end pick one or the other).
 // Scratch (padded copies, transposes, partials) are Tensor<float>s, so the caching allocator reuses them
 // across steps. `transposed` and `weight_grad` handle strides 1 and 2; larger strides use the reference.
 #pragma once
@@ -1107,12 +1110,13 @@ inline Conv3dShape adjoint_conv(const Conv3dShape& t) {
 }  // namespace conv_detail
 }  // namespace marionette::cpu
 
-#include "conv3d_winograd.hpp"  // uses conv_detail's Padded, pad_split and put
+#include "conv3d_winograd.hpp"  // uses the conv_detail helpers above
 
 namespace marionette::cpu {
 
 // Whether the 3^3 stride-1 convs with 16+ channels use Winograd (conv3d_winograd.hpp) or the direct
-// `correlate` / `transposed` kernels; on by default. The switch exists for benchmarks and tests that compare
+// `correlate` / `transposed` / `weight_grad` kernels (the weight gradient only on the shapes of
+// winograd_wgrad_applies); on by default. The switch exists for benchmarks and tests that compare
 // the two; it is not thread-safe against running convs.
 inline bool& winograd_enabled() {
   static bool on = true;
@@ -1121,6 +1125,7 @@ inline bool& winograd_enabled() {
 
 namespace conv_detail {
 inline bool use_winograd(const Conv3dShape& g) { return winograd_enabled() && winograd_applies(g); }
+inline bool use_winograd_wgrad(const Conv3dShape& g) { return winograd_enabled() && winograd_wgrad_applies(g); }
 }  // namespace conv_detail
 
 // ---- the four entry points (same contracts as the reference kernels) ------------------------------------
@@ -1140,7 +1145,8 @@ inline void conv3d_backward(float* dx, float* dw, float* db, const float* dy, co
   } else {
     if (dx && conv_detail::use_winograd(g)) conv_detail::winograd_transposed(dx, dy, w, nullptr, g, accumulate_dx);
     else if (dx) conv_detail::transposed(dx, dy, w, nullptr, g, accumulate_dx);
-    if (dw) conv_detail::weight_grad(dw, dy, x, g);
+    if (dw && conv_detail::use_winograd_wgrad(g)) conv_detail::winograd_weight_grad(dw, dy, x, g);
+    else if (dw) conv_detail::weight_grad(dw, dy, x, g);
   }
   if (db) conv_detail::bias_grad(db, dy, g.N, g.Co, g.Do * g.Ho * g.Wo);
 }
@@ -1163,6 +1169,7 @@ inline void conv_transpose3d_backward(float* dx, float* dw, float* db, const flo
   else if (dx) conv_detail::correlate(dx, dy, w, nullptr, c, accumulate_dx);
   if (dw) {
     if (g.s > 2) conv_transpose3d_backward_ref<float>(nullptr, dw, nullptr, dy, x, w, g);
+    else if (conv_detail::use_winograd_wgrad(c)) conv_detail::winograd_weight_grad(dw, x, dy, c);
     else conv_detail::weight_grad(dw, x, dy, c);
   }
   if (db) conv_detail::bias_grad(db, dy, g.N, g.Co, g.Do * g.Ho * g.Wo);

@@ -1,8 +1,8 @@
 // marionette/kernels/cpu/conv3d_winograd.hpp: the 3^3 stride-1 pad-1 convolutions by Winograd's minimal
 // filtering F(2x2x2, 3x3x3) (Lavin & Gray, "Fast Algorithms for Convolutional Neural Networks", 2016).
 //
-// Included by kernels/cpu/conv3d.hpp after its conv_detail helpers (Padded, pad_split, put, grain_for),
-// which it uses; not meant to be included on its own.
+// Included by kernels/cpu/conv3d.hpp after its conv_detail helpers, which it uses (Padded, pad_split, put,
+// transpose_block, ceil_div, grain_for, kCB, kR); not meant to be included on its own.
 //
 // In one dimension, two outputs of a 3-tap correlation y_j = sum_t g_t d_{j+t} are, with 4 inputs d,
 //   y = A^T [ (G g) .* (B^T d) ],
@@ -28,9 +28,10 @@
 // and transforms M back into the output rows. Every output is written by exactly one block, summed in the
 // same order whatever the thread count.
 //
-// Accuracy: the transforms add up to 8 (input) and 8 (output) terms of either sign and the weights are
-// scaled by 1/2 per axis, so the float rounding error is a small multiple of the direct sum's
-// (tests/test_conv3d.cpp checks it against the reference kernel at the fast kernels' tolerance).
+// Accuracy: a transformed input sums 8 inputs (B^T has 2 non-zeros per row), a transformed weight or an
+// output up to 27 terms (G and A^T have 3), all with coefficients +-1 or +-1/2 per axis, so the float
+// rounding error is a small multiple of the direct sum's (1e-6..3e-6 relative on the model's shapes;
+// tests/test_conv3d.cpp checks it against the reference kernel at the fast kernels' tolerance).
 #pragma once
 #include <algorithm>
 
@@ -46,6 +47,14 @@ constexpr index_t kWinogradMinChannels = 16;
 inline bool winograd_applies(const Conv3dShape& g) {
   return g.k == 3 && g.s == 1 && g.p == 1 && g.Do == g.D && g.Ho == g.H && g.Wo == g.W &&
          g.Ci >= kWinogradMinChannels && g.Co >= kWinogradMinChannels;
+}
+
+// The weight gradient (winograd_weight_grad) pays on fewer shapes: it transforms both x and dy and transposes
+// V, so it needs 32+ channels each way and rows of at least 16 tiles (measured on 2 threads against the direct
+// weight_grad: 1.08x at 32->32 64^3, 1.3-1.5x at 64..128 channels at 32^3 and 64^3; 0.9-1.1x at 16^3, where a
+// row of 8 tiles fills half of every transform vector; 0.5x at 16->16).
+inline bool winograd_wgrad_applies(const Conv3dShape& g) {
+  return winograd_applies(g) && g.Ci >= 32 && g.Co >= 32 && g.W >= 32;
 }
 
 // G on three vectors: (g0, (g0 + g1 + g2) / 2, (g0 - g1 + g2) / 2, g2).
@@ -238,7 +247,8 @@ inline void winograd_correlate(float* y, const float* x, const Tensor<float>& U,
     Tensor<float> V(Shape{64 * vxi + kLanes}), M(Shape{64 * mxi + kLanes});
     float* vd = V.data();
     float* md = M.data();
-    std::fill(vd, vd + V.numel(), 0.f);
+    std::fill(vd, vd + V.numel(), 0.f);  // the lanes of no tile stay finite (and not denormal)
+    std::fill(md, md + M.numel(), 0.f);
     for (index_t blk = bb; blk < be; ++blk) {
       const index_t s0 = blk * spb, s1 = std::min(nseg, s0 + spb);
       // Input transform: every channel of every segment of the block.
@@ -268,6 +278,198 @@ inline void winograd_correlate(float* y, const float* x, const Tensor<float>& U,
           output_tiles(y + (((n * Co + co) * D + 2 * td) * H + 2 * th) * W + 2 * tw0, H, W,
                        md + co * stride + (si - s0) * L, mxi, nd, nh, nw, bias ? bias[co] : 0.f,
                        accumulate);
+      }
+    }
+  });
+}
+
+// ---- the weight gradient -------------------------------------------------------------------------------
+// y = A^T M per tile and M = U V per xi are linear, so with Z = (A (x) A (x) A) dy per tile (the adjoint of the
+// output transform: a 2-vector (y0, y1) becomes (y0, y0 + y1, y0 - y1, -y1)),
+//   dU[xi][co][ci] = sum_tiles Z[xi][co][tile] V[xi][ci][tile],   dw = (G^T (x) G^T (x) G^T) dU,
+// 64 products whose reduction runs over the tiles. Per block, V is transposed to VT[xi][tile][ci] (channels
+// in the lanes) and a kCB x R register tile sums kCB output channels x R vectors of input channels over the
+// block's tiles into the thread's partial dU; the partials are added in chunk order at the end (deterministic
+// for a fixed thread count) and transformed back into dw.
+
+// (y0, y1) -> (y0, y0 + y1, y0 - y1, -y1): A = (A^T)^T on two vectors.
+inline void a2(VecF y0, VecF y1, VecF (&z)[4]) {
+  z[0] = y0, z[1] = add(y0, y1), z[2] = sub(y0, y1), z[3] = sub(zero(), y1);
+}
+
+// One segment's Z tiles of one channel: dy points at the zero-padded, W-phase-split dy (no front padding) at
+// row (2td, 2th), phase 0, column tw0; n lanes are real (the others read as zero). Writes Z[xi * zstride].
+inline void output_tiles_adjoint(float* Z, index_t zstride, const float* dy, const Padded& Q, int n) {
+  VecF y[2][2][2];  // [od][oh][ow]
+  for (int od = 0; od < 2; ++od)
+    for (int oh = 0; oh < 2; ++oh) {
+      const float* r = dy + od * Q.plane() + oh * Q.row();
+      y[od][oh][0] = n == kLanes ? loadu(r) : load_partial(r, n);
+      y[od][oh][1] = n == kLanes ? loadu(r + Q.Wq) : load_partial(r + Q.Wq, n);
+    }
+  VecF q[2][2][4];  // [oh][ow][d-freq]
+  for (int oh = 0; oh < 2; ++oh)
+    for (int ow = 0; ow < 2; ++ow) a2(y[0][oh][ow], y[1][oh][ow], q[oh][ow]);
+  for (int a = 0; a < 4; ++a) {
+    VecF r[2][4];  // [ow][h-freq]
+    for (int ow = 0; ow < 2; ++ow) a2(q[0][ow][a], q[1][ow][a], r[ow]);
+    for (int b = 0; b < 4; ++b) {
+      VecF z[4];
+      a2(r[0][b], r[1][b], z);
+      for (int c = 0; c < 4; ++c) {
+        float* d = Z + ((a * 4 + b) * 4 + c) * zstride;
+        if (n == kLanes) storeu(d, z[c]);
+        else store_partial(d, z[c], n);  // not into the next segment's tiles (or the next row)
+      }
+    }
+  }
+}
+
+// dU[b rows][0 .. R vectors) += sum_t Z[b rows][t] VT[t][0 .. R vectors) over nt tiles: kCB output channels
+// (rows zstride / dstride apart) x R vectors of input channels (tiles tstride apart in VT).
+template <int R>
+void wgrad_product(float* dU, index_t dstride, const float* Z, index_t zstride, const float* VT, index_t tstride,
+                   index_t nt) {
+  VecF acc[kCB][R];
+  for (int b = 0; b < kCB; ++b)
+    for (int r = 0; r < R; ++r) acc[b][r] = zero();
+  for (index_t t = 0; t < nt; ++t) {
+    const float* v = VT + t * tstride;
+    VecF x[R];
+    for (int r = 0; r < R; ++r) x[r] = loadu(v + r * kLanes);
+    for (int b = 0; b < kCB; ++b) {
+      const VecF zb = set1(Z[b * zstride + t]);
+      for (int r = 0; r < R; ++r) acc[b][r] = fma(zb, x[r], acc[b][r]);
+    }
+  }
+  for (int b = 0; b < kCB; ++b)
+    for (int r = 0; r < R; ++r) {
+      float* d = dU + b * dstride + r * kLanes;
+      storeu(d, add(loadu(d), acc[b][r]));
+    }
+}
+
+template <int R = kR>
+void wgrad_product_n(int n, float* dU, index_t dstride, const float* Z, index_t zstride, const float* VT,
+                     index_t tstride, index_t nt) {
+  if constexpr (R > 1) {
+    if (n < R) return wgrad_product_n<R - 1>(n, dU, dstride, Z, zstride, VT, tstride, nt);
+  }
+  wgrad_product<R>(dU, dstride, Z, zstride, VT, tstride, nt);
+}
+
+// G^T on four vectors: (u0 + (u1 + u2) / 2, (u1 - u2) / 2, (u1 + u2) / 2 + u3).
+inline void gt4(VecF u0, VecF u1, VecF u2, VecF u3, VecF (&g)[3]) {
+  const VecF h = set1(0.5f), e = mul(add(u1, u2), h);
+  g[0] = add(u0, e), g[1] = mul(sub(u1, u2), h), g[2] = add(e, u3);
+}
+
+// dw (Co, Ci, 3,3,3) += the weight gradient of the 3^3 s1 p1 conv3d g from dy (N, Co, D, H, W) and x.
+inline void winograd_weight_grad(float* dw, const float* dy, const float* x, const Conv3dShape& g) {
+  const index_t N = g.N, Ci = g.Ci, Co = g.Co, D = g.D, H = g.H, W = g.W;
+  const index_t TD = ceil_div(D, 2), TH = ceil_div(H, 2), TW = ceil_div(W, 2);
+  Padded P;  // x as in winograd_correlate
+  P.s = 2, P.Dp = 2 * TD + 2, P.Hp = 2 * TH + 2, P.Wq = TW + 1;
+  Padded Q;  // dy over whole tiles: zeros past its end
+  Q.s = 2, Q.Dp = 2 * TD, Q.Hp = 2 * TH, Q.Wq = TW;
+  const Tensor<float> xp = pad_split(x, N * Ci, D, H, W, 1, 1, 1, P), yp = pad_split(dy, N * Co, D, H, W, 0, 0, 0, Q);
+  const float* xpd = xp.data();
+  const float* ypd = yp.data();
+
+  const index_t L = std::min<index_t>(TW, kLanes), nseg_row = ceil_div(TW, index_t(kLanes));
+  const index_t spb = std::max<index_t>(1, index_t(kR * kLanes) / L);
+  const index_t nseg = N * TD * TH * nseg_row, nblocks = ceil_div(nseg, spb);
+  const index_t nvec = ceil_div(spb * L, index_t(kLanes)), stride = nvec * kLanes;
+  const index_t nb = ceil_div(Co, kCB), Co4 = nb * kCB, ncv = ceil_div(Ci, index_t(kLanes)), Cip = ncv * kLanes;
+  // xi strides of V (Ci rows of tiles), VT (tiles of Cip channels), Z (Co4 rows of tiles) and dU (Co4 x Cip),
+  // each a cache line more than its matrix (see winograd_correlate).
+  const index_t vxi = Ci * stride + 16, txi = stride * Cip + 16, zxi = Co4 * stride + 16, uxi = Co4 * Cip + 16;
+  const index_t grain = grain_for(64 * Co4 * ncv * stride / kCB);
+  const int nchunks = parallel_chunks(nblocks, grain);
+  Tensor<float> part(Shape{nchunks * 64 * uxi});
+
+  parallel_for_chunks(0, nblocks, grain, [&](index_t bb, index_t be, int chunk) {
+    Tensor<float> V(Shape{64 * vxi + kLanes}), VT(Shape{64 * txi}), Z(Shape{64 * zxi + kLanes});
+    float* vd = V.data();
+    float* td_ = VT.data();
+    float* zd = Z.data();
+    std::fill(vd, vd + V.numel(), 0.f);
+    std::fill(zd, zd + Z.numel(), 0.f);  // rows of the missing output channels stay zero
+    float* du = part.data() + chunk * 64 * uxi;
+    std::fill(du, du + 64 * uxi, 0.f);
+    std::vector<char> valid(stride);
+    for (index_t blk = bb; blk < be; ++blk) {
+      const index_t s0 = blk * spb, s1 = std::min(nseg, s0 + spb);
+      const int used = int(ceil_div((s1 - s0) * L, index_t(kLanes)));
+      std::fill(valid.begin(), valid.end(), 0);
+      for (index_t si = s0; si < s1; ++si) {
+        const index_t seg = si % nseg_row, row = si / nseg_row;
+        const index_t n = row / (TD * TH), td = row / TH % TD, th = row % TH, tw0 = seg * kLanes;
+        const int len = int(std::min<index_t>(kLanes, TW - tw0));
+        const index_t off = (si - s0) * L;
+        for (int l = 0; l < len; ++l) valid[off + l] = 1;
+        const float* in = xpd + n * Ci * P.chan() + 2 * td * P.plane() + 2 * th * P.row() + tw0;
+        for (index_t ci = 0; ci < Ci; ++ci) input_tiles(vd + ci * stride + off, vxi, in + ci * P.chan(), P, len);
+        const float* gy = ypd + n * Co * Q.chan() + 2 * td * Q.plane() + 2 * th * Q.row() + tw0;
+        for (index_t co = 0; co < Co; ++co)
+          output_tiles_adjoint(zd + co * stride + off, zxi, gy + co * Q.chan(), Q, len);
+      }
+      // VT[xi][t][ci] = V[xi][ci][t], kLanes x kLanes blocks in registers; zero for the missing channels
+      // and for the tiles that are not real (their lanes of V hold whatever the buffer held).
+      for (index_t xi = 0; xi < 64; ++xi)
+        for (index_t c0 = 0; c0 < Cip; c0 += kLanes)
+          for (int t0 = 0; t0 < used * kLanes; t0 += kLanes) {
+            VecF r[kLanes];
+            for (int q = 0; q < kLanes; ++q)
+              r[q] = c0 + q < Ci ? loadu(vd + xi * vxi + (c0 + q) * stride + t0) : zero();
+            transpose_block(r);
+            float* d = td_ + xi * txi + index_t(t0) * Cip + c0;
+            for (int j = 0; j < kLanes; ++j) storeu(d + j * Cip, valid[t0 + j] ? r[j] : zero());
+          }
+      const index_t nt = index_t(used) * kLanes;
+      for (index_t xi = 0; xi < 64; ++xi)
+        for (index_t b = 0; b < nb; ++b)
+          for (index_t cv = 0; cv < ncv; cv += kR)
+            wgrad_product_n(int(std::min<index_t>(kR, ncv - cv)), du + xi * uxi + b * kCB * Cip + cv * kLanes, Cip,
+                            zd + xi * zxi + b * kCB * stride, stride, td_ + xi * txi + cv * kLanes, Cip, nt);
+    }
+  });
+  float* du = part.data();
+  if (nchunks > 1)
+    parallel_for(0, 64 * uxi, grain_for(nchunks), [&](index_t b, index_t e) {
+      for (int c = 1; c < nchunks; ++c) {
+        const float* src = part.data() + c * 64 * uxi;
+        for (index_t i = b; i < e; ++i) du[i] += src[i];
+      }
+    });
+  // dw += G^T dU, vectorized over input channels.
+  parallel_for(0, Co * ncv, grain_for(64 * 4), [&](index_t b, index_t e) {
+    alignas(64) float tap[27][kLanes];
+    for (index_t i = b; i < e; ++i) {
+      const index_t co = i / ncv, ci0 = i % ncv * kLanes;
+      const float* u = du + co * Cip + ci0;
+      VecF t1[4][4][3], t2[4][3][3];  // along W: [a][b][kw]; then H: [a][kh][kw]
+      for (int a = 0; a < 4; ++a)
+        for (int bq = 0; bq < 4; ++bq) {
+          const float* r = u + ((a * 4 + bq) * 4) * uxi;
+          gt4(loadu(r), loadu(r + uxi), loadu(r + 2 * uxi), loadu(r + 3 * uxi), t1[a][bq]);
+        }
+      for (int a = 0; a < 4; ++a)
+        for (int kw = 0; kw < 3; ++kw) {
+          VecF h[3];
+          gt4(t1[a][0][kw], t1[a][1][kw], t1[a][2][kw], t1[a][3][kw], h);
+          for (int kh = 0; kh < 3; ++kh) t2[a][kh][kw] = h[kh];
+        }
+      for (int kh = 0; kh < 3; ++kh)
+        for (int kw = 0; kw < 3; ++kw) {
+          VecF d3[3];
+          gt4(t2[0][kh][kw], t2[1][kh][kw], t2[2][kh][kw], t2[3][kh][kw], d3);
+          for (int kd = 0; kd < 3; ++kd) storeu(tap[(kd * 3 + kh) * 3 + kw], d3[kd]);
+        }
+      const int n = int(std::min<index_t>(kLanes, Ci - ci0));
+      for (int l = 0; l < n; ++l) {
+        float* d = dw + (co * Ci + ci0 + l) * 27;
+        for (int t = 0; t < 27; ++t) d[t] += tap[t][l];
       }
     }
   });
