@@ -122,9 +122,7 @@ TEST_CASE("detect_keypoints: keypoints come back in the input's coordinates") {
     Tensor<double> out({T, 12, 4});
     for (index_t i = 0; i < T * 12; ++i) {
       const float* q = k4.data() + i * 4;
-      Eigen::Vector3d p = c.norm.from_normalized(Eigen::Vector3d(pipeline::linspace_to_normalized(q[0], G),
-                                                                 pipeline::linspace_to_normalized(q[1], G),
-                                                                 pipeline::linspace_to_normalized(q[2], G)));
+      const Eigen::Vector3d p = pipeline::from_linspace(c.norm, Eigen::Vector3d(q[0], q[1], q[2]), G);
       for (int e = 0; e < 3; ++e) out.data()[i * 4 + e] = p[e];
       out.data()[i * 4 + 3] = q[3];
     }
@@ -234,12 +232,8 @@ TEST_CASE("consistency term: partner windows, the map between two windows' frame
   ClipNormalization na = ClipNormalization::fit(select_frames(s, {0, 1, 2, 3})),
                     nb = ClipNormalization::fit(select_frames(s, {5, 6, 7, 8}));
   const Eigen::Vector3d c(-0.3, 0.1, 0.8), m = pipeline::detail::linspace_between(nb, na, c, G);
-  auto input_of = [&](const ClipNormalization& n, const Eigen::Vector3d& x) {
-    Eigen::Vector3d q;
-    for (int d = 0; d < 3; ++d) q[d] = pipeline::linspace_to_normalized(x[d], G);
-    return Eigen::Vector3d(n.from_normalized(q));
-  };
-  CHECK((input_of(na, m) - input_of(nb, c)).norm() < 1e-9);
+  CHECK((pipeline::from_linspace(na, m, G) - pipeline::from_linspace(nb, c, G)).norm() < 1e-9);
+  CHECK((pipeline::to_linspace(nb, pipeline::from_linspace(nb, c, G), G) - c).norm() < 1e-9);  // a round trip
   CHECK((m - c).norm() > 1e-3);  // the two windows' boxes differ
   // A run with the term reports it (finite, > 0: random keypoints disagree between windows); the identity of a
   // run without it has no "consistency" key, so runs from before the option resume as they did.

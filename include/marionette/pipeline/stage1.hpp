@@ -242,6 +242,16 @@ inline double normalized_to_linspace(double p, int G) {
   return -1.0 + 2.0 * i / (G - 1);
 }
 
+// One point of a clip's linspace frame in the input's coordinates (the way keypoints go back), and back.
+inline Eigen::Vector3d from_linspace(const ClipNormalization& norm, const Eigen::Vector3d& c, int G) {
+  return norm.from_normalized(Eigen::Vector3d(linspace_to_normalized(c[0], G), linspace_to_normalized(c[1], G),
+                                              linspace_to_normalized(c[2], G)));
+}
+inline Eigen::Vector3d to_linspace(const ClipNormalization& norm, const Eigen::Vector3d& p, int G) {
+  const Eigen::Vector3d q = norm.to_normalized(p);
+  return Eigen::Vector3d(normalized_to_linspace(q[0], G), normalized_to_linspace(q[1], G), normalized_to_linspace(q[2], G));
+}
+
 // Points (..., 3) in the input's coordinates -> the network's linspace frame of one clip: the clip's
 // ClipNormalization (spec 1.4), then normalized_to_linspace per coordinate (the inverse of the path
 // detect_keypoints takes keypoints back by).
@@ -305,11 +315,7 @@ inline std::vector<int> shifted_window(const std::vector<int>& frames, int L, in
 // A point of clip b's linspace frame (grid G) in clip a's linspace frame, through the input's coordinates.
 inline Eigen::Vector3d linspace_between(const ClipNormalization& from, const ClipNormalization& to,
                                         const Eigen::Vector3d& c, int G) {
-  Eigen::Vector3d q;
-  for (int d = 0; d < 3; ++d) q[d] = linspace_to_normalized(c[d], G);
-  Eigen::Vector3d r = to.to_normalized(from.from_normalized(q));
-  for (int d = 0; d < 3; ++d) r[d] = normalized_to_linspace(r[d], G);
-  return r;
+  return to_linspace(to, from_linspace(from, c, G), G);
 }
 }  // namespace detail
 
@@ -569,9 +575,7 @@ inline Tensor<float> detect_keypoints(const SkeletonModel<float>& m, const Seque
       ++count[std::size_t(f)];
       for (int k = 0; k < K; ++k) {
         const float* src = k4.data() + (index_t(i) * K + k) * 4;
-        Eigen::Vector3d q(linspace_to_normalized(src[0], G), linspace_to_normalized(src[1], G),
-                          linspace_to_normalized(src[2], G));
-        Eigen::Vector3d p = c.norm.from_normalized(q);
+        const Eigen::Vector3d p = from_linspace(c.norm, Eigen::Vector3d(src[0], src[1], src[2]), G);
         double* dst = sum.data() + (index_t(f) * K + k) * 4;
         for (int d = 0; d < 3; ++d) dst[d] += p[d];
         dst[3] += src[3];
