@@ -157,7 +157,7 @@ TEST_CASE("conv3d fast float kernels match the reference") {
       {2, 24, 16, 3, 2, 16, 3, 1, 1, true},  // 8 tiles per row (the 16^3 layers): 12 rows per block
       {1, 16, 16, 1, 1, 1, 3, 1, 1, true},   // a single voxel
       {1, 20, 16, 2, 3, 18, 3, 1, 1, true},  // 9 tiles per row: a block of 10 segments, 6 vectors
-      {1, 32, 33, 2, 3, 64, 3, 1, 1, true},  // 32+ channels and 64-wide rows: the Winograd weight gradient too
+      {1, 64, 33, 2, 3, 64, 3, 1, 1, true},  // 64 / 33 channels and 64-wide rows: the Winograd weight gradient too
       {1, 16, 16, 3, 2, 31, 3, 1, 1, true},  // odd W with a full 16-tile segment (a 15-lane store)
   };
   for (const Case& c : cases) fast_vs_reference(c, false);
@@ -173,7 +173,7 @@ TEST_CASE("conv_transpose3d fast float kernels match the reference") {
       {1, 3, 2, 4, 3, 6, 4, 2, 1, true},       // k4 s2 p1 (PERF.md's upsample shape)
       {1, 3, 4, 5, 4, 7, 3, 1, 1, true},       // stride 1
       {1, 16, 17, 5, 4, 19, 3, 1, 1, true},    // stride 1 with 16+ channels: Winograd both ways
-      {2, 33, 34, 3, 2, 37, 3, 1, 1, true},    // and with 32+ channels, W >= 32: the Winograd weight gradient
+      {2, 33, 64, 3, 2, 37, 3, 1, 1, true},    // and with 33 / 64 channels, W >= 32: the Winograd weight gradient
       {2, 1, 1, 2, 2, 2, 2, 2, 0, true},       // 1 channel in and out
       {2, 32, 17, 8, 8, 8, 2, 2, 0, true},     // channels-last k2 s2 path, big enough to run in parallel
       {1, 2, 3, 3, 3, 4, 3, 3, 0, true, 2},    // stride 3: reference fallback
@@ -190,8 +190,9 @@ TEST_CASE("conv3d and conv_transpose3d give the same results on one and two thre
       std::vector<Tensor<float>> res[2];
       for (int t = 0; t < 2; ++t) {
         set_num_threads(t + 1);
-        // 32 channels, W = 32: at stride 1 every Winograd kernel (weight gradient included) runs.
-        Var<float> x = rand_fvar({2, 32, 6, 8, 32}, 21), w = rand_fvar({32, 32, 3, 3, 3}, 22), b = rand_fvar({32}, 23);
+        // 64 -> 32 channels, W = 32: at stride 1 every Winograd kernel (weight gradient included) runs.
+        Var<float> x = rand_fvar({2, 64, 6, 8, 32}, 21), b = rand_fvar({32}, 23);
+        Var<float> w = transposed ? rand_fvar({64, 32, 3, 3, 3}, 22) : rand_fvar({32, 64, 3, 3, 3}, 22);
         Var<float> y = transposed ? conv_transpose3d(x, w, b, {s, 1, s - 1}) : conv3d(x, w, b, {s, 1});
         Rng rng(5);
         y.backward(Tensor<float>::uniform(y.shape(), rng, -1, 1));
@@ -252,11 +253,14 @@ TEST_CASE("Winograd F(2x2x2, 3x3x3) agrees with the direct kernels: forward, inp
   CHECK_FALSE(cpu::conv_detail::winograd_applies(f));
   f = g, f.p = 0, f.Do = f.Ho = f.Wo = 6;
   CHECK_FALSE(cpu::conv_detail::winograd_applies(f));
-  // The weight gradient: 32+ channels both ways and 32+ columns.
-  CHECK_FALSE(cpu::conv_detail::winograd_wgrad_applies(g));
-  f = g, f.W = f.Wo = 32;
+  // The weight gradient: 32+ channels both ways, 64+ one way, and 32+ columns.
+  f = g, f.Ci = 64;
+  CHECK_FALSE(cpu::conv_detail::winograd_wgrad_applies(f));
+  f.W = f.Wo = 32;
   CHECK(cpu::conv_detail::winograd_wgrad_applies(f));
-  f.Ci = 16;
+  f.Ci = 32;
+  CHECK_FALSE(cpu::conv_detail::winograd_wgrad_applies(f));
+  f.Ci = 16, f.Co = 64;
   CHECK_FALSE(cpu::conv_detail::winograd_wgrad_applies(f));
 }
 

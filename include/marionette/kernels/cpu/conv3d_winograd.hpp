@@ -50,11 +50,12 @@ inline bool winograd_applies(const Conv3dShape& g) {
 }
 
 // The weight gradient (winograd_weight_grad) pays on fewer shapes: it transforms both x and dy and transposes
-// V, so it needs 32+ channels each way and rows of at least 16 tiles (measured on 2 threads against the direct
-// weight_grad: 1.08x at 32->32 64^3, 1.3-1.5x at 64..128 channels at 32^3 and 64^3; 0.9-1.1x at 16^3, where a
-// row of 8 tiles fills half of every transform vector; 0.5x at 16->16).
+// V, so it needs 32+ channels each way, 64+ one way, and rows of at least 16 tiles (measured on 2 threads
+// against the direct weight_grad: 1.1-1.5x at 64..128 channels at 32^3 and 64^3; 0.84-1.12x at 32->32 64^3
+// over five runs; 0.9-1.1x at 16^3, where a row of 8 tiles fills half of every transform vector; 0.5x at
+// 16->16).
 inline bool winograd_wgrad_applies(const Conv3dShape& g) {
-  return winograd_applies(g) && g.Ci >= 32 && g.Co >= 32 && g.W >= 32;
+  return winograd_applies(g) && std::min(g.Ci, g.Co) >= 32 && std::max(g.Ci, g.Co) >= 64 && g.W >= 32;
 }
 
 // G on three vectors: (g0, (g0 + g1 + g2) / 2, (g0 - g1 + g2) / 2, g2).
@@ -188,34 +189,40 @@ inline void output_tiles(float* out, index_t H, index_t W, const float* M, index
     }
 }
 
-// M[blk rows][0 .. R vectors) = U (kCB x Cc, rows ustride apart) * V (Cc x R vectors, rows vstride apart):
-// one xi, one block of kCB output channels, Cc reduction channels.
+// The register tile of every product here: C[b][0 .. R vectors) (=|+=) sum_k A[b][k] B[k][0 .. R vectors) for
+// kCB rows b (A's rows astride apart, C's cstride apart) and nk reduction steps (B's rows bstride apart). The
+// forward's products are M[xi] = U[xi] V[xi] (k: input channels); the weight gradient's dU[xi] += Z[xi] VT[xi]
+// (k: tiles).
 template <int R>
-void winograd_product(float* M, index_t mstride, const float* U, index_t ustride, const float* V,
-                      index_t vstride, index_t Cc) {
+void product_tile(float* C, index_t cstride, const float* A, index_t astride, const float* B, index_t bstride,
+                  index_t nk, bool accumulate) {
   VecF acc[kCB][R];
   for (int b = 0; b < kCB; ++b)
     for (int r = 0; r < R; ++r) acc[b][r] = zero();
-  for (index_t ci = 0; ci < Cc; ++ci) {
-    const float* v = V + ci * vstride;
+  for (index_t k = 0; k < nk; ++k) {
+    const float* v = B + k * bstride;
     VecF x[R];
     for (int r = 0; r < R; ++r) x[r] = loadu(v + r * kLanes);
     for (int b = 0; b < kCB; ++b) {
-      const VecF wb = set1(U[b * ustride + ci]);
-      for (int r = 0; r < R; ++r) acc[b][r] = fma(wb, x[r], acc[b][r]);
+      const VecF ab = set1(A[b * astride + k]);
+      for (int r = 0; r < R; ++r) acc[b][r] = fma(ab, x[r], acc[b][r]);
     }
   }
   for (int b = 0; b < kCB; ++b)
-    for (int r = 0; r < R; ++r) storeu(M + b * mstride + r * kLanes, acc[b][r]);
+    for (int r = 0; r < R; ++r) {
+      float* c = C + b * cstride + r * kLanes;
+      storeu(c, accumulate ? add(loadu(c), acc[b][r]) : acc[b][r]);
+    }
 }
 
+// product_tile with R = n (1 <= n <= kR) chosen at run time.
 template <int R = kR>
-void winograd_product_n(int n, float* M, index_t mstride, const float* U, index_t ustride, const float* V,
-                        index_t vstride, index_t Cc) {
+void product_tile_n(int n, float* C, index_t cstride, const float* A, index_t astride, const float* B,
+                    index_t bstride, index_t nk, bool accumulate) {
   if constexpr (R > 1) {
-    if (n < R) return winograd_product_n<R - 1>(n, M, mstride, U, ustride, V, vstride, Cc);
+    if (n < R) return product_tile_n<R - 1>(n, C, cstride, A, astride, B, bstride, nk, accumulate);
   }
-  winograd_product<R>(M, mstride, U, ustride, V, vstride, Cc);
+  product_tile<R>(C, cstride, A, astride, B, bstride, nk, accumulate);
 }
 
 // y (=|+=) the 3^3 s1 p1 correlation of x (N, Cr, D, H, W) with the transformed weights U of
@@ -265,8 +272,8 @@ inline void winograd_correlate(float* y, const float* x, const Tensor<float>& U,
       const int used = int(ceil_div((s1 - s0) * L, index_t(kLanes)));
       for (index_t xi = 0; xi < 64; ++xi)
         for (index_t b = 0; b < nb; ++b)
-          winograd_product_n(used, md + xi * mxi + b * kCB * stride, stride, u + xi * uxi + b * kCB * Cr, Cr,
-                             vd + xi * vxi, stride, Cr);
+          product_tile_n(used, md + xi * mxi + b * kCB * stride, stride, u + xi * uxi + b * kCB * Cr, Cr,
+                         vd + xi * vxi, stride, Cr, false);
       // Output transform.
       for (index_t si = s0; si < s1; ++si) {
         const index_t seg = si % nseg_row, row = si / nseg_row;
@@ -288,8 +295,8 @@ inline void winograd_correlate(float* y, const float* x, const Tensor<float>& U,
 // output transform: a 2-vector (y0, y1) becomes (y0, y0 + y1, y0 - y1, -y1)),
 //   dU[xi][co][ci] = sum_tiles Z[xi][co][tile] V[xi][ci][tile],   dw = (G^T (x) G^T (x) G^T) dU,
 // 64 products whose reduction runs over the tiles. Per block, V is transposed to VT[xi][tile][ci] (channels
-// in the lanes) and a kCB x R register tile sums kCB output channels x R vectors of input channels over the
-// block's tiles into the thread's partial dU; the partials are added in chunk order at the end (deterministic
+// in the lanes) and product_tile sums kCB output channels x R vectors of input channels over the block's
+// tiles into the thread's partial dU; the partials are added in chunk order at the end (deterministic
 // for a fixed thread count) and transformed back into dw.
 
 // (y0, y1) -> (y0, y0 + y1, y0 - y1, -y1): A = (A^T)^T on two vectors.
@@ -323,39 +330,6 @@ inline void output_tiles_adjoint(float* Z, index_t zstride, const float* dy, con
       }
     }
   }
-}
-
-// dU[b rows][0 .. R vectors) += sum_t Z[b rows][t] VT[t][0 .. R vectors) over nt tiles: kCB output channels
-// (rows zstride / dstride apart) x R vectors of input channels (tiles tstride apart in VT).
-template <int R>
-void wgrad_product(float* dU, index_t dstride, const float* Z, index_t zstride, const float* VT, index_t tstride,
-                   index_t nt) {
-  VecF acc[kCB][R];
-  for (int b = 0; b < kCB; ++b)
-    for (int r = 0; r < R; ++r) acc[b][r] = zero();
-  for (index_t t = 0; t < nt; ++t) {
-    const float* v = VT + t * tstride;
-    VecF x[R];
-    for (int r = 0; r < R; ++r) x[r] = loadu(v + r * kLanes);
-    for (int b = 0; b < kCB; ++b) {
-      const VecF zb = set1(Z[b * zstride + t]);
-      for (int r = 0; r < R; ++r) acc[b][r] = fma(zb, x[r], acc[b][r]);
-    }
-  }
-  for (int b = 0; b < kCB; ++b)
-    for (int r = 0; r < R; ++r) {
-      float* d = dU + b * dstride + r * kLanes;
-      storeu(d, add(loadu(d), acc[b][r]));
-    }
-}
-
-template <int R = kR>
-void wgrad_product_n(int n, float* dU, index_t dstride, const float* Z, index_t zstride, const float* VT,
-                     index_t tstride, index_t nt) {
-  if constexpr (R > 1) {
-    if (n < R) return wgrad_product_n<R - 1>(n, dU, dstride, Z, zstride, VT, tstride, nt);
-  }
-  wgrad_product<R>(dU, dstride, Z, zstride, VT, tstride, nt);
 }
 
 // G^T on four vectors: (u0 + (u1 + u2) / 2, (u1 - u2) / 2, (u1 + u2) / 2 + u3).
@@ -430,8 +404,8 @@ inline void winograd_weight_grad(float* dw, const float* dy, const float* x, con
       for (index_t xi = 0; xi < 64; ++xi)
         for (index_t b = 0; b < nb; ++b)
           for (index_t cv = 0; cv < ncv; cv += kR)
-            wgrad_product_n(int(std::min<index_t>(kR, ncv - cv)), du + xi * uxi + b * kCB * Cip + cv * kLanes, Cip,
-                            zd + xi * zxi + b * kCB * stride, stride, td_ + xi * txi + cv * kLanes, Cip, nt);
+            product_tile_n(int(std::min<index_t>(kR, ncv - cv)), du + xi * uxi + b * kCB * Cip + cv * kLanes, Cip,
+                           zd + xi * zxi + b * kCB * stride, stride, td_ + xi * txi + cv * kLanes, Cip, nt, true);
     }
   });
   float* du = part.data();
