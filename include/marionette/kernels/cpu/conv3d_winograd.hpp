@@ -254,7 +254,7 @@ inline void winograd_correlate(float* y, const float* x, const Tensor<float>& U,
     Tensor<float> V(Shape{64 * vxi + kLanes}), M(Shape{64 * mxi + kLanes});
     float* vd = V.data();
     float* md = M.data();
-    std::fill(vd, vd + V.numel(), 0.f);  // the lanes of no tile stay finite (and not denormal)
+    std::fill(vd, vd + V.numel(), 0.f);  // lanes that belong to no tile stay finite (and not denormal)
     std::fill(md, md + M.numel(), 0.f);
     for (index_t blk = bb; blk < be; ++blk) {
       const index_t s0 = blk * spb, s1 = std::min(nseg, s0 + spb);
