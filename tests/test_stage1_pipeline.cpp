@@ -55,6 +55,36 @@ TEST_CASE("train_stage1: a resumed run equals the uninterrupted one; checkpoints
   std::filesystem::remove_all(b);
 }
 
+TEST_CASE("train_stage1: Stage1Options::winograd picks the conv kernels for the run and restores the switch") {
+  std::vector<Sequence> data = {swinging_bar(12, 1)};
+  auto o = tiny_options();
+  o.steps = 2;
+  CHECK_FALSE(o.winograd);  // training defaults to the direct kernels (docs/QUALITY.md)
+  CHECK_FALSE(o.to_json().contains("winograd"));  // absent when off: older runs keep their identity
+  const bool before = cpu::winograd_enabled();
+  const std::string d = temp_dir("kernels");
+  for (bool on : {true, false}) {
+    cpu::winograd_enabled() = !on;
+    auto q = o;
+    q.winograd = on;
+    pipeline::train_stage1(data, q, d + (on ? "_w" : "_d"));
+    CHECK(cpu::winograd_enabled() == !on);  // restored after the run
+  }
+  // The choice is part of the run's identity: resuming with the other one is refused, and the switch is
+  // restored when the run throws.
+  auto q = o;
+  q.winograd = true;
+  q.steps = 4;
+  CHECK(q.to_json().value("winograd", false));
+  cpu::winograd_enabled() = false;
+  CHECK(error_message([&] { pipeline::train_stage1(data, q, d + "_d"); }).find("different options") != std::string::npos);
+  CHECK(cpu::winograd_enabled() == false);
+  CHECK(pipeline::train_stage1(data, q, d + "_w").resumed_from == 2);  // with the same choice it resumes
+  cpu::winograd_enabled() = before;
+  std::filesystem::remove_all(d + "_w");
+  std::filesystem::remove_all(d + "_d");
+}
+
 TEST_CASE("train_stage1: a NaN loss stops the run and keeps the last good checkpoint") {
   std::vector<Sequence> data = {swinging_bar(12, 2)};
   auto o = tiny_options();

@@ -140,6 +140,12 @@ struct Stage1Options {
   // then comes with a partner: the same sequence's window shifted by 1 to T-1 frames (either way, drawn
   // with the clip), normalized on its own, so a step runs 2 * batch clips; every other loss sees all of them.
   double consistency = 0;
+  // Whether training computes the 3^3 stride-1 convs by Winograd (cpu::winograd_enabled(), the library's
+  // default) or by the direct kernels. Off: every robot run at grid 64 trained with Winograd came out worse
+  // (SC 0.767, 0.827, 0.903 against 0.932-0.945 for three seeds with the direct kernels) although each
+  // Winograd call agrees with the direct kernel within ~3e-6 (docs/QUALITY.md, "Which convolution kernels").
+  // Until that is understood, training uses the direct kernels unless asked; inference is unaffected.
+  bool winograd = false;
 
   static constexpr double kFastVolWeight = 10;  // L_vol's weight in the fast configuration, every preset
 
@@ -201,6 +207,7 @@ struct Stage1Options {
             {"clip_grad_norm", clip_grad_norm},
             {"seed", seed}};
     if (consistency > 0) j["consistency"] = consistency;  // absent when off, so older runs keep their identity
+    if (winograd) j["winograd"] = true;                    // likewise
     return j;
   }
 };
@@ -345,6 +352,12 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
   MARIONETTE_CHECK(opt.batch >= 1 && opt.steps >= 1, "train_stage1: batch and steps must be >= 1");
   MARIONETTE_CHECK(std::isfinite(opt.consistency) && opt.consistency >= 0, "train_stage1: the consistency weight ",
                    opt.consistency, " must be finite and >= 0");
+  // The conv kernels of this run (Stage1Options::winograd), restored on the way out, exceptions included.
+  struct KernelChoice {
+    bool saved = cpu::winograd_enabled();
+    explicit KernelChoice(bool on) { cpu::winograd_enabled() = on; }
+    ~KernelChoice() { cpu::winograd_enabled() = saved; }
+  } kernels(opt.winograd);
   index_t gt_J = 0;
   if (opt.supervise_gt) {
     MARIONETTE_CHECK(opt.ground_truth.size() == data.size(), "train_stage1: supervise_gt needs the ground truth of "

@@ -102,7 +102,7 @@ inline Tensor<float> winograd_weights(const float* w, index_t Co, index_t Ci, bo
           g3(t1[kd][0][c], t1[kd][1][c], t1[kd][2][c], q);
           for (int a = 0; a < 4; ++a) t2[kd][a][c] = q[a];
         }
-      float* dst = u + (co / kCB * kCB + co % kCB) * Ci + ci0;
+      float* dst = u + co * Ci + ci0;
       for (int bb = 0; bb < 4; ++bb)
         for (int c = 0; c < 4; ++c) {
           VecF q[4];
@@ -225,24 +225,54 @@ void product_tile_n(int n, float* C, index_t cstride, const float* A, index_t as
   product_tile<R>(C, cstride, A, astride, B, bstride, nk, accumulate);
 }
 
+// The cut of the output into work (see Layout above), shared by the correlation and the weight gradient:
+// 2x2x2 tiles, TD x TH x TW per sample; a tile row of TW tiles is cut into segments of at most kLanes tiles,
+// and segments are packed spb to a block (at most kR vectors of tiles, i.e. `stride` tile columns of V).
+// P is the padded, W-phase-split layout of the input (pad_split with s = 2) whose tiles cover the output.
+struct WinogradTiling {
+  index_t TD, TH, TW;
+  index_t L;         // tiles per full segment
+  index_t nseg_row;  // segments per tile row
+  index_t spb;       // segments per block
+  index_t nseg, nblocks;
+  index_t nvec, stride;  // vectors of tiles per block, and the tile columns of V, M and Z (nvec * kLanes)
+  Padded P;
+  WinogradTiling(index_t N, index_t D, index_t H, index_t W)
+      : TD(ceil_div(D, 2)), TH(ceil_div(H, 2)), TW(ceil_div(W, 2)), L(std::min<index_t>(TW, kLanes)),
+        nseg_row(ceil_div(TW, index_t(kLanes))), spb(std::max<index_t>(1, index_t(kR * kLanes) / L)),
+        nseg(N * TD * TH * nseg_row), nblocks(ceil_div(nseg, spb)), nvec(ceil_div(spb * L, index_t(kLanes))),
+        stride(nvec * kLanes) {
+    P.s = 2, P.Dp = 2 * TD + 2, P.Hp = 2 * TH + 2, P.Wq = TW + 1;
+  }
+  // Segment si: sample n, tile row (td, th), first tile tw0 and its len tiles.
+  struct Segment {
+    index_t n, td, th, tw0;
+    int len;
+  };
+  Segment segment(index_t si) const {
+    const index_t seg = si % nseg_row, row = si / nseg_row;
+    const index_t tw0 = seg * kLanes;
+    return {row / (TD * TH), row / TH % TD, row % TH, tw0, int(std::min<index_t>(kLanes, TW - tw0))};
+  }
+  // The segments of block blk, [first, last), and the vectors of tiles they fill.
+  index_t first(index_t blk) const { return blk * spb; }
+  index_t last(index_t blk) const { return std::min(nseg, first(blk) + spb); }
+  int used(index_t blk) const { return int(ceil_div((last(blk) - first(blk)) * L, index_t(kLanes))); }
+  // Where segment s of channel 0 starts in a padded input of C channels laid out as P.
+  index_t input_offset(const Segment& s, index_t C) const {
+    return s.n * C * P.chan() + 2 * s.td * P.plane() + 2 * s.th * P.row() + s.tw0;
+  }
+};
+
 // y (=|+=) the 3^3 s1 p1 correlation of x (N, Cr, D, H, W) with the transformed weights U of
 // winograd_weights (Co output channels), + bias (may be null; only when not accumulating).
 inline void winograd_correlate(float* y, const float* x, const Tensor<float>& U, const float* bias, index_t N,
                                index_t Cr, index_t Co, index_t D, index_t H, index_t W, bool accumulate) {
-  const index_t TD = ceil_div(D, 2), TH = ceil_div(H, 2), TW = ceil_div(W, 2);
-  Padded P;
-  P.s = 2;
-  P.Dp = 2 * TD + 2;
-  P.Hp = 2 * TH + 2;
-  P.Wq = TW + 1;
+  const WinogradTiling tl(N, D, H, W);
+  const Padded& P = tl.P;
   const Tensor<float> xp = pad_split(x, N * Cr, D, H, W, 1, 1, 1, P);
   const float* xpd = xp.data();
-
-  const index_t L = std::min<index_t>(TW, kLanes);       // tiles per full segment
-  const index_t nseg_row = ceil_div(TW, index_t(kLanes)); // segments per tile row
-  const index_t spb = std::max<index_t>(1, index_t(kR * kLanes) / L);  // segments per block
-  const index_t nseg = N * TD * TH * nseg_row, nblocks = ceil_div(nseg, spb);
-  const index_t nvec = ceil_div(spb * L, index_t(kLanes)), stride = nvec * kLanes;  // tile columns of V, M
+  const index_t L = tl.L, stride = tl.stride;
   const index_t nb = ceil_div(Co, kCB), Co4 = nb * kCB;
   // Between the xi of V and M: one cache line more than the channels' rows, so that the 64 xi of one tile
   // (written and read together by the transforms) do not all fall into the same L1 set.
@@ -250,39 +280,34 @@ inline void winograd_correlate(float* y, const float* x, const Tensor<float>& U,
   const float* u = U.data();
 
   // Work per block: the products dominate (64 * Co4 * Cr * nvec vector FMAs).
-  parallel_for(0, nblocks, grain_for(64 * Co4 * Cr * nvec / kCB), [&](index_t bb, index_t be) {
+  parallel_for(0, tl.nblocks, grain_for(64 * Co4 * Cr * tl.nvec / kCB), [&](index_t bb, index_t be) {
     Tensor<float> V(Shape{64 * vxi + kLanes}), M(Shape{64 * mxi + kLanes});
     float* vd = V.data();
     float* md = M.data();
     std::fill(vd, vd + V.numel(), 0.f);  // lanes that belong to no tile stay finite (and not denormal)
     std::fill(md, md + M.numel(), 0.f);
     for (index_t blk = bb; blk < be; ++blk) {
-      const index_t s0 = blk * spb, s1 = std::min(nseg, s0 + spb);
+      const index_t s0 = tl.first(blk), s1 = tl.last(blk);
       // Input transform: every channel of every segment of the block.
       for (index_t si = s0; si < s1; ++si) {
-        const index_t seg = si % nseg_row, row = si / nseg_row;
-        const index_t n = row / (TD * TH), td = row / TH % TD, th = row % TH;
-        const index_t tw0 = seg * kLanes;
-        const int len = int(std::min<index_t>(kLanes, TW - tw0));
-        const float* in = xpd + n * Cr * P.chan() + 2 * td * P.plane() + 2 * th * P.row() + tw0;
+        const WinogradTiling::Segment sg = tl.segment(si);
+        const float* in = xpd + tl.input_offset(sg, Cr);
         for (index_t ci = 0; ci < Cr; ++ci)
-          input_tiles(vd + ci * stride + (si - s0) * L, vxi, in + ci * P.chan(), P, len);
+          input_tiles(vd + ci * stride + (si - s0) * L, vxi, in + ci * P.chan(), P, sg.len);
       }
       // Products: 64 of (Co4 x Cr) x (Cr x used columns).
-      const int used = int(ceil_div((s1 - s0) * L, index_t(kLanes)));
+      const int used = tl.used(blk);
       for (index_t xi = 0; xi < 64; ++xi)
         for (index_t b = 0; b < nb; ++b)
           product_tile_n(used, md + xi * mxi + b * kCB * stride, stride, u + xi * uxi + b * kCB * Cr, Cr,
                          vd + xi * vxi, stride, Cr, false);
       // Output transform.
       for (index_t si = s0; si < s1; ++si) {
-        const index_t seg = si % nseg_row, row = si / nseg_row;
-        const index_t n = row / (TD * TH), td = row / TH % TD, th = row % TH;
-        const index_t tw0 = seg * kLanes;
-        const int nd = int(std::min<index_t>(2, D - 2 * td)), nh = int(std::min<index_t>(2, H - 2 * th));
-        const index_t nw = std::min<index_t>(2 * kLanes, W - 2 * tw0);
+        const WinogradTiling::Segment sg = tl.segment(si);
+        const int nd = int(std::min<index_t>(2, D - 2 * sg.td)), nh = int(std::min<index_t>(2, H - 2 * sg.th));
+        const index_t nw = std::min<index_t>(2 * kLanes, W - 2 * sg.tw0);
         for (index_t co = 0; co < Co; ++co)
-          output_tiles(y + (((n * Co + co) * D + 2 * td) * H + 2 * th) * W + 2 * tw0, H, W,
+          output_tiles(y + (((sg.n * Co + co) * D + 2 * sg.td) * H + 2 * sg.th) * W + 2 * sg.tw0, H, W,
                        md + co * stride + (si - s0) * L, mxi, nd, nh, nw, bias ? bias[co] : 0.f,
                        accumulate);
       }
@@ -341,19 +366,15 @@ inline void gt4(VecF u0, VecF u1, VecF u2, VecF u3, VecF (&g)[3]) {
 // dw (Co, Ci, 3,3,3) += the weight gradient of the 3^3 s1 p1 conv3d g from dy (N, Co, D, H, W) and x.
 inline void winograd_weight_grad(float* dw, const float* dy, const float* x, const Conv3dShape& g) {
   const index_t N = g.N, Ci = g.Ci, Co = g.Co, D = g.D, H = g.H, W = g.W;
-  const index_t TD = ceil_div(D, 2), TH = ceil_div(H, 2), TW = ceil_div(W, 2);
-  Padded P;  // x as in winograd_correlate
-  P.s = 2, P.Dp = 2 * TD + 2, P.Hp = 2 * TH + 2, P.Wq = TW + 1;
-  Padded Q;  // dy over whole tiles: zeros past its end
-  Q.s = 2, Q.Dp = 2 * TD, Q.Hp = 2 * TH, Q.Wq = TW;
+  const WinogradTiling tl(N, D, H, W);
+  const Padded& P = tl.P;  // x as in winograd_correlate
+  Padded Q;                // dy over whole tiles: zeros past its end
+  Q.s = 2, Q.Dp = 2 * tl.TD, Q.Hp = 2 * tl.TH, Q.Wq = tl.TW;
   const Tensor<float> xp = pad_split(x, N * Ci, D, H, W, 1, 1, 1, P), yp = pad_split(dy, N * Co, D, H, W, 0, 0, 0, Q);
   const float* xpd = xp.data();
   const float* ypd = yp.data();
 
-  const index_t L = std::min<index_t>(TW, kLanes), nseg_row = ceil_div(TW, index_t(kLanes));
-  const index_t spb = std::max<index_t>(1, index_t(kR * kLanes) / L);
-  const index_t nseg = N * TD * TH * nseg_row, nblocks = ceil_div(nseg, spb);
-  const index_t nvec = ceil_div(spb * L, index_t(kLanes)), stride = nvec * kLanes;
+  const index_t L = tl.L, stride = tl.stride, nblocks = tl.nblocks;
   const index_t nb = ceil_div(Co, kCB), Co4 = nb * kCB, ncv = ceil_div(Ci, index_t(kLanes)), Cip = ncv * kLanes;
   // xi strides of V (Ci rows of tiles), VT (tiles of Cip channels), Z (Co4 rows of tiles) and dU (Co4 x Cip),
   // each a cache line more than its matrix (see winograd_correlate).
@@ -373,20 +394,18 @@ inline void winograd_weight_grad(float* dw, const float* dy, const float* x, con
     std::fill(du, du + 64 * uxi, 0.f);
     std::vector<char> valid(stride);
     for (index_t blk = bb; blk < be; ++blk) {
-      const index_t s0 = blk * spb, s1 = std::min(nseg, s0 + spb);
-      const int used = int(ceil_div((s1 - s0) * L, index_t(kLanes)));
+      const index_t s0 = tl.first(blk), s1 = tl.last(blk);
+      const int used = tl.used(blk);
       std::fill(valid.begin(), valid.end(), 0);
       for (index_t si = s0; si < s1; ++si) {
-        const index_t seg = si % nseg_row, row = si / nseg_row;
-        const index_t n = row / (TD * TH), td = row / TH % TD, th = row % TH, tw0 = seg * kLanes;
-        const int len = int(std::min<index_t>(kLanes, TW - tw0));
+        const WinogradTiling::Segment sg = tl.segment(si);
         const index_t off = (si - s0) * L;
-        for (int l = 0; l < len; ++l) valid[off + l] = 1;
-        const float* in = xpd + n * Ci * P.chan() + 2 * td * P.plane() + 2 * th * P.row() + tw0;
-        for (index_t ci = 0; ci < Ci; ++ci) input_tiles(vd + ci * stride + off, vxi, in + ci * P.chan(), P, len);
-        const float* gy = ypd + n * Co * Q.chan() + 2 * td * Q.plane() + 2 * th * Q.row() + tw0;
+        for (int l = 0; l < sg.len; ++l) valid[off + l] = 1;
+        const float* in = xpd + tl.input_offset(sg, Ci);
+        for (index_t ci = 0; ci < Ci; ++ci) input_tiles(vd + ci * stride + off, vxi, in + ci * P.chan(), P, sg.len);
+        const float* gy = ypd + sg.n * Co * Q.chan() + 2 * sg.td * Q.plane() + 2 * sg.th * Q.row() + sg.tw0;
         for (index_t co = 0; co < Co; ++co)
-          output_tiles_adjoint(zd + co * stride + off, zxi, gy + co * Q.chan(), Q, len);
+          output_tiles_adjoint(zd + co * stride + off, zxi, gy + co * Q.chan(), Q, sg.len);
       }
       // VT[xi][t][ci] = V[xi][ci][t], kLanes x kLanes blocks in registers; zero for the missing channels
       // and for the tiles that are not real (their lanes of V hold whatever the buffer held).
