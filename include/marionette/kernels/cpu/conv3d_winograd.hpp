@@ -258,9 +258,10 @@ struct WinogradTiling {
   index_t first(index_t blk) const { return blk * spb; }
   index_t last(index_t blk) const { return std::min(nseg, first(blk) + spb); }
   int used(index_t blk) const { return int(ceil_div((last(blk) - first(blk)) * L, index_t(kLanes))); }
-  // Where segment s of channel 0 starts in a padded input of C channels laid out as P.
-  index_t input_offset(const Segment& s, index_t C) const {
-    return s.n * C * P.chan() + 2 * s.td * P.plane() + 2 * s.th * P.row() + s.tw0;
+  // Where segment s of channel 0 starts in a tensor of C channels padded and split as `lay` (P for the input,
+  // the weight gradient's whole-tile layout for dy).
+  static index_t offset(const Segment& s, index_t C, const Padded& lay) {
+    return s.n * C * lay.chan() + 2 * s.td * lay.plane() + 2 * s.th * lay.row() + s.tw0;
   }
 };
 
@@ -291,7 +292,7 @@ inline void winograd_correlate(float* y, const float* x, const Tensor<float>& U,
       // Input transform: every channel of every segment of the block.
       for (index_t si = s0; si < s1; ++si) {
         const WinogradTiling::Segment sg = tl.segment(si);
-        const float* in = xpd + tl.input_offset(sg, Cr);
+        const float* in = xpd + WinogradTiling::offset(sg, Cr, P);
         for (index_t ci = 0; ci < Cr; ++ci)
           input_tiles(vd + ci * stride + (si - s0) * L, vxi, in + ci * P.chan(), P, sg.len);
       }
@@ -401,9 +402,9 @@ inline void winograd_weight_grad(float* dw, const float* dy, const float* x, con
         const WinogradTiling::Segment sg = tl.segment(si);
         const index_t off = (si - s0) * L;
         for (int l = 0; l < sg.len; ++l) valid[off + l] = 1;
-        const float* in = xpd + tl.input_offset(sg, Ci);
+        const float* in = xpd + WinogradTiling::offset(sg, Ci, P);
         for (index_t ci = 0; ci < Ci; ++ci) input_tiles(vd + ci * stride + off, vxi, in + ci * P.chan(), P, sg.len);
-        const float* gy = ypd + sg.n * Co * Q.chan() + 2 * sg.td * Q.plane() + 2 * sg.th * Q.row() + sg.tw0;
+        const float* gy = ypd + WinogradTiling::offset(sg, Co, Q);
         for (index_t co = 0; co < Co; ++co)
           output_tiles_adjoint(zd + co * stride + off, zxi, gy + co * Q.chan(), Q, sg.len);
       }
