@@ -24,15 +24,9 @@ int main(int argc, char** argv) {
   opt.detector = model::DetectorConfig::fast();
   opt.detector.encoder = enc; opt.detector.grid = G;
   opt.preset = "panda"; opt.clip_len = 10; opt.batch = 1;
+  // ZERO=name sets one loss weight to 0 (which term carries the difference?), as train-skeleton --weight NAME=0.
+  if (const char* z = getenv("ZERO")) opt.weight_overrides = {{z, 0.0}};
   opt.resolve();
-  // ZERO=name sets one loss weight to 0 (which term carries the difference?).
-  if (const char* z = getenv("ZERO")) {
-    const std::string t = z;
-    double* w = t == "recon" ? &opt.weights.recon : t == "sparse" ? &opt.weights.sparse : t == "sep" ? &opt.weights.sep
-              : t == "vol" ? &opt.weights.vol : t == "local" ? &opt.weights.local : t == "time" ? &opt.weights.time
-              : t == "complex" ? &opt.weights.complex : t == "traj" ? &opt.weights.traj : &opt.weights.vol_reverse;
-    *w = 0;
-  }
   const int T = 10;
   SynthClip synth = synthesize(Body::Robot, "reach", T, 3000, 0);
   std::vector<int> frames; for (int t = 0; t < T; ++t) frames.push_back(t);
