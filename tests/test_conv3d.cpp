@@ -262,6 +262,18 @@ TEST_CASE("Winograd F(2x2x2, 3x3x3) agrees with the direct kernels: forward, inp
   CHECK_FALSE(cpu::conv_detail::winograd_wgrad_applies(f));
   f.Ci = 16, f.Co = 64;
   CHECK_FALSE(cpu::conv_detail::winograd_wgrad_applies(f));
+  // cpu::winograd_min_extent(): Winograd only on grids of at least that extent on every axis.
+  f = g, f.Ci = f.Co = 64, f.D = f.Do = 32, f.H = f.Ho = f.W = f.Wo = 32;
+  REQUIRE(cpu::winograd_min_extent() == 0);
+  CHECK(cpu::conv_detail::use_winograd(g) == cpu::winograd_enabled());
+  cpu::winograd_min_extent() = 32;
+  CHECK_FALSE(cpu::conv_detail::use_winograd(g));  // 8^3
+  CHECK(cpu::conv_detail::use_winograd(f) == cpu::winograd_enabled());
+  CHECK(cpu::conv_detail::use_winograd_wgrad(f) == cpu::winograd_enabled());
+  f.H = f.Ho = 16;  // one axis under the extent
+  CHECK_FALSE(cpu::conv_detail::use_winograd(f));
+  CHECK_FALSE(cpu::conv_detail::use_winograd_wgrad(f));
+  cpu::winograd_min_extent() = 0;
 }
 
 TEST_CASE("conv3d backward computes only the gradients that are needed") {

@@ -80,6 +80,20 @@ TEST_CASE("train_stage1: Stage1Options::winograd picks the conv kernels for the 
   CHECK(error_message([&] { pipeline::train_stage1(data, q, d + "_d"); }).find("different options") != std::string::npos);
   CHECK(cpu::winograd_enabled() == false);
   CHECK(pipeline::train_stage1(data, q, d + "_w").resumed_from == 2);  // with the same choice it resumes
+  // winograd_min_extent: set for the run, restored after it, part of the identity (only with winograd).
+  CHECK_FALSE(q.to_json().contains("winograd_min_extent"));
+  q.winograd_min_extent = 8;
+  CHECK(q.to_json().value("winograd_min_extent", 0) == 8);
+  CHECK(error_message([&] { pipeline::train_stage1(data, q, d + "_w"); }).find("different options") != std::string::npos);
+  CHECK(cpu::winograd_min_extent() == 0);
+  q.steps = 1;
+  pipeline::train_stage1(data, q, d + "_e");
+  CHECK(cpu::winograd_min_extent() == 0);
+  q.winograd = false;
+  CHECK_FALSE(q.to_json().contains("winograd_min_extent"));  // no effect without winograd
+  q.winograd_min_extent = -1;
+  CHECK(error_message([&] { pipeline::train_stage1(data, q, d + "_n"); }).find("winograd_min_extent") != std::string::npos);
+  std::filesystem::remove_all(d + "_e");
   cpu::winograd_enabled() = before;
   std::filesystem::remove_all(d + "_w");
   std::filesystem::remove_all(d + "_d");
@@ -183,6 +197,14 @@ TEST_CASE("detect_keypoints: keypoints come back in the input's coordinates") {
   CHECK(max_abs_diff(kt, kp) > 1e-4);  // the two really differ
   for (int bad : {0, T + 1})
     CHECK(error_message([&] { pipeline::detect_keypoints(*m, data[0], {T, bad}); }).find("stride") != std::string::npos);
+  // The default window is the clip length the run was trained with (here 4, not DetectOptions' old 10),
+  // read back from the checkpoint; an explicit longer window really uses more frames per pass.
+  CHECK(m->clip_len == T);
+  CHECK(max_abs_diff(pipeline::detect_keypoints(*m, data[0]), kp) == 0.0);
+  CHECK(error_message([&] { pipeline::detect_keypoints(*m, data[0], {0, T + 1}); }).find("stride") != std::string::npos);
+  Tensor<float> k8 = pipeline::detect_keypoints(*m, data[0], {8, 8});  // windows 0-7 and 1-8
+  CHECK(k8.shape() == kp.shape());
+  CHECK(max_abs_diff(k8, kp) > 1e-4);
   std::filesystem::remove_all(d);
 }
 

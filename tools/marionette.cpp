@@ -141,9 +141,15 @@ pipeline::Stage1Result run_train(TrainArgs a) {
     const Tensor<float>& g = a.opt.ground_truth[0].joints;
     if (a.keypoints == 0 && g.rank() == 3) a.opt.keypoints_override = int(g.dim(1));  // K = J unless --keypoints
   }
-  std::fprintf(stderr, "train-skeleton: %zu sequence(s), config %s, preset %s%s, %lld steps of %d x %d frames -> %s\n",
-               seqs.size(), a.config.c_str(), a.preset.c_str(), a.opt.supervise_gt ? ", GT-supervised (paper Table 2)" : "",
-               a.opt.steps, a.opt.batch, a.opt.clip_len, a.out.c_str());
+  {  // a bad configuration fails before the banner (train_stage1 resolves and checks it again, the same way)
+    pipeline::Stage1Options probe = a.opt;
+    probe.resolve();
+    probe.detector.validate();
+    std::fprintf(stderr, "train-skeleton: %zu sequence(s), config %s, preset %s (K = %d)%s, %lld steps of %d x %d frames -> %s\n",
+                 seqs.size(), a.config.c_str(), a.preset.c_str(), probe.detector.keypoints,
+                 a.opt.supervise_gt ? ", GT-supervised (paper Table 2)" : "", a.opt.steps, a.opt.batch, a.opt.clip_len,
+                 a.out.c_str());
+  }
   auto r = pipeline::train_stage1(seqs, a.opt, a.out);
   std::fprintf(stderr, "train-skeleton: %lld steps%s in %.1f s, final loss %.4f, checkpoint %s\n", r.steps_done,
                r.resumed_from ? (" (resumed at " + std::to_string(r.resumed_from) + ")").c_str() : "", r.seconds,
@@ -273,6 +279,9 @@ int main(int argc, char** argv) {
   train->add_flag("--winograd", ta.opt.winograd,
                   "compute the 3^3 convs by Winograd while training (faster; off by default: its runs came out worse, "
                   "docs/QUALITY.md)");
+  train->add_option("--winograd-min-extent", ta.opt.winograd_min_extent,
+                    "with --winograd: only on grids of at least N^3 (0: all; e.g. 32 keeps the 16^3 layers direct)")
+      ->capture_default_str()->check(CLI::NonNegativeNumber);
   train->add_option("--checkpoint-every", ta.opt.checkpoint_every, "steps between checkpoints")->capture_default_str();
   train->add_option("--seed", ta.opt.seed, "random seed (init and data order)")->capture_default_str();
   train->add_flag("--reset-optimizer-each-epoch", ta.opt.reset_optimizer_each_epoch,
@@ -292,10 +301,14 @@ int main(int argc, char** argv) {
   skel->add_option("--rest-frame", ka.exp.rest_frame, "frame used as the BVH rest pose")->capture_default_str();
   skel->add_option("--threshold", ka.exp.intensity_threshold, "drop keypoints with mean intensity below this")
       ->capture_default_str();
+  skel->add_option("--window", ka.detect.clip_len,
+                   "frames per detector window (0: the clip length the run was trained with, 10 by default; "
+                   "docs/QUALITY.md measures 20)")
+      ->capture_default_str()->check(CLI::Range(0, 100000));
   skel->add_option("--stride", ka.detect.stride,
-                   "a 10-frame detector window starts every N frames and each frame's keypoints are the mean over "
-                   "its windows (10: disjoint windows, a tenth of the work)")
-      ->capture_default_str()->check(CLI::Range(1, 10));
+                   "a detector window starts every N frames and each frame's keypoints are the mean over its "
+                   "windows (N = the window: disjoint windows, the least work)")
+      ->capture_default_str()->check(CLI::Range(1, 100000));
   skel->add_flag("!--no-volumes", ka.volumes, "do not write voxels.npy / recon.npy");
 
   std::string ep, eg, ej;

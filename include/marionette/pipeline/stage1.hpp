@@ -54,6 +54,9 @@ class SkeletonModel : public nn::Module<T> {
   // same parameter names either way.
   model::KeypointDetector<T, model::ConfiguredEncoder<T>> detector;
   model::Affinity<T> affinity;
+  // The clip length T it was trained with (not a parameter; load_skeleton_model reads it from the run):
+  // detect_keypoints' default window, since the context branch was trained on the mean of T frames.
+  int clip_len = 10;
   SkeletonModel(Rng& rng, const model::DetectorConfig& c)
       : nn::Module<T>("SkeletonModel"), cfg(c), detector(rng, c), affinity(c.keypoints) {
     this->register_module("detector", detector);
@@ -146,6 +149,8 @@ struct Stage1Options {
   // Winograd call agrees with the direct kernel within ~3e-6 (docs/QUALITY.md, "Which convolution kernels").
   // Until that is understood, training uses the direct kernels unless asked; inference is unaffected.
   bool winograd = false;
+  // With winograd: only on convs whose grid is at least this (cpu::winograd_min_extent(); 0 = all grids).
+  int winograd_min_extent = 0;
 
   static constexpr double kFastVolWeight = 10;  // L_vol's weight in the fast configuration, every preset
 
@@ -207,7 +212,8 @@ struct Stage1Options {
             {"clip_grad_norm", clip_grad_norm},
             {"seed", seed}};
     if (consistency > 0) j["consistency"] = consistency;  // absent when off, so older runs keep their identity
-    if (winograd) j["winograd"] = true;                    // likewise
+    if (winograd) j["winograd"] = true;                   // likewise
+    if (winograd && winograd_min_extent > 0) j["winograd_min_extent"] = winograd_min_extent;
     return j;
   }
 };
@@ -353,11 +359,20 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
   MARIONETTE_CHECK(std::isfinite(opt.consistency) && opt.consistency >= 0, "train_stage1: the consistency weight ",
                    opt.consistency, " must be finite and >= 0");
   // The conv kernels of this run (Stage1Options::winograd), restored on the way out, exceptions included.
+  MARIONETTE_CHECK(opt.winograd_min_extent >= 0, "train_stage1: winograd_min_extent ", opt.winograd_min_extent,
+                   " must be >= 0");
   struct KernelChoice {
     bool saved = cpu::winograd_enabled();
-    explicit KernelChoice(bool on) { cpu::winograd_enabled() = on; }
-    ~KernelChoice() { cpu::winograd_enabled() = saved; }
-  } kernels(opt.winograd);
+    index_t saved_extent = cpu::winograd_min_extent();
+    KernelChoice(bool on, int extent) {
+      cpu::winograd_enabled() = on;
+      cpu::winograd_min_extent() = extent;
+    }
+    ~KernelChoice() {
+      cpu::winograd_enabled() = saved;
+      cpu::winograd_min_extent() = saved_extent;
+    }
+  } kernels(opt.winograd, opt.winograd_min_extent);
   index_t gt_J = 0;
   if (opt.supervise_gt) {
     MARIONETTE_CHECK(opt.ground_truth.size() == data.size(), "train_stage1: supervise_gt needs the ground truth of "
@@ -381,6 +396,7 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
 
   Rng init_rng(detail::mix(opt.seed, 0));
   SkeletonModel<float> model(init_rng, opt.detector);
+  model.clip_len = opt.clip_len;
   optim::Adam<float> adam(model.parameters(), optim::AdamOptions{opt.lr});
   io::CheckpointExtras extras;
   long long step = 0;
@@ -532,22 +548,32 @@ inline std::unique_ptr<SkeletonModel<float>> load_skeleton_model(const std::stri
   model::DetectorConfig dc = detector_from_json(cfg["options"]["detector"], ckpt);
   Rng rng(0);
   auto m = std::make_unique<SkeletonModel<float>>(rng, dc);
+  m->clip_len = cfg["options"].value("clip_len", 10);
+  MARIONETTE_CHECK(m->clip_len >= 1, "load_skeleton_model: ", ckpt, ": options.clip_len ", m->clip_len, " must be >= 1");
   io::load_checkpoint(ckpt, *m, nullptr, nullptr, io::LoadOptions{});
   return m;
 }
 
 // How detect_keypoints cuts a sequence into the detector's clips.
 struct DetectOptions {
-  int clip_len = 10;  // frames per window: the training clip length T (the context branch sees their mean)
+  // Frames per window; 0 = the clip length the model was trained with (SkeletonModel::clip_len), whose
+  // temporal mean the context branch has learned on. Longer windows are allowed (docs/QUALITY.md measures 20).
+  int clip_len = 0;
   // A window starts every `stride` frames, and each frame's keypoints (position in the input's coordinates
   // and intensity) are the mean over the windows that contain it. stride = clip_len is one pass per frame
   // (disjoint windows); the default 1 averages clip_len passes, each with its own normalization and
   // temporal mean, which removes most of the keypoints' jumps at window boundaries (docs/QUALITY.md).
   int stride = 1;
-  void validate() const {
-    MARIONETTE_CHECK(clip_len >= 1, "detect_keypoints: clip_len ", clip_len, " must be >= 1");
-    MARIONETTE_CHECK(stride >= 1 && stride <= clip_len, "detect_keypoints: stride ", stride, " must be in [1, clip_len = ",
-                     clip_len, "]");
+  // The window length these options give with model m.
+  template <class S>
+  int window(const SkeletonModel<S>& m) const { return clip_len > 0 ? clip_len : m.clip_len; }
+  template <class S>
+  void validate(const SkeletonModel<S>& m) const {
+    MARIONETTE_CHECK(clip_len >= 0, "detect_keypoints: clip_len ", clip_len, " must be >= 1 (or 0: the model's, ",
+                     m.clip_len, ")");
+    const int T = window(m);
+    MARIONETTE_CHECK(stride >= 1 && stride <= T, "detect_keypoints: stride ", stride, " must be in [1, clip_len = ", T,
+                     "]");
   }
 };
 
@@ -561,8 +587,8 @@ struct DetectOptions {
 inline Tensor<float> detect_keypoints(const SkeletonModel<float>& m, const Sequence& seq, const DetectOptions& opt = {},
                                       std::vector<PreparedClip>* clips = nullptr, Tensor<float>* recon = nullptr) {
   validate_sequence(seq, 1);
-  opt.validate();
-  const int L = int(seq.frames.size()), K = m.cfg.keypoints, G = m.cfg.grid, T = opt.clip_len;
+  opt.validate(m);
+  const int L = int(seq.frames.size()), K = m.cfg.keypoints, G = m.cfg.grid, T = opt.window(m);
   Tensor<double> sum = Tensor<double>::zeros({L, K, 4});
   std::vector<int> count(std::size_t(L), 0);
   if (recon) *recon = Tensor<float>({L, 1, G, G, G});

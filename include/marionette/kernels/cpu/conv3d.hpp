@@ -1123,9 +1123,19 @@ inline bool& winograd_enabled() {
   return on;
 }
 
+// With winograd_enabled(): Winograd only on grids whose smallest extent is at least this (0: every grid).
+// Lets training keep the direct kernels on the coarse layers (docs/QUALITY.md, "Which convolution kernels").
+inline index_t& winograd_min_extent() {
+  static index_t e = 0;
+  return e;
+}
+
 namespace conv_detail {
-inline bool use_winograd(const Conv3dShape& g) { return winograd_enabled() && winograd_applies(g); }
-inline bool use_winograd_wgrad(const Conv3dShape& g) { return winograd_enabled() && winograd_wgrad_applies(g); }
+inline bool winograd_extent_ok(const Conv3dShape& g) { return std::min({g.D, g.H, g.W}) >= winograd_min_extent(); }
+inline bool use_winograd(const Conv3dShape& g) { return winograd_enabled() && winograd_applies(g) && winograd_extent_ok(g); }
+inline bool use_winograd_wgrad(const Conv3dShape& g) {
+  return winograd_enabled() && winograd_wgrad_applies(g) && winograd_extent_ok(g);
+}
 }  // namespace conv_detail
 
 // ---- the four entry points (same contracts as the reference kernels) ------------------------------------
