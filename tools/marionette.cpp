@@ -303,7 +303,7 @@ int main(int argc, char** argv) {
       ->capture_default_str();
   skel->add_option("--window", ka.detect.clip_len,
                    "frames per detector window (0: the clip length the run was trained with, 10 by default; "
-                   "docs/QUALITY.md measures 20)")
+                   "docs/QUALITY.md measured 20 and 30 on the robot: no better)")
       ->capture_default_str()->check(CLI::Range(0, 100000));
   skel->add_option("--stride", ka.detect.stride,
                    "a detector window starts every N frames and each frame's keypoints are the mean over its "

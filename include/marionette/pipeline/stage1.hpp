@@ -358,9 +358,10 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
   MARIONETTE_CHECK(opt.batch >= 1 && opt.steps >= 1, "train_stage1: batch and steps must be >= 1");
   MARIONETTE_CHECK(std::isfinite(opt.consistency) && opt.consistency >= 0, "train_stage1: the consistency weight ",
                    opt.consistency, " must be finite and >= 0");
-  // The conv kernels of this run (Stage1Options::winograd), restored on the way out, exceptions included.
   MARIONETTE_CHECK(opt.winograd_min_extent >= 0, "train_stage1: winograd_min_extent ", opt.winograd_min_extent,
                    " must be >= 0");
+  // The conv kernels of this run (Stage1Options::winograd, winograd_min_extent), restored on the way out,
+  // exceptions included.
   struct KernelChoice {
     bool saved = cpu::winograd_enabled();
     index_t saved_extent = cpu::winograd_min_extent();
@@ -557,7 +558,7 @@ inline std::unique_ptr<SkeletonModel<float>> load_skeleton_model(const std::stri
 // How detect_keypoints cuts a sequence into the detector's clips.
 struct DetectOptions {
   // Frames per window; 0 = the clip length the model was trained with (SkeletonModel::clip_len), whose
-  // temporal mean the context branch has learned on. Longer windows are allowed (docs/QUALITY.md measures 20).
+  // temporal mean the context branch has learned on. Longer ones are allowed (docs/QUALITY.md: 20 and 30, no gain).
   int clip_len = 0;
   // A window starts every `stride` frames, and each frame's keypoints (position in the input's coordinates
   // and intensity) are the mean over the windows that contain it. stride = clip_len is one pass per frame
