@@ -248,6 +248,32 @@ TEST_CASE("Stage1Options: the LR steps default to the configuration's (paper 0.3
   CHECK(s.second_decay == 0.7);
 }
 
+TEST_CASE("Stage1Options::resolve_and_check: refuses each bad option by name, gives the same options twice") {
+  pipeline::Stage1Options good;
+  good.resolve_and_check();
+  const nlohmann::json once = good.to_json();
+  good.resolve_and_check();
+  CHECK(good.to_json() == once);
+  const auto refused = [](auto edit, const char* what) {
+    pipeline::Stage1Options o;
+    edit(o);
+    const std::string msg = error_message([&] { o.resolve_and_check(); });
+    CHECK_MESSAGE(msg.find(what) != std::string::npos, what, " not in: ", msg);
+  };
+  using O = pipeline::Stage1Options;
+  refused([](O& o) { o.clip_len = 2; }, "clip_len 2 must be >= 3");
+  refused([](O& o) { o.batch = 0; }, "batch 0");
+  refused([](O& o) { o.steps = 0; }, "steps 0");
+  refused([](O& o) { o.sample_rate = 0; }, "sample_rate 0");
+  refused([](O& o) { o.lr = 0; }, "learning rate 0");
+  refused([](O& o) { o.lr = std::numeric_limits<double>::infinity(); }, "learning rate inf");
+  refused([](O& o) { o.first_decay = 1.5; }, "first_decay 1.5");
+  refused([](O& o) { o.consistency = std::nan(""); }, "consistency weight");
+  refused([](O& o) { o.winograd_min_extent = -2; }, "winograd_min_extent -2");
+  refused([](O& o) { o.detector.grid = 48; }, "grid");  // the detector's own check (DetectorConfig::validate)
+  refused([](O& o) { o.weight_overrides = {{"sep", -1.0}}; }, "'sep' must be finite");  // resolve()'s
+}
+
 TEST_CASE("SkeletonModel: the encoder follows DetectorConfig::encoder, with the same parameter names") {
   model::DetectorConfig c = model::DetectorConfig::fast();
   c.keypoints = 4;

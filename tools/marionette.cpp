@@ -143,8 +143,7 @@ pipeline::Stage1Result run_train(TrainArgs a) {
   }
   {  // a bad configuration fails before the banner (train_stage1 resolves and checks it again, the same way)
     pipeline::Stage1Options probe = a.opt;
-    probe.resolve();
-    probe.detector.validate();
+    probe.resolve_and_check();
     std::fprintf(stderr, "train-skeleton: %zu sequence(s), config %s, preset %s (K = %d)%s, %lld steps of %d x %d frames -> %s\n",
                  seqs.size(), a.config.c_str(), a.preset.c_str(), probe.detector.keypoints,
                  a.opt.supervise_gt ? ", GT-supervised (paper Table 2)" : "", a.opt.steps, a.opt.batch, a.opt.clip_len,

@@ -193,6 +193,24 @@ struct Stage1Options {
       *w = value;
     }
   }
+  // resolve(), then every check that needs the options alone (no data, no files). train_stage1 starts with it;
+  // a caller can run it on a copy to fail before doing anything else (train-skeleton does, before its banner).
+  // Running it twice gives the same options.
+  void resolve_and_check() {
+    resolve();
+    detector.validate();
+    MARIONETTE_CHECK(clip_len >= 3, "Stage1Options: clip_len ", clip_len, " must be >= 3 (the trajectory loss)");
+    MARIONETTE_CHECK(batch >= 1 && steps >= 1, "Stage1Options: batch ", batch, " and steps ", steps, " must be >= 1");
+    MARIONETTE_CHECK(sample_rate >= 1, "Stage1Options: sample_rate ", sample_rate, " must be >= 1");
+    MARIONETTE_CHECK(std::isfinite(lr) && lr > 0, "Stage1Options: learning rate ", lr, " must be finite and > 0");
+    MARIONETTE_CHECK(first_decay >= 0 && first_decay <= 1 && second_decay >= 0 && second_decay <= 1,
+                     "Stage1Options: first_decay ", first_decay, " and second_decay ", second_decay,
+                     " are fractions of the run and must be in [0, 1]");
+    MARIONETTE_CHECK(std::isfinite(consistency) && consistency >= 0, "Stage1Options: the consistency weight ",
+                     consistency, " must be finite and >= 0");
+    MARIONETTE_CHECK(winograd_min_extent >= 0, "Stage1Options: winograd_min_extent ", winograd_min_extent,
+                     " must be >= 0");
+  }
   json to_json() const {
     json j = {{"stage", 1},
             {"detector", detector_to_json(detector)},
@@ -351,15 +369,8 @@ inline std::string stage1_identity(const Stage1Options& o) {
 
 inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Options opt, const std::string& run_dir) {
   MARIONETTE_CHECK(!data.empty(), "train_stage1: no training sequences");
-  opt.resolve();
-  opt.detector.validate();  // before the run folder exists, as every check here
+  opt.resolve_and_check();  // before the run folder exists, as every check here
   for (const Sequence& s : data) validate_sequence(s, 2);
-  MARIONETTE_CHECK(opt.clip_len >= 3, "train_stage1: clip_len ", opt.clip_len, " must be >= 3 (the trajectory loss)");
-  MARIONETTE_CHECK(opt.batch >= 1 && opt.steps >= 1, "train_stage1: batch and steps must be >= 1");
-  MARIONETTE_CHECK(std::isfinite(opt.consistency) && opt.consistency >= 0, "train_stage1: the consistency weight ",
-                   opt.consistency, " must be finite and >= 0");
-  MARIONETTE_CHECK(opt.winograd_min_extent >= 0, "train_stage1: winograd_min_extent ", opt.winograd_min_extent,
-                   " must be >= 0");
   // The conv kernels of this run (Stage1Options::winograd, winograd_min_extent), restored on the way out,
   // exceptions included.
   struct KernelChoice {
