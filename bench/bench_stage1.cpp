@@ -11,7 +11,10 @@
 // its time is in the note.
 //
 // Case fields: config (paper | fast), encoder (dense | sparse), batch B, frames T, k K (default 24), preset
-// (default aist), warmup (default 1) and reps (default 3: the paper configuration takes seconds per step).
+// (default aist), warmup (default 1) and reps (default 3: the paper configuration takes seconds per step),
+// kernels: "library" (default: the library's switches as they are, Winograd on every grid it applies to),
+// "direct" (no Winograd: what train_stage1 uses by default, Stage1Options::winograd) or "winograd>=N" (Winograd
+// only on grids of extent >= N, Stage1Options::winograd_min_extent), set for the case and restored after it.
 // "fwd" = forward + losses with the tape recording (no backward); "f+b" = the whole step (forward, losses,
 // backward, Adam), the median of `reps` steps after `warmup` untimed ones.
 //
@@ -109,6 +112,20 @@ MARIONETTE_BENCH_OP(stage1_step) {
   const int B = c.value("batch", 1), T = c.value("frames", 10), K = c.value("k", 24);
   const int warmup = c.value("warmup", 1), reps = c.value("reps", 3);
   MARIONETTE_CHECK(config == "paper" || config == "fast", "stage1_step: config must be paper or fast, got '", config, "'");
+  const std::string kernels = c.value("kernels", std::string("library"));
+  struct KernelChoice {  // the case's conv kernels, restored on the way out
+    bool on = cpu::winograd_enabled();
+    index_t extent = cpu::winograd_min_extent();
+    ~KernelChoice() { cpu::winograd_enabled() = on, cpu::winograd_min_extent() = extent; }
+  } restore;
+  if (kernels == "direct") {
+    cpu::winograd_enabled() = false;
+  } else if (kernels.rfind("winograd>=", 0) == 0) {
+    cpu::winograd_enabled() = true;
+    cpu::winograd_min_extent() = index_t(std::stoi(kernels.substr(10)));
+  } else {
+    MARIONETTE_CHECK(kernels == "library", "stage1_step: kernels must be library, direct or winograd>=N, got '", kernels, "'");
+  }
 
   pipeline::Stage1Options opt;
   opt.detector = config == "paper" ? model::DetectorConfig::paper() : model::DetectorConfig::fast();
@@ -178,10 +195,10 @@ MARIONETTE_BENCH_OP(stage1_step) {
     r.flop_fwd = 2 * Macs::step_forward(opt.detector, B, T);
     r.flop_fwdbwd = 3 * r.flop_fwd;
   }
-  char note[240];
+  char note[320];
   std::snprintf(note, sizeof note,
-                "%s/%s G%d; occ %.2f%%; %.1f steps/min; loss %.4g; live-tensor peak %.0f MB; data prep %.0f ms (untimed)%s",
-                config.c_str(), encoder.c_str(), G, 100 * occupancy, 60000.0 / r.fwdbwd_ms, last_loss, r.alloc_peak_mb,
+                "%s/%s G%d; kernels %s; occ %.2f%%; %.1f steps/min; loss %.4g; live-tensor peak %.0f MB; data prep %.0f ms (untimed)%s",
+                config.c_str(), encoder.c_str(), G, kernels.c_str(), 100 * occupancy, 60000.0 / r.fwdbwd_ms, last_loss, r.alloc_peak_mb,
                 data_ms, hwm_ok ? "" : "; VmHWM reset failed: no RSS peak");
   r.note = note;
   return r;

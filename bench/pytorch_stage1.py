@@ -475,8 +475,9 @@ def main():
         cases = [c for c in json.load(f) if c["op"] == "stage1_step" and args.only in c["name"]]
     results, done = {}, {}
     for c in cases:
-        # The replica is dense: one run per (config, B, T, K, warmup, reps), shared by the dense and sparse cases.
-        key = json.dumps({k: v for k, v in c.items() if k not in ("name", "encoder")}, sort_keys=True)
+        # The replica is dense: one run per (config, B, T, K, warmup, reps), shared by the dense and sparse cases
+        # and by the kernel choices of ours ("kernels").
+        key = json.dumps({k: v for k, v in c.items() if k not in ("name", "encoder", "kernels")}, sort_keys=True)
         if key not in done:
             p = subprocess.run([sys.executable, os.path.abspath(__file__), "--threads", str(args.threads),
                                 "--child", json.dumps(c)], stdout=subprocess.PIPE, text=True, check=True)

@@ -226,6 +226,30 @@ TEST_CASE("SC-score (Eq. 21): identity, a constructed 0.5, exclusion, accumulati
     CHECK(r.mean_distance_fraction == 0.0);
     CHECK(r.frames == T);
   }
+  SUBCASE("keypoints in one clump score 1.0 on one distinct keypoint; spread ones count each") {
+    // Three joints moving apart; five keypoints near the origin, all joints nearest keypoint 2 in every frame.
+    const int T = 5, J = 3, K = 5;
+    Tensor<double> joints = Tensor<double>::zeros(Shape{T, J, 3});
+    Tensor<double> kp = Tensor<double>::zeros(Shape{T, K, 4});
+    for (int t = 0; t < T; ++t) {
+      for (int j = 0; j < J; ++j) joints.at({t, j, 0}) = double(j) * (1.0 + 0.1 * t);
+      for (int k = 0; k < K; ++k) kp.at({t, k, 0}) = k == 2 ? 0.001 : -0.01 * (k + 1), kp.at({t, k, 3}) = 1.0;
+    }
+    ScScoreAccumulator clump(J, K);
+    clump.add(joints, kp);
+    const ScScore c = clump.result(2.0);
+    CHECK(c.score == 1.0);
+    CHECK(c.assignment == std::vector<int>({2, 2, 2}));
+    CHECK(c.distinct_keypoints == 1);
+    for (int t = 0; t < T; ++t)  // keypoints 0, 3, 4 on the joints: three distinct, SC still 1.0
+      for (int j = 0; j < J; ++j) kp.at({t, j == 0 ? 0 : j + 2, 0}) = joints.at({t, j, 0});
+    ScScoreAccumulator spread(J, K);
+    spread.add(joints, kp);
+    const ScScore s = spread.result(2.0);
+    CHECK(s.score == 1.0);
+    CHECK(s.assignment == std::vector<int>({0, 3, 4}));
+    CHECK(s.distinct_keypoints == 3);
+  }
   SUBCASE("a joint nearest to keypoint 0 in half the frames and to keypoint 1 in the other half: 0.5") {
     // One joint at the origin; keypoints at x = +-1 with the closer one alternating.
     const int T = 4;

@@ -206,8 +206,10 @@ void run_skeleton(const SkeletonArgs& a) {
 // ---- eval ---------------------------------------------------------------------------------------------
 pipeline::EvalReport run_eval(const std::string& pred, const std::string& gt, const std::string& json_out) {
   auto r = pipeline::evaluate_dirs(pred, gt);
-  std::printf("eval: SC-score %.3f over %lld frames; mean joint-to-keypoint distance %.4f (%.1f%% of body size %.3f)",
-              r.sc.score, (long long)r.frames, r.sc.mean_distance, 100 * r.sc.mean_distance_fraction, r.body_size);
+  std::printf("eval: SC-score %.3f over %lld frames (%zu joints assigned to %d distinct keypoint(s)); mean joint-to-keypoint "
+              "distance %.4f (%.1f%% of body size %.3f)",
+              r.sc.score, (long long)r.frames, r.sc.per_joint.size(), r.sc.distinct_keypoints, r.sc.mean_distance,
+              100 * r.sc.mean_distance_fraction, r.body_size);
   if (r.chamfer_x1e4 >= 0) std::printf("; Chamfer x1e4 %.3f", r.chamfer_x1e4);
   std::printf("\n");
   if (!json_out.empty()) write_text_atomic(json_out, r.to_json().dump(1));

@@ -16,6 +16,8 @@ usage: tools/skeleton_quality.sh [options] [-- extra train-skeleton flags]
   --bin PATH        the marionette binary (default: build/release/tools/marionette)
   --threads N       OpenMP threads (default: all cores)
   --seed N          seed of synthesis and training (default: 0)
+  --motion NAME     the motion to synthesize (default: each body's first; e.g. --bodies humanoid --motion
+                    mocap_01_01 for CMU motion capture, `marionette synth --help` lists them)
   --train-seeds L   comma-separated training seeds, each trained on the same sequence (synthesized with
                     --seed); the table gets a row per seed and a mean row per body (default: --seed alone).
                     SC moves by ~0.05-0.1 with the training seed at a few thousand steps (docs/QUALITY.md),
@@ -27,10 +29,11 @@ Writes DIR/quality.md (the table) and DIR/<body>/eval.json (DIR/<body>/seed<N>/e
 EOF
 }
 
-script=skeleton_quality.sh; steps=1200; out="out/quality"; train_seeds=""
+script=skeleton_quality.sh; steps=1200; out="out/quality"; train_seeds=""; motion=()
 script_option() {
   case "$1" in
     --train-seeds) train_seeds="$2" ;;
+    --motion) motion=(--motion "$2") ;;
     *) return 1 ;;
   esac
 }
@@ -43,8 +46,8 @@ for s in "${seeds[@]}"; do
 done
 table="$out/quality.md"
 {
-  echo "| body | preset | steps | train seed | SC-score | target | joint distance / body size | Chamfer x1e4 | train s |"
-  echo "|---|---|---|---|---|---|---|---|---|"
+  echo "| body | preset | steps | train seed | SC-score | target | distinct keypoints / joints | joint distance / body size | Chamfer x1e4 | train s |"
+  echo "|---|---|---|---|---|---|---|---|---|---|"
 } > "$table.tmp"
 IFS=, read -ra list <<< "$bodies"
 for body in "${list[@]}"; do
@@ -56,12 +59,12 @@ for body in "${list[@]}"; do
   esac
   data="$out/$body/data"
   rm -rf "$out/$body"; mkdir -p "$out/$body"
-  "${mk[@]}" synth --body "$body" --frames "$frames" --points 3000 --seed "$seed" --out "$data" > "$out/$body/synth_log.txt" 2>&1
+  "${mk[@]}" synth --body "$body" "${motion[@]}" --frames "$frames" --points 3000 --seed "$seed" --out "$data" > "$out/$body/synth_log.txt" 2>&1
   sums="0 0 0"
   for ts in "${seeds[@]}"; do
     d="$out/$body"; [[ ${#seeds[@]} -gt 1 ]] && d="$out/$body/seed$ts"
     mkdir -p "$d"
-    echo "== $body: $frames frames (synth seed $seed), train $steps steps with seed $ts (preset $preset) ${extra[*]:-}"
+    echo "== $body${motion[1]:+ (${motion[1]})}: $frames frames (synth seed $seed), train $steps steps with seed $ts (preset $preset) ${extra[*]:-}"
     t0=$(date +%s)
     "${mk[@]}" train-skeleton --data "$data" --preset "$preset" --steps "$steps" --seed "$ts" --out "$d/run" \
       "${extra[@]}" > "$d/log.txt" 2>&1
@@ -69,14 +72,14 @@ for body in "${list[@]}"; do
     "${mk[@]}" skeleton --model "$d/run" --input "$data" --out "$d/skeleton" >> "$d/log.txt" 2>&1
     "${mk[@]}" eval --pred "$d/skeleton" --gt "$data" --json "$d/eval.json" | tee -a "$d/log.txt"
     sc=$(field "$d/eval.json" sc_score); fr=$(field "$d/eval.json" mean_joint_distance_fraction)
-    ch=$(field "$d/eval.json" chamfer_x1e4)
+    ch=$(field "$d/eval.json" chamfer_x1e4); dk=$(field "$d/eval.json" distinct_keypoints); nj=$(field "$d/eval.json" joints)
     sums=$(echo "$sums $sc $fr $ch" | awk '{print $1 + $4, $2 + $5, $3 + $6}')
-    echo "$body $preset $steps $ts $sc $target $fr $ch $((t1 - t0))" |
-      awk '{printf "| %s | %s | %s | %s | %.3f | %s | %.1f%% | %.1f | %s |\n", $1, $2, $3, $4, $5, $6, 100 * $7, $8, $9}' >> "$table.tmp"
+    echo "$body $preset $steps $ts $sc $target $fr $ch $((t1 - t0)) $dk $nj" |
+      awk '{printf "| %s | %s | %s | %s | %.3f | %s | %s / %s | %.1f%% | %.1f | %s |\n", $1, $2, $3, $4, $5, $6, $10, $11, 100 * $7, $8, $9}' >> "$table.tmp"
   done
   if [[ ${#seeds[@]} -gt 1 ]]; then
     echo "$sums ${#seeds[@]}" | awk -v b="$body" -v p="$preset" -v st="$steps" -v t="$target" \
-      '{printf "| %s | %s | %s | mean of %d | %.3f | %s | %.1f%% | %.1f | |\n", b, p, st, $4, $1 / $4, t, 100 * $2 / $4, $3 / $4}' >> "$table.tmp"
+      '{printf "| %s | %s | %s | mean of %d | %.3f | %s | | %.1f%% | %.1f | |\n", b, p, st, $4, $1 / $4, t, 100 * $2 / $4, $3 / $4}' >> "$table.tmp"
   fi
 done
 mv "$table.tmp" "$table"

@@ -55,6 +55,10 @@ struct ScScore {
   double score = 0;                     // mean_j max_k p_j(k)
   std::vector<double> per_joint;        // max_k p_j(k), (J)
   std::vector<int> assignment;          // j -> argmax_k votes, -1 if no vote
+  // How many different keypoints the joints are assigned to. Read SC beside it: keypoints that do not move
+  // relative to each other score 1.0 (an untrained detector's clump gives every joint the same nearest keypoint
+  // in every frame: robot at grid 64, 2 training steps, SC 1.000 with 1 distinct keypoint; docs/QUALITY.md).
+  int distinct_keypoints = 0;
   std::vector<double> probability;      // p_j(k), (J, K) row-major
   std::vector<double> joint_distance;   // mean |joint_j - keypoint_assignment[j]|, NaN if undefined
   double mean_distance = std::numeric_limits<double>::quiet_NaN();
@@ -159,6 +163,9 @@ class ScScoreAccumulator {
       }
     }
     r.score = sum / J_;
+    std::vector<char> used(std::size_t(K_), 0);
+    for (int a : r.assignment)
+      if (a >= 0 && !used[std::size_t(a)]) used[std::size_t(a)] = 1, ++r.distinct_keypoints;
     if (dcount > 0) r.mean_distance = dsum / dcount;
     if (body_height > 0 && dcount > 0) r.mean_distance_fraction = r.mean_distance / body_height;
     return r;

@@ -1,7 +1,8 @@
 // marionette/pipeline/evaluate.hpp: the paper's skeleton metrics between an output folder of
 // `marionette skeleton` and a ground-truth folder of `marionette synth` (docs/FORMATS.md).
 //
-//   SC-score (Eq. 21)   over all frames; keypoints with mean alpha < 0.2 in a frame excluded (spec 7)
+//   SC-score (Eq. 21)   over all frames; keypoints with mean alpha < 0.2 in a frame excluded (spec 7);
+//                       with it, how many distinct keypoints the joints are assigned to (a clump scores 1.0)
 //   joint distance      mean |GT joint - its assigned keypoint| (the keypoint SC assigns the joint to),
 //                       raw (input units) and as a fraction of the body size = the mean over frames of
 //                       the largest extent of the GT joints' bounding box
@@ -30,7 +31,9 @@ struct EvalReport {
                         {"mean_joint_distance_fraction", sc.mean_distance_fraction},
                         {"body_size", body_size},
                         {"per_joint_sc", sc.per_joint},
-                        {"assignment", sc.assignment}};
+                        {"assignment", sc.assignment},
+                        {"distinct_keypoints", sc.distinct_keypoints},
+                        {"joints", sc.per_joint.size()}};
     if (chamfer_x1e4 >= 0) j["chamfer_x1e4"] = chamfer_x1e4;
     return j;
   }
