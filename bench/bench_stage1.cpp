@@ -113,19 +113,12 @@ MARIONETTE_BENCH_OP(stage1_step) {
   const int warmup = c.value("warmup", 1), reps = c.value("reps", 3);
   MARIONETTE_CHECK(config == "paper" || config == "fast", "stage1_step: config must be paper or fast, got '", config, "'");
   const std::string kernels = c.value("kernels", std::string("library"));
-  struct KernelChoice {  // the case's conv kernels, restored on the way out
-    bool on = cpu::winograd_enabled();
-    index_t extent = cpu::winograd_min_extent();
-    ~KernelChoice() { cpu::winograd_enabled() = on, cpu::winograd_min_extent() = extent; }
-  } restore;
-  if (kernels == "direct") {
-    cpu::winograd_enabled() = false;
-  } else if (kernels.rfind("winograd>=", 0) == 0) {
-    cpu::winograd_enabled() = true;
-    cpu::winograd_min_extent() = index_t(std::stoi(kernels.substr(10)));
-  } else {
-    MARIONETTE_CHECK(kernels == "library", "stage1_step: kernels must be library, direct or winograd>=N, got '", kernels, "'");
-  }
+  MARIONETTE_CHECK(kernels == "library" || kernels == "direct" || kernels.rfind("winograd>=", 0) == 0,
+                   "stage1_step: kernels must be library, direct or winograd>=N, got '", kernels, "'");
+  // The case's conv kernels, restored on the way out; "library" keeps the switches as they are.
+  const bool library = kernels == "library", direct = kernels == "direct";
+  cpu::WinogradScope scope(library ? cpu::winograd_enabled() : !direct,
+                           library || direct ? cpu::winograd_min_extent() : index_t(std::stoi(kernels.substr(10))));
 
   pipeline::Stage1Options opt;
   opt.detector = config == "paper" ? model::DetectorConfig::paper() : model::DetectorConfig::fast();

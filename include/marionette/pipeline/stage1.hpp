@@ -373,18 +373,7 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
   for (const Sequence& s : data) validate_sequence(s, 2);
   // The conv kernels of this run (Stage1Options::winograd, winograd_min_extent), restored on the way out,
   // exceptions included.
-  struct KernelChoice {
-    bool saved = cpu::winograd_enabled();
-    index_t saved_extent = cpu::winograd_min_extent();
-    KernelChoice(bool on, int extent) {
-      cpu::winograd_enabled() = on;
-      cpu::winograd_min_extent() = extent;
-    }
-    ~KernelChoice() {
-      cpu::winograd_enabled() = saved;
-      cpu::winograd_min_extent() = saved_extent;
-    }
-  } kernels(opt.winograd, opt.winograd_min_extent);
+  cpu::WinogradScope kernels(opt.winograd, opt.winograd_min_extent);
   index_t gt_J = 0;
   if (opt.supervise_gt) {
     MARIONETTE_CHECK(opt.ground_truth.size() == data.size(), "train_stage1: supervise_gt needs the ground truth of "

@@ -1130,6 +1130,26 @@ inline index_t& winograd_min_extent() {
   return e;
 }
 
+// Sets both switches for a scope (a training run, a benchmark case) and restores them on the way out,
+// exceptions included.
+class WinogradScope {
+ public:
+  WinogradScope(bool on, index_t min_extent) {
+    winograd_enabled() = on;
+    winograd_min_extent() = min_extent;
+  }
+  ~WinogradScope() {
+    winograd_enabled() = saved_on_;
+    winograd_min_extent() = saved_extent_;
+  }
+  WinogradScope(const WinogradScope&) = delete;
+  WinogradScope& operator=(const WinogradScope&) = delete;
+
+ private:
+  bool saved_on_ = winograd_enabled();
+  index_t saved_extent_ = winograd_min_extent();
+};
+
 namespace conv_detail {
 inline bool winograd_extent_ok(const Conv3dShape& g) { return std::min({g.D, g.H, g.W}) >= winograd_min_extent(); }
 inline bool use_winograd(const Conv3dShape& g) { return winograd_enabled() && winograd_applies(g) && winograd_extent_ok(g); }
