@@ -201,9 +201,12 @@ inline void tap_loop(VecF (&acc)[CB][R], const float* const (&in)[R], const floa
     const index_t off = io[t];
     const float* wt = wc + wo[t] * CB;
     VecF v[R];
+    MARIONETTE_UNROLL
     for (int r = 0; r < R; ++r) v[r] = loadu(in[r] + off);
+    MARIONETTE_UNROLL
     for (int b = 0; b < CB; ++b) {
       const VecF wb = set1(wt[b]);
+      MARIONETTE_UNROLL
       for (int r = 0; r < R; ++r) acc[b][r] = fma(wb, v[r], acc[b][r]);
     }
   }
@@ -213,8 +216,10 @@ template <int R, int CB>
 inline void fma_taps(VecF (&acc)[CB][R], const VecF (&v)[R], const float* wc, const index_t*& wo, int n) {
   for (int i = 0; i < n; ++i, ++wo) {
     const float* wt = wc + *wo * CB;
+    MARIONETTE_UNROLL
     for (int b = 0; b < CB; ++b) {
       const VecF wb = set1(wt[b]);
+      MARIONETTE_UNROLL
       for (int r = 0; r < R; ++r) acc[b][r] = fma(wb, v[r], acc[b][r]);
     }
   }
@@ -227,6 +232,7 @@ inline void group_loop(VecF (&acc)[2][CB][R], const float* const (&in)[R], const
   for (int g = 0; g < a.ngroups; ++g) {
     const index_t off = a.goff[g];
     VecF v[R];
+    MARIONETTE_UNROLL
     for (int r = 0; r < R; ++r) v[r] = loadu(in[r] + off);
     fma_taps<R, CB>(acc[0], v, wc, wo, a.gn[2 * g]);
     fma_taps<R, CB>(acc[1], v, wc, wo, a.gn[2 * g + 1]);
@@ -251,14 +257,18 @@ inline void wprog_step(VecF (&acc)[2][CB][R], const float* const (&in)[R], index
   constexpr int t0 = Prog::tap(0, U), t1 = Prog::tap(1, U);
   if constexpr (t0 >= 0 || t1 >= 0) {
     VecF v[R];
+    MARIONETTE_UNROLL
     for (int r = 0; r < R; ++r) v[r] = loadu(in[r] + off + U);
+    MARIONETTE_UNROLL
     for (int b = 0; b < CB; ++b) {
       if constexpr (t0 >= 0) {
         const VecF wb = set1(wr[t0 * CB + b]);
+        MARIONETTE_UNROLL
         for (int r = 0; r < R; ++r) acc[0][b][r] = fma(wb, v[r], acc[0][b][r]);
       }
       if constexpr (t1 >= 0) {
         const VecF wb = set1(wr[t1 * CB + b]);
+        MARIONETTE_UNROLL
         for (int r = 0; r < R; ++r) acc[1][b][r] = fma(wb, v[r], acc[1][b][r]);
       }
     }
@@ -279,21 +289,27 @@ template <int R, int NPH, class Prog, int CB>
 void corr_tile(const TileArgs& a, const Slot* sl, const float* w, index_t wstride, const float* bias, int ncb,
                bool accumulate) {
   VecF acc[NPH][CB][R];
+  MARIONETTE_UNROLL
   for (int ph = 0; ph < NPH; ++ph)
+    MARIONETTE_UNROLL
     for (int b = 0; b < CB; ++b) {
       const VecF init = (!accumulate && bias && b < ncb) ? set1(bias[b]) : zero();
+      MARIONETTE_UNROLL
       for (int r = 0; r < R; ++r) acc[ph][b][r] = init;
     }
   const float* in[R];
+  MARIONETTE_UNROLL
   for (int r = 0; r < R; ++r) in[r] = sl[r].in;
   for (index_t c = 0; c < a.Cred; ++c) {
     const float* wc = w + c * wstride;
     if constexpr (NPH == 1) tap_loop<R, CB>(acc[0], in, wc, a.ioff, a.woff, a.ntaps);
     else if constexpr (std::is_void_v<Prog>) group_loop<R, CB>(acc, in, wc, a);
     else wprog_loop<Prog, R, CB>(acc, in, wc, a);
+    MARIONETTE_UNROLL
     for (int r = 0; r < R; ++r) in[r] += a.in_cstride;
   }
   for (int b = 0; b < ncb; ++b)
+    MARIONETTE_UNROLL
     for (int r = 0; r < R; ++r) {
       float* o = sl[r].out + b * a.out_cstride;
       if constexpr (NPH == 1) {
@@ -333,6 +349,7 @@ Tensor<float> pack_blocks(const float* w, index_t Co, index_t Ci, index_t taps, 
     for (index_t i = b; i < e; ++i) {
       const index_t blk = i / O, o = i % O;
       float* di = d + i * taps * CB;
+      MARIONETTE_UNROLL
       for (int q = 0; q < CB; ++q) {
         const index_t c = blk * CB + q;
         const index_t co = blocked == 0 ? c : o, ci = blocked == 0 ? o : c;
@@ -445,7 +462,9 @@ inline void k2_dot(float* y, const float* w, const float* G, const float* b, con
       const index_t co0 = tile / npb * kCB, p0 = tile % npb * kR;
       const float* wr[kCB];
       const float* gr[kR];
+      MARIONETTE_UNROLL
       for (int q = 0; q < kCB; ++q) wr[q] = w + std::min(co0 + q, c.Co - 1) * J;
+      MARIONETTE_UNROLL
       for (int r = 0; r < kR; ++r) gr[r] = G + std::min(p0 + r, npos - 1) * J;
       VecF acc[kCB][kR];
       for (auto& row : acc)
@@ -453,9 +472,12 @@ inline void k2_dot(float* y, const float* w, const float* G, const float* b, con
       for (index_t j = 0; j < J; j += kLanes) {
         const int n = int(std::min<index_t>(kLanes, J - j));
         VecF wv[kCB];
+        MARIONETTE_UNROLL
         for (int q = 0; q < kCB; ++q) wv[q] = n == kLanes ? loadu(wr[q] + j) : load_partial(wr[q] + j, n);
+        MARIONETTE_UNROLL
         for (int r = 0; r < kR; ++r) {
           const VecF gv = n == kLanes ? loadu(gr[r] + j) : load_partial(gr[r] + j, n);
+          MARIONETTE_UNROLL
           for (int q = 0; q < kCB; ++q) acc[q][r] = fma(wv[q], gv, acc[q][r]);
         }
       }
@@ -482,6 +504,7 @@ inline void k2_scatter(float* dx, const float* w, const float* dy, const float* 
     for (index_t tile = tb; tile < te; ++tile) {
       const index_t p0 = tile / njb * kP, j0 = tile % njb * kV * kLanes;
       const float* dr[kP];
+      MARIONETTE_UNROLL
       for (int q = 0; q < kP; ++q) {
         const index_t pos = std::min(p0 + q, npos - 1);
         dr[q] = dy + (pos / vs * c.Co) * vs + pos % vs;
@@ -491,17 +514,22 @@ inline void k2_scatter(float* dx, const float* w, const float* dy, const float* 
         for (auto& v : row) v = zero();
       for (index_t co = 0; co < c.Co; ++co) {
         VecF wv[kV];
+        MARIONETTE_UNROLL
         for (int v = 0; v < kV; ++v) {
           const index_t j = j0 + v * kLanes;
           const int n = int(std::clamp<index_t>(J - j, 0, kLanes));
           wv[v] = n == kLanes ? loadu(w + co * J + j) : load_partial(w + co * J + j, n);
         }
+        MARIONETTE_UNROLL
         for (int q = 0; q < kP; ++q) {
           const VecF xv = set1(dr[q][co * vs]);
+          MARIONETTE_UNROLL
           for (int v = 0; v < kV; ++v) acc[q][v] = fma(xv, wv[v], acc[q][v]);
         }
       }
+      MARIONETTE_UNROLL
       for (int q = 0; q < kP; ++q)
+        MARIONETTE_UNROLL
         for (int v = 0; v < kV; ++v) store(tmp[q] + v * kLanes, acc[q][v]);
       for (int q = 0; q < kP && p0 + q < npos; ++q) {
         const index_t pos = p0 + q, n = pos / vs, o = pos % vs;
@@ -525,6 +553,7 @@ inline void k2_wgrad(float* dw, const float* dy, const float* G, const Conv3dSha
     for (index_t tile = tb; tile < te; ++tile) {
       const index_t co0 = tile / njb * kCB, j0 = tile % njb * kR * kLanes;
       int nj[kR];
+      MARIONETTE_UNROLL
       for (int v = 0; v < kR; ++v) nj[v] = int(std::clamp<index_t>(J - j0 - v * kLanes, 0, kLanes));
       VecF acc[kCB][kR];
       for (auto& row : acc)
@@ -533,13 +562,17 @@ inline void k2_wgrad(float* dw, const float* dy, const float* G, const Conv3dSha
         const index_t n = pos / vs, o = pos % vs;
         const float* g = G + pos * J + j0;
         VecF gv[kR];
+        MARIONETTE_UNROLL
         for (int v = 0; v < kR; ++v) gv[v] = nj[v] == kLanes ? loadu(g + v * kLanes) : load_partial(g + v * kLanes, nj[v]);
+        MARIONETTE_UNROLL
         for (int q = 0; q < kCB; ++q) {
           const VecF xv = set1(dy[(n * c.Co + std::min(co0 + q, c.Co - 1)) * vs + o]);
+          MARIONETTE_UNROLL
           for (int v = 0; v < kR; ++v) acc[q][v] = fma(xv, gv[v], acc[q][v]);
         }
       }
       for (int q = 0; q < kCB && co0 + q < c.Co; ++q)
+        MARIONETTE_UNROLL
         for (int v = 0; v < kR; ++v) {
           if (nj[v] == 0) continue;
           float* d = dw + (co0 + q) * J + j0 + v * kLanes;
@@ -750,10 +783,12 @@ inline void transposed(float* dx, const float* dy, const float* w, const float* 
 inline void transpose_block(VecF (&r)[kLanes]) {
   for (int n = kLanes; n > 1; n /= 2) {
     VecF t[kLanes];
+    MARIONETTE_UNROLL
     for (int i = 0; i < kLanes / 2; ++i) {
       t[2 * i] = zip_lo(r[i], r[i + kLanes / 2]);
       t[2 * i + 1] = zip_hi(r[i], r[i + kLanes / 2]);
     }
+    MARIONETTE_UNROLL
     for (int i = 0; i < kLanes; ++i) r[i] = t[i];
   }
 }
@@ -773,6 +808,7 @@ inline Tensor<float> channels_last(const float* src, index_t N, index_t C, index
           const index_t np = std::min<index_t>(kLanes, pe - p0);
           const float* sn = src + n * C * vol + p0;
           VecF r[kLanes];
+          MARIONETTE_UNROLL
           for (int q = 0; q < kLanes; ++q) {
             const index_t c = c0 + q;
             r[q] = c >= C ? zero() : np == kLanes ? loadu(sn + c * vol) : load_partial(sn + c * vol, int(np));
@@ -807,39 +843,53 @@ void wgrad_tile(const WgradArgs& a, float* part, const float* const* xrow0, inde
   static_assert(!P || (CV == 1 && S == 1), "pairs need one vector of channels and stride 1");
   index_t xo[CIB];
   float* pp[CIB];
+  MARIONETTE_UNROLL
   for (int i = 0; i < CIB; ++i) {
     const index_t f = f0 + i;
     xo[i] = xoff + (f % a.Ci) * a.xc + (f / a.Ci) * a.xrow + kw0;
     pp[i] = part + (f * a.k + kw0) * a.Cp + c0;
   }
   VecF acc[CIB][KW][CV];
+  MARIONETTE_UNROLL
   for (int i = 0; i < CIB; ++i)
+    MARIONETTE_UNROLL
     for (int q = 0; q < KW; ++q)
+      MARIONETTE_UNROLL
       for (int v = 0; v < CV; ++v) acc[i][q][v] = loadu(pp[i] + q * a.Cp + v * kLanes);
   for (int rr = 0; rr < nrows; ++rr) {
     const float* d = dyrow[rr] + c0;
     const float* xs[CIB];
+    MARIONETTE_UNROLL
     for (int i = 0; i < CIB; ++i) xs[i] = xrow0[rr] + xo[i];
     if constexpr (P) {
       for (index_t ow = 0; ow < a.Wo; ow += 2) {
         const VecF dv = zip_lo(load(d + ow * a.Cp), ow + 1 < a.Wo ? load(d + (ow + 1) * a.Cp) : zero());
+        MARIONETTE_UNROLL
         for (int i = 0; i < CIB; ++i)
+          MARIONETTE_UNROLL
           for (int q = 0; q < KW; ++q) acc[i][q][0] = fma(broadcast2(xs[i] + ow + q), dv, acc[i][q][0]);
       }
     } else {
       for (index_t ow = 0; ow < a.Wo; ++ow) {
         VecF dv[CV];
+        MARIONETTE_UNROLL
         for (int v = 0; v < CV; ++v) dv[v] = load(d + ow * a.Cp + v * kLanes);
+        MARIONETTE_UNROLL
         for (int i = 0; i < CIB; ++i)
+          MARIONETTE_UNROLL
           for (int q = 0; q < KW; ++q) {
             const VecF xv = set1(xs[i][S * ow + q]);
+            MARIONETTE_UNROLL
             for (int v = 0; v < CV; ++v) acc[i][q][v] = fma(xv, dv[v], acc[i][q][v]);
           }
       }
     }
   }
+  MARIONETTE_UNROLL
   for (int i = 0; i < CIB; ++i)
+    MARIONETTE_UNROLL
     for (int q = 0; q < KW; ++q)
+      MARIONETTE_UNROLL
       for (int v = 0; v < CV; ++v) storeu(pp[i] + q * a.Cp + v * kLanes, acc[i][q][v]);
 }
 
@@ -903,10 +953,13 @@ inline void weight_grad_pointwise(float* dw, const float* dy, const float* x, co
           index_t o = pb;
           for (; o + kLanes <= pe; o += kLanes) {
             VecF d[kCoB];
+            MARIONETTE_UNROLL
             for (int a = 0; a < kCoB; ++a) d[a] = a < nco ? loadu(dyn + a * vol + o) : zero();
+            MARIONETTE_UNROLL
             for (int b = 0; b < kCiB; ++b) {
               if (b >= nci) break;
               const VecF xv = loadu(xn + b * vol + o);
+              MARIONETTE_UNROLL
               for (int a = 0; a < kCoB; ++a) acc[a][b] = fma(d[a], xv, acc[a][b]);
             }
           }
@@ -953,24 +1006,30 @@ void weight_grad_small_co(float* dw, const float* dy, const float* xpd, const Pa
       }
       for (index_t co = 0; co < Co; ++co)
         for (index_t ci = 0; ci < Ci; ++ci)
+          MARIONETTE_UNROLL
           for (int kd = 0; kd < K; ++kd)
+            MARIONETTE_UNROLL
             for (int kh = 0; kh < K; ++kh) {
               const index_t xo = ci * P.chan() + kd * P.plane() + kh * P.row(), dyo = co * vol;
               VecF acc[K];
+              MARIONETTE_UNROLL
               for (int q = 0; q < K; ++q) acc[q] = zero();
               for (int rr = 0; rr < nr; ++rr) {
                 const float* d = dyrow[std::size_t(rr)] + dyo;
                 const float* x = xrow[std::size_t(rr)] + xo;
                 for (index_t ow = 0; ow < full; ow += kLanes) {
                   const VecF dv = loadu(d + ow);
+                  MARIONETTE_UNROLL
                   for (int q = 0; q < K; ++q) acc[q] = fma(dv, loadu(x + ow + q), acc[q]);
                 }
                 if (tail) {
                   const VecF dv = load_partial(d + full, tail);
+                  MARIONETTE_UNROLL
                   for (int q = 0; q < K; ++q) acc[q] = fma(dv, load_partial(x + full + q, tail), acc[q]);
                 }
               }
               double* pk = part + ((co * Ci + ci) * K + kd) * K * K + kh * K;
+              MARIONETTE_UNROLL
               for (int q = 0; q < K; ++q) pk[q] += double(hsum(acc[q]));
             }
     }
@@ -1057,6 +1116,7 @@ inline void weight_grad(float* dw, const float* dy, const float* x, const Conv3d
       const index_t co0 = i / nub * kLanes, u0 = i % nub * kLanes;
       const int nuv = int(std::min<index_t>(kLanes, nu - u0)), ncv = int(std::min<index_t>(kLanes, Co - co0));
       VecF r[kLanes];
+      MARIONETTE_UNROLL
       for (int q = 0; q < kLanes; ++q) {
         r[q] = zero();
         if (q >= nuv) continue;

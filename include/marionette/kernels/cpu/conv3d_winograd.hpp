@@ -83,6 +83,7 @@ inline Tensor<float> winograd_weights(const float* w, index_t Co, index_t Ci, bo
       const index_t co = i / ncv, ci0 = i % ncv * kLanes;
       const int n = int(std::min<index_t>(kLanes, Ci - ci0));
       for (int t = 0; t < 27; ++t)
+        MARIONETTE_UNROLL
         for (int l = 0; l < kLanes; ++l) {
           const index_t ci = ci0 + l;
           float v = 0.f;
@@ -91,22 +92,30 @@ inline Tensor<float> winograd_weights(const float* w, index_t Co, index_t Ci, bo
         }
       // Along W, then H, then D.
       VecF t1[3][3][4], t2[3][4][4];
+      MARIONETTE_UNROLL
       for (int kd = 0; kd < 3; ++kd)
+        MARIONETTE_UNROLL
         for (int kh = 0; kh < 3; ++kh) {
           const float* r = tap[(kd * 3 + kh) * 3];
           g3(loadu(r), loadu(r + kLanes), loadu(r + 2 * kLanes), t1[kd][kh]);
         }
+      MARIONETTE_UNROLL
       for (int kd = 0; kd < 3; ++kd)
+        MARIONETTE_UNROLL
         for (int c = 0; c < 4; ++c) {
           VecF q[4];
           g3(t1[kd][0][c], t1[kd][1][c], t1[kd][2][c], q);
+          MARIONETTE_UNROLL
           for (int a = 0; a < 4; ++a) t2[kd][a][c] = q[a];
         }
       float* dst = u + co * Ci + ci0;
+      MARIONETTE_UNROLL
       for (int bb = 0; bb < 4; ++bb)
+        MARIONETTE_UNROLL
         for (int c = 0; c < 4; ++c) {
           VecF q[4];
           g3(t2[0][bb][c], t2[1][bb][c], t2[2][bb][c], q);
+          MARIONETTE_UNROLL
           for (int a = 0; a < 4; ++a) {
             float* d = dst + ((a * 4 + bb) * 4 + c) * uxi;
             if (n == kLanes) storeu(d, q[a]);
@@ -134,16 +143,20 @@ inline void at4(VecF m0, VecF m1, VecF m2, VecF m3, VecF& y0, VecF& y1) {
 inline void input_tiles(float* V, index_t vstride, const float* in, const Padded& P, int n) {
   VecF tmp[4][16];  // [h][d-freq * 4 + w-freq]
   const index_t wq = P.Wq;
+  MARIONETTE_UNROLL
   for (int h = 0; h < 4; ++h) {
     VecF t[4][4];  // [d][w-freq]
+    MARIONETTE_UNROLL
     for (int d = 0; d < 4; ++d) {
       const float* r = in + d * P.plane() + h * P.row();
       VecF c0 = loadu(r), c1 = loadu(r + wq), c2 = loadu(r + 1), c3 = loadu(r + wq + 1);
       bt4(c0, c1, c2, c3);
       t[d][0] = c0, t[d][1] = c1, t[d][2] = c2, t[d][3] = c3;
     }
+    MARIONETTE_UNROLL
     for (int c = 0; c < 4; ++c) {
       bt4(t[0][c], t[1][c], t[2][c], t[3][c]);
+      MARIONETTE_UNROLL
       for (int a = 0; a < 4; ++a) tmp[h][a * 4 + c] = t[a][c];
     }
   }
@@ -152,6 +165,7 @@ inline void input_tiles(float* V, index_t vstride, const float* in, const Padded
     bt4(h0, h1, h2, h3);
     const int a = ac / 4, c = ac % 4;
     const VecF hv[4] = {h0, h1, h2, h3};
+    MARIONETTE_UNROLL
     for (int b = 0; b < 4; ++b) {
       float* dst = V + ((a * 4 + b) * 4 + c) * vstride;
       if (n == kLanes) storeu(dst, hv[b]);
@@ -166,18 +180,23 @@ inline void input_tiles(float* V, index_t vstride, const float* in, const Padded
 inline void output_tiles(float* out, index_t H, index_t W, const float* M, index_t mstride, int nd, int nh,
                          index_t nw, float bias, bool accumulate) {
   VecF q[4][2][2];  // [d-freq][oh][ow]: A^T applied along W, then H
+  MARIONETTE_UNROLL
   for (int a = 0; a < 4; ++a) {
     VecF r[4][2];  // [h-freq][ow]
+    MARIONETTE_UNROLL
     for (int b = 0; b < 4; ++b) {
       const float* m = M + ((a * 4 + b) * 4) * mstride;
       at4(loadu(m), loadu(m + mstride), loadu(m + 2 * mstride), loadu(m + 3 * mstride), r[b][0], r[b][1]);
     }
+    MARIONETTE_UNROLL
     for (int ow = 0; ow < 2; ++ow) at4(r[0][ow], r[1][ow], r[2][ow], r[3][ow], q[a][0][ow], q[a][1][ow]);
   }
   const VecF vb = set1(bias);
   const int n0 = int(std::min<index_t>(nw, kLanes)), n1 = int(std::clamp<index_t>(nw - kLanes, 0, kLanes));
   VecF y[2][2][2];  // [od][oh][ow]: and along D
+  MARIONETTE_UNROLL
   for (int oh = 0; oh < 2; ++oh)
+    MARIONETTE_UNROLL
     for (int ow = 0; ow < 2; ++ow) at4(q[0][oh][ow], q[1][oh][ow], q[2][oh][ow], q[3][oh][ow], y[0][oh][ow], y[1][oh][ow]);
   for (int od = 0; od < nd; ++od)
     for (int oh = 0; oh < nh; ++oh) {
@@ -197,18 +216,25 @@ template <int R>
 void product_tile(float* C, index_t cstride, const float* A, index_t astride, const float* B, index_t bstride,
                   index_t nk, bool accumulate) {
   VecF acc[kCB][R];
+  MARIONETTE_UNROLL
   for (int b = 0; b < kCB; ++b)
+    MARIONETTE_UNROLL
     for (int r = 0; r < R; ++r) acc[b][r] = zero();
   for (index_t k = 0; k < nk; ++k) {
     const float* v = B + k * bstride;
     VecF x[R];
+    MARIONETTE_UNROLL
     for (int r = 0; r < R; ++r) x[r] = loadu(v + r * kLanes);
+    MARIONETTE_UNROLL
     for (int b = 0; b < kCB; ++b) {
       const VecF ab = set1(A[b * astride + k]);
+      MARIONETTE_UNROLL
       for (int r = 0; r < R; ++r) acc[b][r] = fma(ab, x[r], acc[b][r]);
     }
   }
+  MARIONETTE_UNROLL
   for (int b = 0; b < kCB; ++b)
+    MARIONETTE_UNROLL
     for (int r = 0; r < R; ++r) {
       float* c = C + b * cstride + r * kLanes;
       storeu(c, accumulate ? add(loadu(c), acc[b][r]) : acc[b][r]);
@@ -334,21 +360,29 @@ inline void a2(VecF y0, VecF y1, VecF (&z)[4]) {
 // row (2td, 2th), phase 0, column tw0; n lanes are real (the others read as zero). Writes Z[xi * zstride].
 inline void output_tiles_adjoint(float* Z, index_t zstride, const float* dy, const Padded& Q, int n) {
   VecF y[2][2][2];  // [od][oh][ow]
+  MARIONETTE_UNROLL
   for (int od = 0; od < 2; ++od)
+    MARIONETTE_UNROLL
     for (int oh = 0; oh < 2; ++oh) {
       const float* r = dy + od * Q.plane() + oh * Q.row();
       y[od][oh][0] = n == kLanes ? loadu(r) : load_partial(r, n);
       y[od][oh][1] = n == kLanes ? loadu(r + Q.Wq) : load_partial(r + Q.Wq, n);
     }
   VecF q[2][2][4];  // [oh][ow][d-freq]
+  MARIONETTE_UNROLL
   for (int oh = 0; oh < 2; ++oh)
+    MARIONETTE_UNROLL
     for (int ow = 0; ow < 2; ++ow) a2(y[0][oh][ow], y[1][oh][ow], q[oh][ow]);
+  MARIONETTE_UNROLL
   for (int a = 0; a < 4; ++a) {
     VecF r[2][4];  // [ow][h-freq]
+    MARIONETTE_UNROLL
     for (int ow = 0; ow < 2; ++ow) a2(q[0][ow][a], q[1][ow][a], r[ow]);
+    MARIONETTE_UNROLL
     for (int b = 0; b < 4; ++b) {
       VecF z[4];
       a2(r[0][b], r[1][b], z);
+      MARIONETTE_UNROLL
       for (int c = 0; c < 4; ++c) {
         float* d = Z + ((a * 4 + b) * 4 + c) * zstride;
         if (n == kLanes) storeu(d, z[c]);
@@ -414,10 +448,12 @@ inline void winograd_weight_grad(float* dw, const float* dy, const float* x, con
         for (index_t c0 = 0; c0 < Cip; c0 += kLanes)
           for (int t0 = 0; t0 < used * kLanes; t0 += kLanes) {
             VecF r[kLanes];
+            MARIONETTE_UNROLL
             for (int q = 0; q < kLanes; ++q)
               r[q] = c0 + q < Ci ? loadu(vd + xi * vxi + (c0 + q) * stride + t0) : zero();
             transpose_block(r);
             float* d = td_ + xi * txi + index_t(t0) * Cip + c0;
+            MARIONETTE_UNROLL
             for (int j = 0; j < kLanes; ++j) storeu(d + j * Cip, valid[t0 + j] ? r[j] : zero());
           }
       const index_t nt = index_t(used) * kLanes;
@@ -443,21 +479,29 @@ inline void winograd_weight_grad(float* dw, const float* dy, const float* x, con
       const index_t co = i / ncv, ci0 = i % ncv * kLanes;
       const float* u = du + co * Cip + ci0;
       VecF t1[4][4][3], t2[4][3][3];  // along W: [a][b][kw]; then H: [a][kh][kw]
+      MARIONETTE_UNROLL
       for (int a = 0; a < 4; ++a)
+        MARIONETTE_UNROLL
         for (int bq = 0; bq < 4; ++bq) {
           const float* r = u + ((a * 4 + bq) * 4) * uxi;
           gt4(loadu(r), loadu(r + uxi), loadu(r + 2 * uxi), loadu(r + 3 * uxi), t1[a][bq]);
         }
+      MARIONETTE_UNROLL
       for (int a = 0; a < 4; ++a)
+        MARIONETTE_UNROLL
         for (int kw = 0; kw < 3; ++kw) {
           VecF h[3];
           gt4(t1[a][0][kw], t1[a][1][kw], t1[a][2][kw], t1[a][3][kw], h);
+          MARIONETTE_UNROLL
           for (int kh = 0; kh < 3; ++kh) t2[a][kh][kw] = h[kh];
         }
+      MARIONETTE_UNROLL
       for (int kh = 0; kh < 3; ++kh)
+        MARIONETTE_UNROLL
         for (int kw = 0; kw < 3; ++kw) {
           VecF d3[3];
           gt4(t2[0][kh][kw], t2[1][kh][kw], t2[2][kh][kw], t2[3][kh][kw], d3);
+          MARIONETTE_UNROLL
           for (int kd = 0; kd < 3; ++kd) storeu(tap[(kd * 3 + kh) * 3 + kw], d3[kd]);
         }
       const int n = int(std::min<index_t>(kLanes, Ci - ci0));

@@ -122,11 +122,13 @@ void render_item(float* o, const float* fx, const float* fy, const float* fz, fl
   using namespace simd;
   if constexpr (NV > 0) {
     VecF ez[NV];
+    MARIONETTE_UNROLL
     for (int v = 0; v < NV; ++v) ez[v] = loadu(fz + v * kLanes);
     for (index_t i = 0; i < g; ++i) {
       const float ai = a * fx[i];  // the reference's (alpha ex[i]) ey[j] ez[l], same rounding
       for (index_t j = 0; j < g; ++j, o += NV * kLanes) {
         const VecF c = set1(ai * fy[j]);
+        MARIONETTE_UNROLL
         for (int v = 0; v < NV; ++v) storeu(o + v * kLanes, mul(c, ez[v]));
       }
     }
@@ -154,19 +156,24 @@ void contract_item(float* p0, float* C, const float* x, const float* wx, const f
   if constexpr (NV > 0) {
     constexpr int U = NV >= 4 ? 1 : 4 / NV;  // independent accumulator sets: >= 4 FMA chains in flight
     VecF ezv[NV];
+    MARIONETTE_UNROLL
     for (int v = 0; v < NV; ++v) ezv[v] = loadu(ez + v * kLanes);
     constexpr index_t row = NV * kLanes;
     for (index_t i = 0; i < g; ++i) {
       VecF D[U][NV];
+      MARIONETTE_UNROLL
       for (int u = 0; u < U; ++u)
+        MARIONETTE_UNROLL
         for (int v = 0; v < NV; ++v) D[u][v] = zero();
       const VecF w = set1(wx[i]);
       const float* xi = x + i * g * row;
       index_t j = 0;
       for (; j + U <= g; j += U)
+        MARIONETTE_UNROLL
         for (int u = 0; u < U; ++u) {
           const VecF wyj = set1(wy[j + u]);
           float* Cj = C + (j + u) * gp;
+          MARIONETTE_UNROLL
           for (int v = 0; v < NV; ++v) {
             const VecF r = loadu(xi + (j + u) * row + v * kLanes);
             D[u][v] = fma(wyj, r, D[u][v]);
@@ -176,6 +183,7 @@ void contract_item(float* p0, float* C, const float* x, const float* wx, const f
       for (; j < g; ++j) {
         const VecF wyj = set1(wy[j]);
         float* Cj = C + j * gp;
+        MARIONETTE_UNROLL
         for (int v = 0; v < NV; ++v) {
           const VecF r = loadu(xi + j * row + v * kLanes);
           D[0][v] = fma(wyj, r, D[0][v]);
@@ -183,8 +191,10 @@ void contract_item(float* p0, float* C, const float* x, const float* wx, const f
         }
       }
       VecF acc = zero();
+      MARIONETTE_UNROLL
       for (int v = 0; v < NV; ++v) {
         VecF d = D[0][v];
+        MARIONETTE_UNROLL
         for (int u = 1; u < U; ++u) d = add(d, D[u][v]);
         acc = fma(d, ezv[v], acc);
       }
@@ -224,10 +234,12 @@ void add_separable_item(float* x, const float* h0, const float* h1, const float*
   using namespace simd;
   if constexpr (NV > 0) {
     VecF hv[NV];
+    MARIONETTE_UNROLL
     for (int v = 0; v < NV; ++v) hv[v] = loadu(h2 + v * kLanes);
     for (index_t i = 0; i < g; ++i)
       for (index_t j = 0; j < g; ++j, x += NV * kLanes) {
         const VecF base = set1(h0[i] + h1[j]);
+        MARIONETTE_UNROLL
         for (int v = 0; v < NV; ++v) storeu(x + v * kLanes, add(loadu(x + v * kLanes), add(base, hv[v])));
       }
   } else {

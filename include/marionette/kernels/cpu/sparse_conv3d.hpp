@@ -102,8 +102,10 @@ inline void pair_tile(float* dst, index_t ldd, const std::int32_t* drow, const f
                       const std::int32_t* srow, const float* Ak, index_t lda, index_t Cs, int tail) {
   VecF acc[R][NV];
   const float* sp[R];
+  MARIONETTE_UNROLL
   for (int r = 0; r < R; ++r) {
     sp[r] = src + index_t(srow[r]) * lds;
+    MARIONETTE_UNROLL
     for (int v = 0; v < NV; ++v) acc[r][v] = zero();
   }
   // A do-while (Cs >= 1): with a loop that may run zero times GCC 12 keeps the accumulators in a stack
@@ -112,14 +114,19 @@ inline void pair_tile(float* dst, index_t ldd, const std::int32_t* drow, const f
   do {
     const float* wr = Ak + c * lda;
     VecF wv[NV];
+    MARIONETTE_UNROLL
     for (int v = 0; v < NV; ++v) wv[v] = load(wr + v * kLanes);
+    MARIONETTE_UNROLL
     for (int r = 0; r < R; ++r) {
       const VecF xb = set1(sp[r][c]);
+      MARIONETTE_UNROLL
       for (int v = 0; v < NV; ++v) acc[r][v] = fma(xb, wv[v], acc[r][v]);
     }
   } while (++c < Cs);
+  MARIONETTE_UNROLL
   for (int r = 0; r < R; ++r) {
     float* d = dst + index_t(drow[r]) * ldd;
+    MARIONETTE_UNROLL
     for (int v = 0; v < NV - 1; ++v) storeu(d + v * kLanes, add(loadu(d + v * kLanes), acc[r][v]));
     float* dl = d + (NV - 1) * kLanes;
     if (tail == kLanes) storeu(dl, add(loadu(dl), acc[r][NV - 1]));
@@ -154,21 +161,28 @@ template <int CIB, int NV>
 inline void wgrad_tile(float* dA, index_t lda, const float* x, index_t ldx, const std::int32_t* irow, const float* dy,
                        index_t ldy, const std::int32_t* orow, index_t n, int tail) {
   VecF acc[CIB][NV];
+  MARIONETTE_UNROLL
   for (int u = 0; u < CIB; ++u)
+    MARIONETTE_UNROLL
     for (int v = 0; v < NV; ++v) acc[u][v] = zero();
   index_t p = 0;
   do {  // n >= 1; a do-while keeps the accumulators in registers (see pair_tile)
     const float* g = dy + index_t(orow[p]) * ldy;
     const float* xr = x + index_t(irow[p]) * ldx;
     VecF gv[NV];
+    MARIONETTE_UNROLL
     for (int v = 0; v < NV - 1; ++v) gv[v] = loadu(g + v * kLanes);
     gv[NV - 1] = load_partial(g + (NV - 1) * kLanes, tail);
+    MARIONETTE_UNROLL
     for (int u = 0; u < CIB; ++u) {
       const VecF xb = set1(xr[u]);
+      MARIONETTE_UNROLL
       for (int v = 0; v < NV; ++v) acc[u][v] = fma(xb, gv[v], acc[u][v]);
     }
   } while (++p < n);
+  MARIONETTE_UNROLL
   for (int u = 0; u < CIB; ++u)
+    MARIONETTE_UNROLL
     for (int v = 0; v < NV; ++v) store(dA + u * lda + v * kLanes, add(load(dA + u * lda + v * kLanes), acc[u][v]));
 }
 

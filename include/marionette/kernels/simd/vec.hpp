@@ -12,7 +12,15 @@
 // The instruction set is chosen at build time from the compiler's target macros; define
 // MARIONETTE_SIMD_NONE to force the one-lane scalar build (CMake: -DMARIONETTE_SIMD=none).
 // Intrinsics appear nowhere else in marionette.
+//
+// MARIONETTE_UNROLL, before a loop with a small compile-time trip count (a register tile's rows and
+// vectors, a transform's 4 taps): unroll it completely. The kernels keep their accumulators in arrays of
+// VecF indexed by such loops, and those arrays stay in registers only once the loops are unrolled. GCC
+// does that by itself at -O3 but not at -O2, where the register tiles then live on the stack and the conv
+// kernels ran 4-5x slower (a whole stage-1 step 2.4x; docs/BENCH.md): an application that embeds these
+// headers and builds with -O2 (CMake's RelWithDebInfo, most distributions' packages) gets the same kernels.
 #pragma once
+#define MARIONETTE_UNROLL _Pragma("GCC unroll 32")
 
 #if defined(MARIONETTE_SIMD_NONE)
 #include "arch/scalar.hpp"
