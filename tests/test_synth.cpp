@@ -7,7 +7,9 @@
 
 #include <cstdlib>
 #include <filesystem>
+#include <fstream>
 #include <set>
+#include <sstream>
 
 #include "testing.hpp"
 
@@ -166,6 +168,78 @@ TEST_CASE("synthesize: bad arguments and missing mocap files give clear errors")
   fs::remove_all(empty);
   CHECK(msg.find("01_01.bvh") != std::string::npos);
   CHECK(msg.find("assimp-testmodels") != std::string::npos);
+}
+
+TEST_CASE("synthesize: any BVH file (bvh:FILE) maps its rig by joint names and guesses its units") {
+  using namespace synth::humanoid_detail;
+  const fs::path dir = fs::temp_directory_path() / ("marionette_test_synth_bvh_" + std::to_string(::getpid()));
+  fs::create_directories(dir);
+  // The built-in mocap motions, read as plain files: the same rig mapping and units as their hand-written
+  // tables, so the same clip to the bit.
+  for (const char* motion : {"mocap_01_01", "mocap_boxing"}) {
+    if (!mocap_available(motion)) continue;
+    INFO(motion);
+    const MocapSpec* spec = nullptr;
+    for (const MocapSpec& s : mocap_specs())
+      if (s.motion == motion) spec = &s;
+    REQUIRE(spec != nullptr);
+    const std::string path = bvh_dir() + "/" + spec->file;
+    const BvhMotion m = read_bvh(path);
+    const std::vector<RigJoint> r = auto_rig(m, path);
+    for (int j = 0; j < kJoints; ++j) {
+      INFO(names()[std::size_t(j)]);
+      CHECK(r[std::size_t(j)].joint == spec->map[j].joint);
+      CHECK(r[std::size_t(j)].toward == spec->map[j].toward);
+      CHECK(r[std::size_t(j)].fraction == spec->map[j].fraction);
+    }
+    CHECK(auto_units(m, r) == spec->meters_per_unit);
+    const SynthClip a = synthesize(Body::Humanoid, motion, 4, 300, 9), b = synthesize(Body::Humanoid, "bvh:" + path, 4, 300, 9);
+    CHECK(max_abs_diff(a.gt.joints, b.gt.joints) == 0);
+    CHECK(a.seq.frames[3] == b.seq.frames[3]);
+    CHECK(b.gt.names == a.gt.names);
+  }
+  if (mocap_available("mocap_boxing")) {
+    // Other units: the Boxing rig (centimetres) rescaled to millimetres and to metres.
+    BvhMotion m = read_bvh(bvh_dir() + "/Boxing_Toes.bvh");
+    const std::vector<RigJoint> r = auto_rig(m, "Boxing_Toes.bvh");
+    bvh_scale(m, 10);
+    CHECK(auto_units(m, r) == 0.001);
+    bvh_scale(m, 0.001);
+    CHECK(auto_units(m, r) == 1.0);
+  }
+  if (mocap_available("mocap_01_01")) {
+    // A namespace on every joint name, as Mixamo writes them ("mixamorig:LeftUpLeg"): the same clip.
+    std::ifstream in(bvh_dir() + "/01_01.bvh");
+    std::stringstream ss;
+    ss << in.rdbuf();
+    std::string text = ss.str(), out;
+    std::istringstream lines(text);
+    for (std::string line; std::getline(lines, line);) {
+      const std::size_t k = line.find_first_not_of(" \t");
+      if (k != std::string::npos && (line.compare(k, 5, "JOINT") == 0 || line.compare(k, 4, "ROOT") == 0)) {
+        const std::size_t sp = line.find(' ', k);
+        line = line.substr(0, sp + 1) + "mixamorig:" + line.substr(sp + 1);
+      }
+      out += line + "\n";
+    }
+    const std::string path = (dir / "mixamo_named.bvh").string();
+    std::ofstream(path) << out;
+    const SynthClip a = synthesize(Body::Humanoid, "mocap_01_01", 3, 200, 5), b = synthesize(Body::Humanoid, "bvh:" + path, 3, 200, 5);
+    CHECK(max_abs_diff(a.gt.joints, b.gt.joints) == 0);
+  }
+  // A rig without arms or legs: the message names what is missing and lists the file's joints.
+  const std::string lone = (dir / "lone_hips.bvh").string();
+  std::ofstream(lone) << "HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0 0\n  CHANNELS 6 Xposition Yposition Zposition Zrotation "
+                         "Xrotation Yrotation\n  End Site\n  {\n    OFFSET 0 10 0\n  }\n}\nMOTION\nFrames: 2\n"
+                         "Frame Time: 0.033333\n0 0 0 0 0 0\n0 0 0 0 0 0\n";
+  const std::string msg = error_message([&] { synthesize(Body::Humanoid, "bvh:" + lone, 2, 100, 0); });
+  CHECK(msg.find(lone) != std::string::npos);
+  CHECK(msg.find("no joint for LeftUpLeg") != std::string::npos);
+  CHECK(msg.find("The file's joints: Hips") != std::string::npos);
+  const std::string nofile = (dir / "absent.bvh").string();
+  CHECK(error_message([&] { synthesize(Body::Humanoid, "bvh:" + nofile, 2, 100, 0); }).find("no such BVH file " + nofile) != std::string::npos);
+  CHECK(error_message([] { synthesize(Body::Humanoid, "bvh:", 2, 100, 0); }).find("needs a file path") != std::string::npos);
+  fs::remove_all(dir);
 }
 
 TEST_CASE("sample_capsule_union: points on the outer surface only, uniform over the area") {

@@ -38,7 +38,7 @@ constexpr int kDemoTrajectories = 2000;
 
 // ---- synth ------------------------------------------------------------------------------------------
 struct SynthArgs {
-  std::string body = "robot", motion, out, format = "npy";
+  std::string body = "robot", motion, out, format = "npy", bvh;
   int frames = 60, points = 4000;
   std::uint64_t seed = 0;
 };
@@ -57,7 +57,13 @@ std::string default_motion(Body b) {
   return "";
 }
 
-void run_synth(const SynthArgs& a) {
+void run_synth(SynthArgs a) {
+  if (!a.bvh.empty()) {  // the humanoid driven by the file: the motion "bvh:FILE" (synth/humanoid.hpp)
+    MARIONETTE_CHECK(a.motion.empty() && (a.body == "robot" || a.body == "humanoid"), "synth: --bvh drives the "
+                     "humanoid; it cannot be combined with --motion or another --body");
+    a.body = "humanoid";
+    a.motion = "bvh:" + a.bvh;
+  }
   const Body body = parse_body(a.body);
   const std::string motion = a.motion.empty() ? default_motion(body) : a.motion;
   SynthClip c = synthesize(body, motion, a.frames, a.points, a.seed);
@@ -229,6 +235,8 @@ int main(int argc, char** argv) {
   auto* synth = app.add_subcommand("synth", "Write a built-in body's motion (points + ground-truth joints)");
   synth->add_option("--body", sa.body, "robot | humanoid | hand | quadruped")->capture_default_str();
   synth->add_option("--motion", sa.motion, "motion name (default: the body's first)");
+  synth->add_option("--bvh", sa.bvh, "drive the humanoid with this BVH file (a human rig: CMU, Mixamo, Motion Builder "
+                                     "or Daz joint names; units guessed from the leg length)");
   synth->add_option("--frames", sa.frames, "frames")->capture_default_str()->check(CLI::PositiveNumber);
   synth->add_option("--points", sa.points, "surface points per frame")->capture_default_str()->check(CLI::PositiveNumber);
   synth->add_option("--seed", sa.seed, "random seed")->capture_default_str();

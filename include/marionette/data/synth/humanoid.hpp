@@ -15,11 +15,15 @@
 //   "mocap_01_01"  CMU subject 1 trial 1 (forward jumps, turn around), from the cgspeed BVH conversion
 //   "mocap_01_03"  CMU subject 1 trial 3 (playground climbing)
 //   "mocap_boxing" assimp's Boxing_Toes.bvh (a different rig, mapped onto the same 21 joints)
+//   "bvh:FILE"     any BVH file of a human rig: its joints found by name (CMU, Mixamo, Motion Builder and
+//                  Daz / Poser naming; auto_rig), its units guessed from its leg length (auto_units)
 // The mocap motions read the BVH files of Debian's assimp-testmodels from /usr/share/assimp/models/BVH/
 // (or from the folder in the MARIONETTE_BVH_DIR environment variable), take every k-th frame for about
 // 30 fps, start at a seeded frame, and build the same capsule body on the file's own proportions, so
 // the ground truth is the mocap skeleton itself.
 #pragma once
+#include <cctype>
+#include <cmath>
 #include <cstdlib>
 #include <filesystem>
 #include <memory>
@@ -187,15 +191,16 @@ inline Local jump(double t, const MotionJitter& j) {
 
 // One of our joints on a BVH rig: the rig's joint, or a point part-way to one of its children.
 struct RigJoint {
-  const char* joint;
-  const char* toward = nullptr;
+  std::string joint;
+  std::string toward = {};  // empty: the joint itself
   double fraction = 0;
 };
 struct MocapSpec {
-  const char* motion;
-  const char* file;
+  std::string motion;
+  std::string file;  // in bvh_dir(), or a path of its own (full_path)
   double meters_per_unit;
   RigJoint map[kJoints];
+  bool full_path = false;
 };
 inline const std::vector<MocapSpec>& mocap_specs() {
   static const std::vector<MocapSpec> s = {
@@ -242,9 +247,105 @@ inline Pose rig_pose(const std::vector<Eigen::Isometry3d>& G, const std::vector<
   return p;
 }
 
+// ---- any BVH file ("bvh:PATH"): the rig's joints found by name, the units from its size ----
+// A joint name as compared here: without a namespace ("mixamorig:LeftArm" -> "leftarm"), lower case, no '_',
+// '-', '.' or spaces.
+inline std::string rig_key(const std::string& name) {
+  const std::size_t colon = name.rfind(':');
+  std::string k;
+  for (char c : name.substr(colon == std::string::npos ? 0 : colon + 1))
+    if (c != '_' && c != '-' && c != '.' && c != ' ') k += char(std::tolower(static_cast<unsigned char>(c)));
+  return k;
+}
+
+// The first of `bases` that names a joint of m (on a side: "left"/"l" before or after the base). -1 if none.
+inline int find_rig_joint(const BvhMotion& m, const std::vector<std::string>& bases, const char* side) {
+  const std::string s = side ? side : "";
+  for (const std::string& b : bases) {
+    std::vector<std::string> forms;
+    if (s.empty()) forms = {b};
+    else forms = {s + b, std::string(1, s[0]) + b, b + s, b + std::string(1, s[0])};
+    for (const std::string& f : forms)
+      for (std::size_t j = 0; j < m.joints.size(); ++j)
+        if (rig_key(m.joints[j].name) == f) return int(j);
+  }
+  return -1;
+}
+
+// Our 21 joints on a rig of the usual naming schemes: CMU (LeftUpLeg, LeftLeg, LeftFoot, LeftToeBase,
+// Spine1, LeftShoulder/LeftArm, LeftForeArm, LeftHand), Mixamo (the same with a "mixamorig:" namespace),
+// Motion Builder style (LeftHip, LeftKnee, LeftAnkle, LeftToes, Ab, Chest, LeftCollar/LeftShoulder,
+// LeftElbow, LeftWrist), Daz / Poser (hip, lThigh, lShin, lFoot, abdomen, chest, lCollar, lShldr, lForeArm,
+// lHand), and L/R, _L/_R variants of those. The clavicle joint (LeftShoulder here) is the midpoint of the arm
+// joint and its parent, as for the built-in mocap motions. Throws naming the joint it cannot find and
+// listing the file's joints.
+inline std::vector<RigJoint> auto_rig(const BvhMotion& m, const std::string& path) {
+  using B = std::vector<std::string>;
+  struct Slot { B bases; const char* side; };
+  const auto side_slots = [](const char* sd) {
+    return std::vector<Slot>{{B{"upleg", "hip", "thigh", "upperleg"}, sd}, {B{"leg", "knee", "shin", "lowerleg", "calf"}, sd},
+                             {B{"foot", "ankle"}, sd}, {B{"toebase", "toes", "toe"}, sd}};
+  };
+  const auto arm_slots = [](const char* sd) {
+    return std::vector<Slot>{{B{"arm", "upperarm", "shldr", "shoulder"}, sd}, {B{"forearm", "elbow", "lowerarm"}, sd},
+                             {B{"hand", "wrist"}, sd}};
+  };
+  std::vector<RigJoint> r(kJoints);
+  std::string missing;
+  auto put = [&](int ours, const Slot& sl) {
+    const int j = find_rig_joint(m, sl.bases, sl.side);
+    if (j < 0) {
+      std::string tried;
+      for (const std::string& b : sl.bases) tried += (tried.empty() ? "" : "|") + b;
+      missing += std::string(missing.empty() ? "" : ", ") + names()[std::size_t(ours)] + " (" +
+                 (sl.side ? std::string(sl.side) + " + " : std::string()) + tried + ")";
+      return;
+    }
+    r[std::size_t(ours)].joint = m.joints[std::size_t(j)].name;
+  };
+  put(Hips, {B{"hips", "hip", "pelvis", "root"}, nullptr});
+  const std::vector<Slot> ll = side_slots("left"), rl = side_slots("right"), la = arm_slots("left"), ra = arm_slots("right");
+  for (int i = 0; i < 4; ++i) put(LeftUpLeg + i, ll[std::size_t(i)]), put(RightUpLeg + i, rl[std::size_t(i)]);
+  put(Spine, {B{"spine", "abdomen", "ab", "spine0", "lowerback"}, nullptr});
+  put(Spine1, {B{"spine1", "chest", "spine2", "upperchest"}, nullptr});
+  put(Neck, {B{"neck1", "neck"}, nullptr});
+  put(Head, {B{"head"}, nullptr});
+  for (int i = 0; i < 3; ++i) put(LeftArm + i, la[std::size_t(i)]), put(RightArm + i, ra[std::size_t(i)]);
+  if (!missing.empty()) {
+    std::string have;
+    for (const BvhJoint& j : m.joints) have += (have.empty() ? "" : " ") + j.name;
+    fail("synthesize: ", path, ": cannot map the rig onto the humanoid's joints: no joint for ", missing,
+         " (names compared without namespace, case, '_' or '-'; a side is 'left'/'l' or 'right'/'r' before or after "
+         "the name). The file's joints: ", have);
+  }
+  for (int arm : {LeftArm, RightArm}) {
+    const int j = find_rig_joint(m, {rig_key(r[std::size_t(arm)].joint)}, nullptr), p = m.joints[std::size_t(j)].parent;
+    MARIONETTE_CHECK(p >= 0, "synthesize: ", path, ": the arm joint ", r[std::size_t(arm)].joint, " has no parent");
+    r[std::size_t(arm == LeftArm ? LeftShoulder : RightShoulder)] = {m.joints[std::size_t(p)].name, r[std::size_t(arm)].joint, 0.5};
+  }
+  return r;
+}
+
+// Meters per file unit: of metres, centimetres, millimetres, inches and CMU's 1/0.45 inch, the one that makes
+// the rest pose's leg (hip to knee to ankle) closest to 0.85 m (a tall adult's is ~0.9, a child's ~0.6: the
+// candidates are 2.2x or more apart, so a human body picks its units unambiguously).
+inline double auto_units(const BvhMotion& m, const std::vector<RigJoint>& r) {
+  const auto len = [&](int ours) {
+    const int j = find_rig_joint(m, {rig_key(r[std::size_t(ours)].joint)}, nullptr);
+    return m.joints[std::size_t(j)].offset.norm();
+  };
+  const double leg = 0.5 * (len(LeftLeg) + len(LeftFoot) + len(RightLeg) + len(RightFoot));
+  double best = 1, err = 1e300;
+  for (double u : {1.0, 0.01, 0.001, 0.0254, 0.0254 / 0.45}) {
+    const double e = std::abs(std::log(std::max(leg * u, 1e-12) / 0.85));
+    if (e < err) err = e, best = u;
+  }
+  return best;
+}
+
 inline BodyInstance make_mocap(const MocapSpec& spec, int frames, Rng& rng) {
-  const std::string path = (std::filesystem::path(bvh_dir()) / spec.file).string();
-  MARIONETTE_CHECK(std::filesystem::exists(path), "synthesize: humanoid motion '", spec.motion, "' needs ", path,
+  const std::string path = spec.full_path ? spec.file : (std::filesystem::path(bvh_dir()) / spec.file).string();
+  MARIONETTE_CHECK(spec.full_path || std::filesystem::exists(path), "synthesize: humanoid motion '", spec.motion, "' needs ", path,
                    ", which is missing: install Debian's assimp-testmodels package (apt-get install assimp-testmodels)"
                    " or point MARIONETTE_BVH_DIR at a folder holding ", spec.file);
   auto m = std::make_shared<BvhMotion>(read_bvh(path));
@@ -254,7 +355,7 @@ inline BodyInstance make_mocap(const MocapSpec& spec, int frames, Rng& rng) {
   for (int j = 0; j < kJoints; ++j) {
     const RigJoint& r = spec.map[j];
     joint[std::size_t(j)] = rig_index(*m, r.joint, path);
-    if (r.toward) local[std::size_t(j)] = r.fraction * m->joints[std::size_t(rig_index(*m, r.toward, path))].offset;
+    if (!r.toward.empty()) local[std::size_t(j)] = r.fraction * m->joints[std::size_t(rig_index(*m, r.toward, path))].offset;
   }
   // About 30 fps: every step-th frame; a seeded start.
   const int step = std::max(1, int(std::lround((1.0 / 30.0) / m->frame_time)));
@@ -287,9 +388,23 @@ inline BodyInstance make_humanoid(const std::string& motion, int frames, Rng& rn
   using namespace humanoid_detail;
   for (const MocapSpec& s : mocap_specs())
     if (motion == s.motion) return make_mocap(s, frames, rng);
+  if (motion.rfind("bvh:", 0) == 0) {  // any BVH file: the rig mapped by joint names, the units guessed
+    MocapSpec s;
+    s.motion = motion;
+    s.file = motion.substr(4);
+    s.full_path = true;
+    MARIONETTE_CHECK(!s.file.empty(), "synthesize: humanoid motion 'bvh:' needs a file path after the colon");
+    MARIONETTE_CHECK(std::filesystem::is_regular_file(s.file), "synthesize: humanoid motion '", motion, "': no such BVH file ", s.file);
+    const BvhMotion m = read_bvh(s.file);
+    const std::vector<RigJoint> r = auto_rig(m, s.file);
+    std::copy(r.begin(), r.end(), s.map);
+    s.meters_per_unit = auto_units(m, r);
+    return make_mocap(s, frames, rng);
+  }
   Local (*fn)(double, const MotionJitter&) = motion == "walk" ? walk : motion == "dance" ? dance : motion == "jump" ? jump : nullptr;
   MARIONETTE_CHECK(fn != nullptr, "synthesize: humanoid has no motion '", motion,
-                   "' (humanoid motions: walk, dance, jump, mocap_01_01, mocap_01_03, mocap_boxing)");
+                   "' (humanoid motions: walk, dance, jump, mocap_01_01, mocap_01_03, mocap_boxing, or bvh:FILE for "
+                   "any BVH file)");
   const double period = motion == "walk" ? 1.1 : motion == "dance" ? 3.2 : 1.6;
   const MotionJitter jit(rng, period);
   const Tree tree = procedural_tree();
