@@ -8,6 +8,7 @@
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
+#include <functional>
 #include <set>
 #include <sstream>
 
@@ -227,6 +228,57 @@ TEST_CASE("synthesize: any BVH file (bvh:FILE) maps its rig by joint names and g
     const SynthClip a = synthesize(Body::Humanoid, "mocap_01_01", 3, 200, 5), b = synthesize(Body::Humanoid, "bvh:" + path, 3, 200, 5);
     CHECK(max_abs_diff(a.gt.joints, b.gt.joints) == 0);
   }
+  {
+    // A rig without toe joints and with one spine joint (as many BVH exporters write them), in centimetres:
+    // the feet's End Sites stand for the toes and the midpoint of spine and neck for the chest.
+    struct J { const char* name; int parent; double x, y, z; bool end; double ex, ey, ez; };
+    const std::vector<J> rig = {
+        {"Hips", -1, 0, 0, 0, false, 0, 0, 0},
+        {"LeftUpLeg", 0, 9, -7, 0, false, 0, 0, 0}, {"LeftLeg", 1, 0, -42, 0, false, 0, 0, 0}, {"LeftFoot", 2, 0, -40, 0, true, 0, -5, 13},
+        {"RightUpLeg", 0, -9, -7, 0, false, 0, 0, 0}, {"RightLeg", 4, 0, -42, 0, false, 0, 0, 0}, {"RightFoot", 5, 0, -40, 0, true, 0, -5, 13},
+        {"Spine", 0, 0, 12, 0, false, 0, 0, 0}, {"Neck", 7, 0, 40, 0, false, 0, 0, 0}, {"Head", 8, 0, 10, 0, true, 0, 15, 0},
+        {"LeftShoulder", 7, 5, 35, 0, false, 0, 0, 0}, {"LeftArm", 10, 14, 0, 0, false, 0, 0, 0},
+        {"LeftForeArm", 11, 0, -28, 0, false, 0, 0, 0}, {"LeftHand", 12, 0, -25, 0, true, 0, -10, 0},
+        {"RightShoulder", 7, -5, 35, 0, false, 0, 0, 0}, {"RightArm", 14, -14, 0, 0, false, 0, 0, 0},
+        {"RightForeArm", 15, 0, -28, 0, false, 0, 0, 0}, {"RightHand", 16, 0, -25, 0, true, 0, -10, 0}};
+    std::function<std::string(int, const std::string&)> block = [&](int j, const std::string& ind) {
+      const J& q = rig[std::size_t(j)];
+      std::ostringstream o;
+      o << ind << (q.parent < 0 ? "ROOT " : "JOINT ") << q.name << "\n" << ind << "{\n" << ind << "  OFFSET " << q.x << ' ' << q.y
+        << ' ' << q.z << "\n" << ind << "  CHANNELS "
+        << (q.parent < 0 ? "6 Xposition Yposition Zposition Zrotation Xrotation Yrotation" : "3 Zrotation Xrotation Yrotation") << "\n";
+      for (int c = 0; c < int(rig.size()); ++c)
+        if (rig[std::size_t(c)].parent == j) o << block(c, ind + "  ");
+      if (q.end) o << ind << "  End Site\n" << ind << "  {\n" << ind << "    OFFSET " << q.ex << ' ' << q.ey << ' ' << q.ez << "\n" << ind << "  }\n";
+      o << ind << "}\n";
+      return o.str();
+    };
+    std::ostringstream f;
+    f << "HIERARCHY\n" << block(0, "") << "MOTION\nFrames: 3\nFrame Time: 0.0333333\n";
+    for (int t = 0; t < 3; ++t) {
+      f << "0 95 0";
+      for (std::size_t c = 3; c < 6 + 3 * (rig.size() - 1); ++c) f << " 0";
+      f << "\n";
+    }
+    const std::string path = (dir / "no_toes_one_spine.bvh").string();
+    std::ofstream(path) << f.str();
+    const BvhMotion m = read_bvh(path);
+    const std::vector<RigJoint> r = auto_rig(m, path);
+    CHECK(r[LeftToeBase].joint == "LeftFoot");
+    CHECK(r[LeftToeBase].toward == kEndSite);
+    CHECK(r[Spine1].joint == "Spine");
+    CHECK(r[Spine1].toward == "Neck");
+    CHECK(r[LeftShoulder].joint == "LeftShoulder");  // the arm's parent, halfway to the arm
+    CHECK(r[LeftShoulder].toward == "LeftArm");
+    CHECK(auto_units(m, r) == 0.01);
+    const SynthClip c = synthesize(Body::Humanoid, "bvh:" + path, 2, 400, 0);
+    // Zero rotations: every joint is the sum of the offsets above it, in metres.
+    CHECK(joint(c.gt, 1, Hips).isApprox(Eigen::Vector3d(0, 0.95, 0), 1e-6));
+    CHECK(joint(c.gt, 1, LeftFoot).isApprox(Eigen::Vector3d(0.09, 0.06, 0), 1e-6));
+    CHECK(joint(c.gt, 1, LeftToeBase).isApprox(Eigen::Vector3d(0.09, 0.01, 0.13), 1e-6));
+    CHECK(joint(c.gt, 1, Spine1).isApprox(Eigen::Vector3d(0, 1.27, 0), 1e-6));
+    CHECK(joint(c.gt, 1, RightHand).isApprox(Eigen::Vector3d(-0.19, 0.89, 0), 1e-6));
+  }
   // A rig without arms or legs: the message names what is missing and lists the file's joints.
   const std::string lone = (dir / "lone_hips.bvh").string();
   std::ofstream(lone) << "HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0 0\n  CHANNELS 6 Xposition Yposition Zposition Zrotation "
@@ -234,7 +286,7 @@ TEST_CASE("synthesize: any BVH file (bvh:FILE) maps its rig by joint names and g
                          "Frame Time: 0.033333\n0 0 0 0 0 0\n0 0 0 0 0 0\n";
   const std::string msg = error_message([&] { synthesize(Body::Humanoid, "bvh:" + lone, 2, 100, 0); });
   CHECK(msg.find(lone) != std::string::npos);
-  CHECK(msg.find("no joint for LeftUpLeg") != std::string::npos);
+  CHECK(msg.find("no joint for LeftUpLeg, LeftLeg") != std::string::npos);
   CHECK(msg.find("The file's joints: Hips") != std::string::npos);
   const std::string nofile = (dir / "absent.bvh").string();
   CHECK(error_message([&] { synthesize(Body::Humanoid, "bvh:" + nofile, 2, 100, 0); }).find("no such BVH file " + nofile) != std::string::npos);

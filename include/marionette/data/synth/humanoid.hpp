@@ -190,6 +190,8 @@ inline Local jump(double t, const MotionJitter& j) {
 }
 
 // One of our joints on a BVH rig: the rig's joint, or a point part-way to one of its children.
+// RigJoint::toward naming the joint's End Site rather than a child.
+inline const char* const kEndSite = "<End Site>";
 struct RigJoint {
   std::string joint;
   std::string toward = {};  // empty: the joint itself
@@ -277,51 +279,56 @@ inline int find_rig_joint(const BvhMotion& m, const std::vector<std::string>& ba
 // Motion Builder style (LeftHip, LeftKnee, LeftAnkle, LeftToes, Ab, Chest, LeftCollar/LeftShoulder,
 // LeftElbow, LeftWrist), Daz / Poser (hip, lThigh, lShin, lFoot, abdomen, chest, lCollar, lShldr, lForeArm,
 // lHand), and L/R, _L/_R variants of those. The clavicle joint (LeftShoulder here) is the midpoint of the arm
-// joint and its parent, as for the built-in mocap motions. Throws naming the joint it cannot find and
-// listing the file's joints.
+// joint and its parent, as for the built-in mocap motions. Where a rig has no toe joint, the foot's End Site
+// stands for it; with one spine joint only, the chest (Spine1) is the joint under the neck, or the midpoint
+// of the spine joint and the neck. Throws naming the joints it cannot find and listing the file's joints.
 inline std::vector<RigJoint> auto_rig(const BvhMotion& m, const std::string& path) {
   using B = std::vector<std::string>;
-  struct Slot { B bases; const char* side; };
-  const auto side_slots = [](const char* sd) {
-    return std::vector<Slot>{{B{"upleg", "hip", "thigh", "upperleg"}, sd}, {B{"leg", "knee", "shin", "lowerleg", "calf"}, sd},
-                             {B{"foot", "ankle"}, sd}, {B{"toebase", "toes", "toe"}, sd}};
-  };
-  const auto arm_slots = [](const char* sd) {
-    return std::vector<Slot>{{B{"arm", "upperarm", "shldr", "shoulder"}, sd}, {B{"forearm", "elbow", "lowerarm"}, sd},
-                             {B{"hand", "wrist"}, sd}};
-  };
+  std::vector<int> at(kJoints, -1);  // the rig's joint index of each of ours
+  const auto find = [&](int ours, const B& bases, const char* side = nullptr) { at[std::size_t(ours)] = find_rig_joint(m, bases, side); };
+  find(Hips, {"hips", "hip", "pelvis", "root"});
+  find(Spine, {"spine", "abdomen", "ab", "spine0", "lowerback"});
+  find(Spine1, {"spine1", "chest", "spine2", "upperchest"});
+  find(Neck, {"neck1", "neck"});
+  find(Head, {"head"});
+  const B leg[4] = {{"upleg", "hip", "thigh", "upperleg"}, {"leg", "knee", "shin", "lowerleg", "calf"}, {"foot", "ankle"},
+                    {"toebase", "toes", "toe"}};
+  const B arm[3] = {{"arm", "upperarm", "shldr", "shoulder"}, {"forearm", "elbow", "lowerarm"}, {"hand", "wrist"}};
+  for (int i = 0; i < 4; ++i) find(LeftUpLeg + i, leg[i], "left"), find(RightUpLeg + i, leg[i], "right");
+  for (int i = 0; i < 3; ++i) find(LeftArm + i, arm[i], "left"), find(RightArm + i, arm[i], "right");
+
   std::vector<RigJoint> r(kJoints);
+  for (int j = 0; j < kJoints; ++j)
+    if (at[std::size_t(j)] >= 0) r[std::size_t(j)].joint = m.joints[std::size_t(at[std::size_t(j)])].name;
+  // Stand-ins for what some rigs leave out.
+  for (int toe : {LeftToeBase, RightToeBase}) {
+    const int foot = at[std::size_t(toe - 1)];
+    if (at[std::size_t(toe)] < 0 && foot >= 0 && m.joints[std::size_t(foot)].has_end_site)
+      r[std::size_t(toe)] = {m.joints[std::size_t(foot)].name, kEndSite, 1.0};
+  }
+  if (at[Spine1] < 0 && at[Spine] >= 0 && at[Neck] >= 0) {
+    const int under = m.joints[std::size_t(at[Neck])].parent;
+    if (under == at[Spine]) r[Spine1] = {m.joints[std::size_t(under)].name, m.joints[std::size_t(at[Neck])].name, 0.5};
+    else if (under >= 0 && under != at[Hips]) r[Spine1].joint = m.joints[std::size_t(under)].name;
+  }
   std::string missing;
-  auto put = [&](int ours, const Slot& sl) {
-    const int j = find_rig_joint(m, sl.bases, sl.side);
-    if (j < 0) {
-      std::string tried;
-      for (const std::string& b : sl.bases) tried += (tried.empty() ? "" : "|") + b;
-      missing += std::string(missing.empty() ? "" : ", ") + names()[std::size_t(ours)] + " (" +
-                 (sl.side ? std::string(sl.side) + " + " : std::string()) + tried + ")";
-      return;
-    }
-    r[std::size_t(ours)].joint = m.joints[std::size_t(j)].name;
-  };
-  put(Hips, {B{"hips", "hip", "pelvis", "root"}, nullptr});
-  const std::vector<Slot> ll = side_slots("left"), rl = side_slots("right"), la = arm_slots("left"), ra = arm_slots("right");
-  for (int i = 0; i < 4; ++i) put(LeftUpLeg + i, ll[std::size_t(i)]), put(RightUpLeg + i, rl[std::size_t(i)]);
-  put(Spine, {B{"spine", "abdomen", "ab", "spine0", "lowerback"}, nullptr});
-  put(Spine1, {B{"spine1", "chest", "spine2", "upperchest"}, nullptr});
-  put(Neck, {B{"neck1", "neck"}, nullptr});
-  put(Head, {B{"head"}, nullptr});
-  for (int i = 0; i < 3; ++i) put(LeftArm + i, la[std::size_t(i)]), put(RightArm + i, ra[std::size_t(i)]);
+  for (int j = 0; j < kJoints; ++j)
+    if (r[std::size_t(j)].joint.empty() && j != LeftShoulder && j != RightShoulder)
+      missing += (missing.empty() ? "" : ", ") + names()[std::size_t(j)];
   if (!missing.empty()) {
     std::string have;
     for (const BvhJoint& j : m.joints) have += (have.empty() ? "" : " ") + j.name;
     fail("synthesize: ", path, ": cannot map the rig onto the humanoid's joints: no joint for ", missing,
-         " (names compared without namespace, case, '_' or '-'; a side is 'left'/'l' or 'right'/'r' before or after "
-         "the name). The file's joints: ", have);
+         " (names looked for, compared without namespace, case, '_' or '-', a side as 'left'/'l' or 'right'/'r' "
+         "before or after: hips|hip|pelvis|root; side + upleg|hip|thigh|upperleg, leg|knee|shin|lowerleg|calf, "
+         "foot|ankle, toebase|toes|toe; spine|abdomen|ab|spine0|lowerback; spine1|chest|spine2|upperchest; "
+         "neck1|neck; head; side + arm|upperarm|shldr|shoulder, forearm|elbow|lowerarm, hand|wrist). "
+         "The file's joints: ", have);
   }
-  for (int arm : {LeftArm, RightArm}) {
-    const int j = find_rig_joint(m, {rig_key(r[std::size_t(arm)].joint)}, nullptr), p = m.joints[std::size_t(j)].parent;
-    MARIONETTE_CHECK(p >= 0, "synthesize: ", path, ": the arm joint ", r[std::size_t(arm)].joint, " has no parent");
-    r[std::size_t(arm == LeftArm ? LeftShoulder : RightShoulder)] = {m.joints[std::size_t(p)].name, r[std::size_t(arm)].joint, 0.5};
+  for (int a : {LeftArm, RightArm}) {
+    const int p = m.joints[std::size_t(at[std::size_t(a)])].parent;
+    MARIONETTE_CHECK(p >= 0, "synthesize: ", path, ": the arm joint ", r[std::size_t(a)].joint, " has no parent");
+    r[std::size_t(a == LeftArm ? LeftShoulder : RightShoulder)] = {m.joints[std::size_t(p)].name, r[std::size_t(a)].joint, 0.5};
   }
   return r;
 }
@@ -330,10 +337,7 @@ inline std::vector<RigJoint> auto_rig(const BvhMotion& m, const std::string& pat
 // the rest pose's leg (hip to knee to ankle) closest to 0.85 m (a tall adult's is ~0.9, a child's ~0.6: the
 // candidates are 2.2x or more apart, so a human body picks its units unambiguously).
 inline double auto_units(const BvhMotion& m, const std::vector<RigJoint>& r) {
-  const auto len = [&](int ours) {
-    const int j = find_rig_joint(m, {rig_key(r[std::size_t(ours)].joint)}, nullptr);
-    return m.joints[std::size_t(j)].offset.norm();
-  };
+  const auto len = [&](int ours) { return m.joints[std::size_t(rig_index(m, r[std::size_t(ours)].joint, "auto_units"))].offset.norm(); };
   const double leg = 0.5 * (len(LeftLeg) + len(LeftFoot) + len(RightLeg) + len(RightFoot));
   double best = 1, err = 1e300;
   for (double u : {1.0, 0.01, 0.001, 0.0254, 0.0254 / 0.45}) {
@@ -355,7 +359,8 @@ inline BodyInstance make_mocap(const MocapSpec& spec, int frames, Rng& rng) {
   for (int j = 0; j < kJoints; ++j) {
     const RigJoint& r = spec.map[j];
     joint[std::size_t(j)] = rig_index(*m, r.joint, path);
-    if (!r.toward.empty()) local[std::size_t(j)] = r.fraction * m->joints[std::size_t(rig_index(*m, r.toward, path))].offset;
+    if (r.toward == kEndSite) local[std::size_t(j)] = r.fraction * m->joints[std::size_t(joint[std::size_t(j)])].end_site;
+    else if (!r.toward.empty()) local[std::size_t(j)] = r.fraction * m->joints[std::size_t(rig_index(*m, r.toward, path))].offset;
   }
   // About 30 fps: every step-th frame; a seeded start.
   const int step = std::max(1, int(std::lround((1.0 / 30.0) / m->frame_time)));
