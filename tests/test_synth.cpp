@@ -35,6 +35,39 @@ bool mocap_available(const std::string& motion) {
   return false;
 }
 
+// A BVH rig as a table: joint, parent index, OFFSET, and an End Site offset if `end`.
+struct RigSpec {
+  const char* name;
+  int parent;
+  double x, y, z;
+  bool end;
+  double ex, ey, ez;
+};
+// The file: the root with 6 channels (positioned at (0, root_y, 0)), every other joint 3 rotations, 3 frames
+// of zero rotations.
+std::string bvh_text(const std::vector<RigSpec>& rig, double root_y = 95) {
+  std::function<std::string(int, const std::string&)> block = [&](int j, const std::string& ind) {
+    const RigSpec& q = rig[std::size_t(j)];
+    std::ostringstream o;
+    o << ind << (q.parent < 0 ? "ROOT " : "JOINT ") << q.name << "\n" << ind << "{\n" << ind << "  OFFSET " << q.x << ' ' << q.y
+      << ' ' << q.z << "\n" << ind << "  CHANNELS "
+      << (q.parent < 0 ? "6 Xposition Yposition Zposition Zrotation Xrotation Yrotation" : "3 Zrotation Xrotation Yrotation") << "\n";
+    for (int c = 0; c < int(rig.size()); ++c)
+      if (rig[std::size_t(c)].parent == j) o << block(c, ind + "  ");
+    if (q.end) o << ind << "  End Site\n" << ind << "  {\n" << ind << "    OFFSET " << q.ex << ' ' << q.ey << ' ' << q.ez << "\n" << ind << "  }\n";
+    o << ind << "}\n";
+    return o.str();
+  };
+  std::ostringstream f;
+  f << "HIERARCHY\n" << block(0, "") << "MOTION\nFrames: 3\nFrame Time: 0.0333333\n";
+  for (int t = 0; t < 3; ++t) {
+    f << "0 " << root_y << " 0";
+    for (std::size_t c = 3; c < 6 + 3 * (rig.size() - 1); ++c) f << " 0";
+    f << "\n";
+  }
+  return f.str();
+}
+
 Eigen::Vector3d joint(const GroundTruth& g, index_t t, index_t j) {
   return Eigen::Vector3d(g.joints.at({t, j, 0}), g.joints.at({t, j, 1}), g.joints.at({t, j, 2}));
 }
@@ -193,7 +226,7 @@ TEST_CASE("synthesize: any BVH file (bvh:FILE) maps its rig by joint names and g
       CHECK(r[std::size_t(j)].toward == spec->map[j].toward);
       CHECK(r[std::size_t(j)].fraction == spec->map[j].fraction);
     }
-    CHECK(auto_units(m, r) == spec->meters_per_unit);
+    CHECK(auto_units(m, r, path) == spec->meters_per_unit);
     const SynthClip a = synthesize(Body::Humanoid, motion, 4, 300, 9), b = synthesize(Body::Humanoid, "bvh:" + path, 4, 300, 9);
     CHECK(max_abs_diff(a.gt.joints, b.gt.joints) == 0);
     CHECK(a.seq.frames[3] == b.seq.frames[3]);
@@ -204,9 +237,9 @@ TEST_CASE("synthesize: any BVH file (bvh:FILE) maps its rig by joint names and g
     BvhMotion m = read_bvh(bvh_dir() + "/Boxing_Toes.bvh");
     const std::vector<RigJoint> r = auto_rig(m, "Boxing_Toes.bvh");
     bvh_scale(m, 10);
-    CHECK(auto_units(m, r) == 0.001);
+    CHECK(auto_units(m, r, "Boxing_Toes.bvh") == 0.001);
     bvh_scale(m, 0.001);
-    CHECK(auto_units(m, r) == 1.0);
+    CHECK(auto_units(m, r, "Boxing_Toes.bvh") == 1.0);
   }
   if (mocap_available("mocap_01_01")) {
     // A namespace on every joint name, as Mixamo writes them ("mixamorig:LeftUpLeg"): the same clip.
@@ -231,8 +264,7 @@ TEST_CASE("synthesize: any BVH file (bvh:FILE) maps its rig by joint names and g
   {
     // A rig without toe joints and with one spine joint (as many BVH exporters write them), in centimetres:
     // the feet's End Sites stand for the toes and the midpoint of spine and neck for the chest.
-    struct J { const char* name; int parent; double x, y, z; bool end; double ex, ey, ez; };
-    const std::vector<J> rig = {
+    const std::vector<RigSpec> rig = {
         {"Hips", -1, 0, 0, 0, false, 0, 0, 0},
         {"LeftUpLeg", 0, 9, -7, 0, false, 0, 0, 0}, {"LeftLeg", 1, 0, -42, 0, false, 0, 0, 0}, {"LeftFoot", 2, 0, -40, 0, true, 0, -5, 13},
         {"RightUpLeg", 0, -9, -7, 0, false, 0, 0, 0}, {"RightLeg", 4, 0, -42, 0, false, 0, 0, 0}, {"RightFoot", 5, 0, -40, 0, true, 0, -5, 13},
@@ -241,27 +273,9 @@ TEST_CASE("synthesize: any BVH file (bvh:FILE) maps its rig by joint names and g
         {"LeftForeArm", 11, 0, -28, 0, false, 0, 0, 0}, {"LeftHand", 12, 0, -25, 0, true, 0, -10, 0},
         {"RightShoulder", 7, -5, 35, 0, false, 0, 0, 0}, {"RightArm", 14, -14, 0, 0, false, 0, 0, 0},
         {"RightForeArm", 15, 0, -28, 0, false, 0, 0, 0}, {"RightHand", 16, 0, -25, 0, true, 0, -10, 0}};
-    std::function<std::string(int, const std::string&)> block = [&](int j, const std::string& ind) {
-      const J& q = rig[std::size_t(j)];
-      std::ostringstream o;
-      o << ind << (q.parent < 0 ? "ROOT " : "JOINT ") << q.name << "\n" << ind << "{\n" << ind << "  OFFSET " << q.x << ' ' << q.y
-        << ' ' << q.z << "\n" << ind << "  CHANNELS "
-        << (q.parent < 0 ? "6 Xposition Yposition Zposition Zrotation Xrotation Yrotation" : "3 Zrotation Xrotation Yrotation") << "\n";
-      for (int c = 0; c < int(rig.size()); ++c)
-        if (rig[std::size_t(c)].parent == j) o << block(c, ind + "  ");
-      if (q.end) o << ind << "  End Site\n" << ind << "  {\n" << ind << "    OFFSET " << q.ex << ' ' << q.ey << ' ' << q.ez << "\n" << ind << "  }\n";
-      o << ind << "}\n";
-      return o.str();
-    };
-    std::ostringstream f;
-    f << "HIERARCHY\n" << block(0, "") << "MOTION\nFrames: 3\nFrame Time: 0.0333333\n";
-    for (int t = 0; t < 3; ++t) {
-      f << "0 95 0";
-      for (std::size_t c = 3; c < 6 + 3 * (rig.size() - 1); ++c) f << " 0";
-      f << "\n";
-    }
+    const std::string text = bvh_text(rig);
     const std::string path = (dir / "no_toes_one_spine.bvh").string();
-    std::ofstream(path) << f.str();
+    std::ofstream(path) << text;
     const BvhMotion m = read_bvh(path);
     const std::vector<RigJoint> r = auto_rig(m, path);
     CHECK(r[LeftToeBase].joint == "LeftFoot");
@@ -270,7 +284,7 @@ TEST_CASE("synthesize: any BVH file (bvh:FILE) maps its rig by joint names and g
     CHECK(r[Spine1].toward == "Neck");
     CHECK(r[LeftShoulder].joint == "LeftShoulder");  // the arm's parent, halfway to the arm
     CHECK(r[LeftShoulder].toward == "LeftArm");
-    CHECK(auto_units(m, r) == 0.01);
+    CHECK(auto_units(m, r, path) == 0.01);
     const SynthClip c = synthesize(Body::Humanoid, "bvh:" + path, 2, 400, 0);
     // Zero rotations: every joint is the sum of the offsets above it, in metres.
     CHECK(joint(c.gt, 1, Hips).isApprox(Eigen::Vector3d(0, 0.95, 0), 1e-6));
@@ -278,6 +292,71 @@ TEST_CASE("synthesize: any BVH file (bvh:FILE) maps its rig by joint names and g
     CHECK(joint(c.gt, 1, LeftToeBase).isApprox(Eigen::Vector3d(0.09, 0.01, 0.13), 1e-6));
     CHECK(joint(c.gt, 1, Spine1).isApprox(Eigen::Vector3d(0, 1.27, 0), 1e-6));
     CHECK(joint(c.gt, 1, RightHand).isApprox(Eigen::Vector3d(-0.19, 0.89, 0), 1e-6));
+  }
+  {
+    // Units: a leg of 3 file units is no adult's in any of them; bvh@UNITS:FILE gives them.
+    const std::string path = (dir / "no_toes_one_spine.bvh").string();
+    BvhMotion m = read_bvh(path);
+    const std::vector<RigJoint> r = auto_rig(m, path);
+    bvh_scale(m, 3.0 / 82.0);
+    CHECK(error_message([&] { auto_units(m, r, path); }).find("cannot tell the file's units") != std::string::npos);
+    const SynthClip c = synthesize(Body::Humanoid, "bvh@mm:" + path, 2, 300, 0);
+    CHECK(joint(c.gt, 1, Hips).isApprox(Eigen::Vector3d(0, 0.095, 0), 1e-6));
+    CHECK(error_message([&] { synthesize(Body::Humanoid, "bvh@feet:" + path, 2, 300, 0); }).find("unknown BVH units 'feet'") != std::string::npos);
+  }
+  {
+    // SMPL's names in metres: the ankle (not L_Foot, SMPL's toe) is the foot, the wrist (not L_Hand) the hand,
+    // L_Shoulder the arm with L_Collar its clavicle, and the chest the joint both collars hang from (Spine3).
+    const std::vector<RigSpec> smpl = {
+        {"Pelvis", -1, 0, 0, 0, false, 0, 0, 0},
+        {"L_Hip", 0, 0.09, -0.07, 0, false, 0, 0, 0}, {"L_Knee", 1, 0, -0.42, 0, false, 0, 0, 0},
+        {"L_Ankle", 2, 0, -0.40, 0, false, 0, 0, 0}, {"L_Foot", 3, 0, -0.05, 0.13, true, 0, 0, 0.05},
+        {"R_Hip", 0, -0.09, -0.07, 0, false, 0, 0, 0}, {"R_Knee", 5, 0, -0.42, 0, false, 0, 0, 0},
+        {"R_Ankle", 6, 0, -0.40, 0, false, 0, 0, 0}, {"R_Foot", 7, 0, -0.05, 0.13, true, 0, 0, 0.05},
+        {"Spine1", 0, 0, 0.12, 0, false, 0, 0, 0}, {"Spine2", 9, 0, 0.13, 0, false, 0, 0, 0}, {"Spine3", 10, 0, 0.13, 0, false, 0, 0, 0},
+        {"Neck", 11, 0, 0.14, 0, false, 0, 0, 0}, {"Head", 12, 0, 0.1, 0, true, 0, 0.15, 0},
+        {"L_Collar", 11, 0.05, 0.09, 0, false, 0, 0, 0}, {"L_Shoulder", 14, 0.14, 0, 0, false, 0, 0, 0},
+        {"L_Elbow", 15, 0, -0.28, 0, false, 0, 0, 0}, {"L_Wrist", 16, 0, -0.25, 0, false, 0, 0, 0},
+        {"L_Hand", 17, 0, -0.08, 0, true, 0, -0.05, 0},
+        {"R_Collar", 11, -0.05, 0.09, 0, false, 0, 0, 0}, {"R_Shoulder", 19, -0.14, 0, 0, false, 0, 0, 0},
+        {"R_Elbow", 20, 0, -0.28, 0, false, 0, 0, 0}, {"R_Wrist", 21, 0, -0.25, 0, false, 0, 0, 0},
+        {"R_Hand", 22, 0, -0.08, 0, true, 0, -0.05, 0}};
+    const std::string path = (dir / "smpl_names.bvh").string();
+    std::ofstream(path) << bvh_text(smpl, 0.95);
+    const BvhMotion m = read_bvh(path);
+    const std::vector<RigJoint> r = auto_rig(m, path);
+    const std::vector<std::string> want = {"Pelvis", "L_Hip", "L_Knee", "L_Ankle", "L_Foot", "R_Hip", "R_Knee", "R_Ankle",
+                                           "R_Foot", "Spine1", "Spine3", "Neck", "Head", "L_Collar", "L_Shoulder", "L_Elbow",
+                                           "L_Wrist", "R_Collar", "R_Shoulder", "R_Elbow", "R_Wrist"};
+    for (int j = 0; j < kJoints; ++j) CHECK(r[std::size_t(j)].joint == want[std::size_t(j)]);
+    CHECK(auto_units(m, r, path) == 1.0);
+    // Blender's names in inches: thigh.L, shin.L, upper_arm.L with shoulder.L its clavicle, the chest under both.
+    const double in = 1 / 0.0254;
+    const std::vector<RigSpec> blender = {
+        {"hips", -1, 0, 0, 0, false, 0, 0, 0},
+        {"thigh.L", 0, 0.09 * in, -0.07 * in, 0, false, 0, 0, 0}, {"shin.L", 1, 0, -0.42 * in, 0, false, 0, 0, 0},
+        {"foot.L", 2, 0, -0.40 * in, 0, false, 0, 0, 0}, {"toe.L", 3, 0, -0.05 * in, 0.13 * in, true, 0, 0, 2},
+        {"thigh.R", 0, -0.09 * in, -0.07 * in, 0, false, 0, 0, 0}, {"shin.R", 5, 0, -0.42 * in, 0, false, 0, 0, 0},
+        {"foot.R", 6, 0, -0.40 * in, 0, false, 0, 0, 0}, {"toe.R", 7, 0, -0.05 * in, 0.13 * in, true, 0, 0, 2},
+        {"spine", 0, 0, 0.12 * in, 0, false, 0, 0, 0}, {"chest", 9, 0, 0.26 * in, 0, false, 0, 0, 0},
+        {"neck", 10, 0, 0.14 * in, 0, false, 0, 0, 0}, {"head", 11, 0, 0.1 * in, 0, true, 0, 6, 0},
+        {"shoulder.L", 10, 0.05 * in, 0.09 * in, 0, false, 0, 0, 0}, {"upper_arm.L", 13, 0.14 * in, 0, 0, false, 0, 0, 0},
+        {"forearm.L", 14, 0, -0.28 * in, 0, false, 0, 0, 0}, {"hand.L", 15, 0, -0.25 * in, 0, true, 0, -3, 0},
+        {"shoulder.R", 10, -0.05 * in, 0.09 * in, 0, false, 0, 0, 0}, {"upper_arm.R", 17, -0.14 * in, 0, 0, false, 0, 0, 0},
+        {"forearm.R", 18, 0, -0.28 * in, 0, false, 0, 0, 0}, {"hand.R", 19, 0, -0.25 * in, 0, true, 0, -3, 0}};
+    const std::string bpath = (dir / "blender_names.bvh").string();
+    std::ofstream(bpath) << bvh_text(blender, 0.95 * in);
+    const BvhMotion bm = read_bvh(bpath);
+    const std::vector<RigJoint> br = auto_rig(bm, bpath);
+    const std::vector<std::string> bwant = {"hips", "thigh.L", "shin.L", "foot.L", "toe.L", "thigh.R", "shin.R", "foot.R",
+                                            "toe.R", "spine", "chest", "neck", "head", "shoulder.L", "upper_arm.L", "forearm.L",
+                                            "hand.L", "shoulder.R", "upper_arm.R", "forearm.R", "hand.R"};
+    for (int j = 0; j < kJoints; ++j) CHECK(br[std::size_t(j)].joint == bwant[std::size_t(j)]);
+    CHECK(auto_units(bm, br, bpath) == 0.0254);
+    // Both give the same body in metres.
+    const SynthClip a = synthesize(Body::Humanoid, "bvh:" + path, 2, 300, 0), b = synthesize(Body::Humanoid, "bvh:" + bpath, 2, 300, 0);
+    CHECK(max_abs_diff(a.gt.joints, b.gt.joints) < 1e-5);
+    CHECK(joint(a.gt, 1, LeftToeBase).isApprox(Eigen::Vector3d(0.09, 0.01, 0.13), 1e-6));
   }
   // A rig without arms or legs: the message names what is missing and lists the file's joints.
   const std::string lone = (dir / "lone_hips.bvh").string();

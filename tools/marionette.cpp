@@ -38,7 +38,7 @@ constexpr int kDemoTrajectories = 2000;
 
 // ---- synth ------------------------------------------------------------------------------------------
 struct SynthArgs {
-  std::string body = "robot", motion, out, format = "npy", bvh;
+  std::string body = "robot", motion, out, format = "npy", bvh, bvh_units = "auto";
   int frames = 60, points = 4000;
   std::uint64_t seed = 0;
 };
@@ -62,7 +62,13 @@ void run_synth(SynthArgs a) {
     MARIONETTE_CHECK(a.motion.empty() && (a.body == "robot" || a.body == "humanoid"), "synth: --bvh drives the "
                      "humanoid; it cannot be combined with --motion or another --body");
     a.body = "humanoid";
-    a.motion = "bvh:" + a.bvh;
+    if (a.bvh_units == "auto") {
+      std::printf("synth: %s: units %s (guessed from the leg length; --bvh-units sets them)\n", a.bvh.c_str(),
+                  synth::humanoid_detail::bvh_units_guess(a.bvh).c_str());
+      a.motion = "bvh:" + a.bvh;
+    } else {
+      a.motion = "bvh@" + a.bvh_units + ":" + a.bvh;
+    }
   }
   const Body body = parse_body(a.body);
   const std::string motion = a.motion.empty() ? default_motion(body) : a.motion;
@@ -237,6 +243,9 @@ int main(int argc, char** argv) {
   synth->add_option("--motion", sa.motion, "motion name (default: the body's first)");
   synth->add_option("--bvh", sa.bvh, "drive the humanoid with this BVH file (a human rig: CMU, Mixamo, Motion Builder "
                                      "or Daz joint names; units guessed from the leg length)");
+  synth->add_option("--bvh-units", sa.bvh_units, "units of the --bvh file: auto, m, cm, mm, inch or cmu (1/0.45 inch)")
+      ->capture_default_str()
+      ->check(CLI::IsMember({"auto", "m", "cm", "mm", "inch", "cmu"}));
   synth->add_option("--frames", sa.frames, "frames")->capture_default_str()->check(CLI::PositiveNumber);
   synth->add_option("--points", sa.points, "surface points per frame")->capture_default_str()->check(CLI::PositiveNumber);
   synth->add_option("--seed", sa.seed, "random seed")->capture_default_str();

@@ -15,13 +15,15 @@
 //   "mocap_01_01"  CMU subject 1 trial 1 (forward jumps, turn around), from the cgspeed BVH conversion
 //   "mocap_01_03"  CMU subject 1 trial 3 (playground climbing)
 //   "mocap_boxing" assimp's Boxing_Toes.bvh (a different rig, mapped onto the same 21 joints)
-//   "bvh:FILE"     any BVH file of a human rig: its joints found by name (CMU, Mixamo, Motion Builder and
-//                  Daz / Poser naming; auto_rig), its units guessed from its leg length (auto_units)
+//   "bvh:FILE"     any BVH file of a human rig: its joints found by name (CMU, Mixamo, Motion Builder,
+//                  Daz / Poser, SMPL and Blender naming; auto_rig), its units guessed from its leg length
+//                  (auto_units); "bvh@cm:FILE" (m, cm, mm, inch, cmu) gives the units instead
 // The mocap motions read the BVH files of Debian's assimp-testmodels from /usr/share/assimp/models/BVH/
 // (or from the folder in the MARIONETTE_BVH_DIR environment variable), take every k-th frame for about
 // 30 fps, start at a seeded frame, and build the same capsule body on the file's own proportions, so
 // the ground truth is the mocap skeleton itself.
 #pragma once
+#include <algorithm>
 #include <cctype>
 #include <cmath>
 #include <cstdlib>
@@ -260,8 +262,10 @@ inline std::string rig_key(const std::string& name) {
   return k;
 }
 
-// The first of `bases` that names a joint of m (on a side: "left"/"l" before or after the base). -1 if none.
-inline int find_rig_joint(const BvhMotion& m, const std::vector<std::string>& bases, const char* side) {
+// The first of `bases` that names a joint of m not in `used` (on a side: "left"/"l" before or after the base).
+// -1 if none.
+inline int find_rig_joint(const BvhMotion& m, const std::vector<std::string>& bases, const char* side,
+                          const std::vector<int>& used = {}) {
   const std::string s = side ? side : "";
   for (const std::string& b : bases) {
     std::vector<std::string> forms;
@@ -269,82 +273,157 @@ inline int find_rig_joint(const BvhMotion& m, const std::vector<std::string>& ba
     else forms = {s + b, std::string(1, s[0]) + b, b + s, b + std::string(1, s[0])};
     for (const std::string& f : forms)
       for (std::size_t j = 0; j < m.joints.size(); ++j)
-        if (rig_key(m.joints[j].name) == f) return int(j);
+        if (rig_key(m.joints[j].name) == f && std::find(used.begin(), used.end(), int(j)) == used.end()) return int(j);
   }
   return -1;
+}
+
+// Whether joint a is b or one of b's ancestors.
+inline bool rig_above(const BvhMotion& m, int a, int b) {
+  for (; b >= 0; b = m.joints[std::size_t(b)].parent)
+    if (b == a) return true;
+  return false;
 }
 
 // Our 21 joints on a rig of the usual naming schemes: CMU (LeftUpLeg, LeftLeg, LeftFoot, LeftToeBase,
 // Spine1, LeftShoulder/LeftArm, LeftForeArm, LeftHand), Mixamo (the same with a "mixamorig:" namespace),
 // Motion Builder style (LeftHip, LeftKnee, LeftAnkle, LeftToes, Ab, Chest, LeftCollar/LeftShoulder,
 // LeftElbow, LeftWrist), Daz / Poser (hip, lThigh, lShin, lFoot, abdomen, chest, lCollar, lShldr, lForeArm,
-// lHand), and L/R, _L/_R variants of those. The clavicle joint (LeftShoulder here) is the midpoint of the arm
-// joint and its parent, as for the built-in mocap motions. Where a rig has no toe joint, the foot's End Site
-// stands for it; with one spine joint only, the chest (Spine1) is the joint under the neck, or the midpoint
-// of the spine joint and the neck. Throws naming the joints it cannot find and listing the file's joints.
+// lHand), SMPL (L_Hip, L_Knee, L_Ankle, L_Foot, L_Shoulder, L_Elbow, L_Wrist), Blender (thigh.L, shin.L,
+// foot.L, toe.L, upper_arm.L, forearm.L, hand.L), and L/R, _L/_R variants. Then the chains are made whole:
+// a limb's upper joint is the knee's (elbow's) parent when the name picked a joint off the chain (a pelvis
+// helper "Hip_L", a clavicle named "Shoulder"); the chest (Spine1) is the joint both clavicles hang from
+// (Mixamo's Spine2, CMU's Spine1), and the clavicle joint (LeftShoulder here) is the midpoint of the arm joint
+// and its parent, as for the built-in mocap motions. Where a rig has no toe joint, the foot's End Site stands
+// for it. Throws, naming the file, the joints it cannot find and the file's joints.
 inline std::vector<RigJoint> auto_rig(const BvhMotion& m, const std::string& path) {
   using B = std::vector<std::string>;
   std::vector<int> at(kJoints, -1);  // the rig's joint index of each of ours
-  const auto find = [&](int ours, const B& bases, const char* side = nullptr) { at[std::size_t(ours)] = find_rig_joint(m, bases, side); };
+  const auto find = [&](int ours, const B& bases, const char* side = nullptr) {
+    at[std::size_t(ours)] = find_rig_joint(m, bases, side, at);
+  };
   find(Hips, {"hips", "hip", "pelvis", "root"});
-  find(Spine, {"spine", "abdomen", "ab", "spine0", "lowerback"});
-  find(Spine1, {"spine1", "chest", "spine2", "upperchest"});
-  find(Neck, {"neck1", "neck"});
+  find(Spine, {"spine", "abdomen", "ab", "spine0", "spine01", "lowerback", "spine1"});  // SMPL: Spine1..3
+  find(Neck, {"neck1", "neck", "neck01"});
   find(Head, {"head"});
-  const B leg[4] = {{"upleg", "hip", "thigh", "upperleg"}, {"leg", "knee", "shin", "lowerleg", "calf"}, {"foot", "ankle"},
-                    {"toebase", "toes", "toe"}};
-  const B arm[3] = {{"arm", "upperarm", "shldr", "shoulder"}, {"forearm", "elbow", "lowerarm"}, {"hand", "wrist"}};
-  for (int i = 0; i < 4; ++i) find(LeftUpLeg + i, leg[i], "left"), find(RightUpLeg + i, leg[i], "right");
-  for (int i = 0; i < 3; ++i) find(LeftArm + i, arm[i], "left"), find(RightArm + i, arm[i], "right");
+  // Most specific names first: "ankle" before "foot" (SMPL's L_Foot is the toe), "thigh" before "hip" (a
+  // pelvis helper), "wrist" before "hand" (SMPL's L_Hand is the knuckles).
+  for (const char* sd : {"left", "right"}) {
+    const int o = sd[0] == 'l' ? 0 : RightUpLeg - LeftUpLeg, a = sd[0] == 'l' ? 0 : RightArm - LeftArm;
+    find(LeftUpLeg + o, {"upleg", "thigh", "upperleg", "hip"}, sd);
+    find(LeftLeg + o, {"knee", "shin", "lowerleg", "calf", "leg"}, sd);
+    find(LeftFoot + o, {"ankle", "foot"}, sd);
+    find(LeftToeBase + o, {"toebase", "toes", "toe", "ball", "foot"}, sd);
+    find(LeftArm + a, {"upperarm", "uparm", "arm", "shldr", "shoulder"}, sd);
+    find(LeftForeArm + a, {"forearm", "elbow", "lowerarm"}, sd);
+    find(LeftHand + a, {"wrist", "hand"}, sd);
+  }
+  // Whole chains: the limb's upper joint above the middle one, the middle one above the end.
+  for (int o : {0, RightUpLeg - LeftUpLeg})
+    if (at[std::size_t(LeftLeg + o)] >= 0 && at[std::size_t(LeftUpLeg + o)] >= 0 &&
+        !rig_above(m, at[std::size_t(LeftUpLeg + o)], m.joints[std::size_t(at[std::size_t(LeftLeg + o)])].parent))
+      at[std::size_t(LeftUpLeg + o)] = m.joints[std::size_t(at[std::size_t(LeftLeg + o)])].parent;
+  for (int a : {0, RightArm - LeftArm})
+    if (at[std::size_t(LeftForeArm + a)] >= 0 && at[std::size_t(LeftArm + a)] >= 0 &&
+        m.joints[std::size_t(at[std::size_t(LeftForeArm + a)])].parent != at[std::size_t(LeftArm + a)])
+      at[std::size_t(LeftArm + a)] = m.joints[std::size_t(at[std::size_t(LeftForeArm + a)])].parent;
+  // The chest: where the two clavicles (the arm joints' parents) meet; else by name.
+  if (at[LeftArm] >= 0 && at[RightArm] >= 0) {
+    int c = m.joints[std::size_t(at[LeftArm])].parent;
+    const int r = m.joints[std::size_t(at[RightArm])].parent;
+    while (c >= 0 && !rig_above(m, c, r)) c = m.joints[std::size_t(c)].parent;
+    if (c >= 0 && c != at[Neck] && c != at[Hips] && c != at[Spine] && c != at[LeftArm] && c != at[RightArm]) at[Spine1] = c;
+  }
+  if (at[Spine1] < 0) find(Spine1, {"spine1", "chest", "spine2", "upperchest", "spine02"});
 
-  std::vector<RigJoint> r(kJoints);
+  std::vector<RigJoint> rj(kJoints);
   for (int j = 0; j < kJoints; ++j)
-    if (at[std::size_t(j)] >= 0) r[std::size_t(j)].joint = m.joints[std::size_t(at[std::size_t(j)])].name;
+    if (at[std::size_t(j)] >= 0) rj[std::size_t(j)].joint = m.joints[std::size_t(at[std::size_t(j)])].name;
   // Stand-ins for what some rigs leave out.
   for (int toe : {LeftToeBase, RightToeBase}) {
     const int foot = at[std::size_t(toe - 1)];
     if (at[std::size_t(toe)] < 0 && foot >= 0 && m.joints[std::size_t(foot)].has_end_site)
-      r[std::size_t(toe)] = {m.joints[std::size_t(foot)].name, kEndSite, 1.0};
+      rj[std::size_t(toe)] = {m.joints[std::size_t(foot)].name, kEndSite, 1.0};
   }
-  if (at[Spine1] < 0 && at[Spine] >= 0 && at[Neck] >= 0) {
-    const int under = m.joints[std::size_t(at[Neck])].parent;
-    if (under == at[Spine]) r[Spine1] = {m.joints[std::size_t(under)].name, m.joints[std::size_t(at[Neck])].name, 0.5};
-    else if (under >= 0 && under != at[Hips]) r[Spine1].joint = m.joints[std::size_t(under)].name;
-  }
+  if (at[Spine1] < 0 && at[Spine] >= 0 && at[Neck] >= 0 && m.joints[std::size_t(at[Neck])].parent == at[Spine])
+    rj[Spine1] = {m.joints[std::size_t(at[Spine])].name, m.joints[std::size_t(at[Neck])].name, 0.5};
   std::string missing;
   for (int j = 0; j < kJoints; ++j)
-    if (r[std::size_t(j)].joint.empty() && j != LeftShoulder && j != RightShoulder)
+    if (rj[std::size_t(j)].joint.empty() && j != LeftShoulder && j != RightShoulder)
       missing += (missing.empty() ? "" : ", ") + names()[std::size_t(j)];
   if (!missing.empty()) {
     std::string have;
     for (const BvhJoint& j : m.joints) have += (have.empty() ? "" : " ") + j.name;
     fail("synthesize: ", path, ": cannot map the rig onto the humanoid's joints: no joint for ", missing,
-         " (names looked for, compared without namespace, case, '_' or '-', a side as 'left'/'l' or 'right'/'r' "
-         "before or after: hips|hip|pelvis|root; side + upleg|hip|thigh|upperleg, leg|knee|shin|lowerleg|calf, "
-         "foot|ankle, toebase|toes|toe; spine|abdomen|ab|spine0|lowerback; spine1|chest|spine2|upperchest; "
-         "neck1|neck; head; side + arm|upperarm|shldr|shoulder, forearm|elbow|lowerarm, hand|wrist). "
-         "The file's joints: ", have);
+         " (names looked for, compared without namespace, case, '_', '-', '.' or spaces, a side as 'left'/'l' or "
+         "'right'/'r' before or after: hips|hip|pelvis|root; side + upleg|thigh|upperleg|hip, "
+         "knee|shin|lowerleg|calf|leg, ankle|foot, toebase|toes|toe|ball|foot; spine|abdomen|ab|spine0|spine01|lowerback|spine1; "
+         "the joint both arms hang from, or spine1|chest|spine2|upperchest|spine02; neck1|neck|neck01; head; side + "
+         "upperarm|uparm|arm|shldr|shoulder, forearm|elbow|lowerarm, wrist|hand). The file's joints: ", have);
   }
+  for (int j = 0; j < kJoints; ++j)
+    if (at[std::size_t(j)] >= 0)
+      for (std::size_t k = 0; k < m.joints.size(); ++k)
+        MARIONETTE_CHECK(int(k) == at[std::size_t(j)] || m.joints[k].name != rj[std::size_t(j)].joint, "synthesize: ",
+                         path, ": two joints are named '", rj[std::size_t(j)].joint, "'; the humanoid's ",
+                         names()[std::size_t(j)], " needs one");
   for (int a : {LeftArm, RightArm}) {
     const int p = m.joints[std::size_t(at[std::size_t(a)])].parent;
-    MARIONETTE_CHECK(p >= 0, "synthesize: ", path, ": the arm joint ", r[std::size_t(a)].joint, " has no parent");
-    r[std::size_t(a == LeftArm ? LeftShoulder : RightShoulder)] = {m.joints[std::size_t(p)].name, r[std::size_t(a)].joint, 0.5};
+    MARIONETTE_CHECK(p >= 0, "synthesize: ", path, ": the arm joint ", rj[std::size_t(a)].joint, " has no parent");
+    rj[std::size_t(a == LeftArm ? LeftShoulder : RightShoulder)] = {m.joints[std::size_t(p)].name, rj[std::size_t(a)].joint, 0.5};
   }
-  return r;
+  return rj;
 }
 
-// Meters per file unit: of metres, centimetres, millimetres, inches and CMU's 1/0.45 inch, the one that makes
-// the rest pose's leg (hip to knee to ankle) closest to 0.85 m (a tall adult's is ~0.9, a child's ~0.6: the
-// candidates are 2.2x or more apart, so a human body picks its units unambiguously).
-inline double auto_units(const BvhMotion& m, const std::vector<RigJoint>& r) {
-  const auto len = [&](int ours) { return m.joints[std::size_t(rig_index(m, r[std::size_t(ours)].joint, "auto_units"))].offset.norm(); };
-  const double leg = 0.5 * (len(LeftLeg) + len(LeftFoot) + len(RightLeg) + len(RightFoot));
+// A BVH file's units: meters per file unit.
+struct BvhUnits {
+  const char* name;
+  double meters;
+};
+inline const std::vector<BvhUnits>& bvh_units() {
+  static const std::vector<BvhUnits> u = {{"m", 1.0}, {"cm", 0.01}, {"mm", 0.001}, {"inch", 0.0254}, {"cmu", 0.0254 / 0.45}};
+  return u;
+}
+inline double bvh_units_named(const std::string& name, const std::string& who) {
+  for (const BvhUnits& u : bvh_units())
+    if (name == u.name) return u.meters;
+  fail(who, ": unknown BVH units '", name, "' (m, cm, mm, inch, cmu = 1/0.45 inch as in CMU's files)");
+}
+
+// The rest pose's leg (hip to knee to ankle, world distances with every channel zero), in file units.
+inline double rig_leg_length(const BvhMotion& m, const std::vector<RigJoint>& r, const std::string& path) {
+  BvhMotion rest = m;
+  rest.frames = Eigen::MatrixXd::Zero(1, m.frames.cols());
+  const std::vector<Eigen::Isometry3d> G = bvh_global_transforms(rest, 0);
+  const auto at = [&](int ours) { return G[std::size_t(rig_index(m, r[std::size_t(ours)].joint, path))].translation(); };
+  return 0.5 * ((at(LeftUpLeg) - at(LeftLeg)).norm() + (at(LeftLeg) - at(LeftFoot)).norm() +
+                (at(RightUpLeg) - at(RightLeg)).norm() + (at(RightLeg) - at(RightFoot)).norm());
+}
+
+// Meters per file unit, guessed: of metres, centimetres, millimetres, inches and CMU's 1/0.45 inch, the one
+// that makes the rest pose's leg closest to 0.85 m (an adult's is 0.75-0.95). The candidates are 2.2x or more
+// apart, so an adult picks its units; a child's 0.5 m leg in centimetres reads as inches, and a leg more than
+// 1.6x off 0.85 m in every unit stops with an error: `synth --bvh-units` sets the units instead.
+inline double auto_units(const BvhMotion& m, const std::vector<RigJoint>& r, const std::string& path) {
+  const double leg = rig_leg_length(m, r, path);
   double best = 1, err = 1e300;
-  for (double u : {1.0, 0.01, 0.001, 0.0254, 0.0254 / 0.45}) {
-    const double e = std::abs(std::log(std::max(leg * u, 1e-12) / 0.85));
-    if (e < err) err = e, best = u;
+  for (const BvhUnits& u : bvh_units()) {
+    const double e = std::abs(std::log(std::max(leg * u.meters, 1e-300) / 0.85));
+    if (e < err) err = e, best = u.meters;
   }
+  MARIONETTE_CHECK(err < std::log(1.6), "synthesize: ", path, ": cannot tell the file's units: its rest-pose leg (hip to "
+                   "ankle) is ", leg, " file units, which is no adult's leg in m, cm, mm, inch or CMU units; give them "
+                   "(marionette synth --bvh-units, motion bvh@UNITS:FILE)");
   return best;
+}
+
+// The units auto_units picks for a BVH file, by name (m, cm, mm, inch, cmu).
+inline std::string bvh_units_guess(const std::string& path) {
+  const BvhMotion m = read_bvh(path);
+  const double u = auto_units(m, auto_rig(m, path), path);
+  for (const BvhUnits& b : bvh_units())
+    if (b.meters == u) return b.name;
+  return "?";
 }
 
 inline BodyInstance make_mocap(const MocapSpec& spec, int frames, Rng& rng) {
@@ -363,7 +442,7 @@ inline BodyInstance make_mocap(const MocapSpec& spec, int frames, Rng& rng) {
     else if (!r.toward.empty()) local[std::size_t(j)] = r.fraction * m->joints[std::size_t(rig_index(*m, r.toward, path))].offset;
   }
   // About 30 fps: every step-th frame; a seeded start.
-  const int step = std::max(1, int(std::lround((1.0 / 30.0) / m->frame_time)));
+  const int step = int(std::clamp<double>(std::round((1.0 / 30.0) / m->frame_time), 1, 1e6));
   const long long span = (long long)(frames - 1) * step;
   MARIONETTE_CHECK(span < m->frames.rows(), "synthesize: humanoid motion '", spec.motion, "' has ",
                    (m->frames.rows() - 1) / step + 1, " frames at ", 1.0 / (step * m->frame_time), " fps; ", frames,
@@ -393,17 +472,21 @@ inline BodyInstance make_humanoid(const std::string& motion, int frames, Rng& rn
   using namespace humanoid_detail;
   for (const MocapSpec& s : mocap_specs())
     if (motion == s.motion) return make_mocap(s, frames, rng);
-  if (motion.rfind("bvh:", 0) == 0) {  // any BVH file: the rig mapped by joint names, the units guessed
+  // Any BVH file: "bvh:FILE" (units guessed) or "bvh@UNITS:FILE"; the rig mapped by joint names.
+  if (motion.rfind("bvh:", 0) == 0 || motion.rfind("bvh@", 0) == 0) {
     MocapSpec s;
     s.motion = motion;
-    s.file = motion.substr(4);
+    const std::size_t colon = motion.find(':');
+    MARIONETTE_CHECK(colon != std::string::npos, "synthesize: humanoid motion '", motion, "': expected bvh:FILE or bvh@UNITS:FILE");
+    s.file = motion.substr(colon + 1);
     s.full_path = true;
-    MARIONETTE_CHECK(!s.file.empty(), "synthesize: humanoid motion 'bvh:' needs a file path after the colon");
+    MARIONETTE_CHECK(!s.file.empty(), "synthesize: humanoid motion '", motion, "' needs a file path after the colon");
     MARIONETTE_CHECK(std::filesystem::is_regular_file(s.file), "synthesize: humanoid motion '", motion, "': no such BVH file ", s.file);
     const BvhMotion m = read_bvh(s.file);
     const std::vector<RigJoint> r = auto_rig(m, s.file);
     std::copy(r.begin(), r.end(), s.map);
-    s.meters_per_unit = auto_units(m, r);
+    s.meters_per_unit = motion[3] == '@' ? bvh_units_named(motion.substr(4, colon - 4), "synthesize: " + motion)
+                                         : auto_units(m, r, s.file);
     return make_mocap(s, frames, rng);
   }
   Local (*fn)(double, const MotionJitter&) = motion == "walk" ? walk : motion == "dance" ? dance : motion == "jump" ? jump : nullptr;
