@@ -321,15 +321,22 @@ TEST_CASE("synthesize: any BVH file (bvh:FILE) maps its rig by joint names and g
         {"R_Collar", 11, -0.05, 0.09, 0, false, 0, 0, 0}, {"R_Shoulder", 19, -0.14, 0, 0, false, 0, 0, 0},
         {"R_Elbow", 20, 0, -0.28, 0, false, 0, 0, 0}, {"R_Wrist", 21, 0, -0.25, 0, false, 0, 0, 0},
         {"R_Hand", 22, 0, -0.08, 0, true, 0, -0.05, 0}};
-    const std::string path = (dir / "smpl_names.bvh").string();
-    std::ofstream(path) << bvh_text(smpl, 0.95);
-    const BvhMotion m = read_bvh(path);
-    const std::vector<RigJoint> r = auto_rig(m, path);
-    const std::vector<std::string> want = {"Pelvis", "L_Hip", "L_Knee", "L_Ankle", "L_Foot", "R_Hip", "R_Knee", "R_Ankle",
-                                           "R_Foot", "Spine1", "Spine3", "Neck", "Head", "L_Collar", "L_Shoulder", "L_Elbow",
-                                           "L_Wrist", "R_Collar", "R_Shoulder", "R_Elbow", "R_Wrist"};
-    for (int j = 0; j < kJoints; ++j) CHECK(r[std::size_t(j)].joint == want[std::size_t(j)]);
-    CHECK(auto_units(m, r, path) == 1.0);
+    // Writes the rig, maps it, and checks the joints picked for ours (in our order) and the units guessed.
+    const auto check_rig = [&](const std::vector<RigSpec>& rig, double root_y, const char* file,
+                               const std::vector<std::string>& want, double units) {
+      INFO(file);
+      const std::string path = (dir / file).string();
+      std::ofstream(path) << bvh_text(rig, root_y);
+      const BvhMotion m = read_bvh(path);
+      const std::vector<RigJoint> r = auto_rig(m, path);
+      for (int j = 0; j < kJoints; ++j) CHECK(r[std::size_t(j)].joint == want[std::size_t(j)]);
+      CHECK(auto_units(m, r, path) == units);
+      return path;
+    };
+    const std::string path = check_rig(smpl, 0.95, "smpl_names.bvh",
+                                       {"Pelvis", "L_Hip", "L_Knee", "L_Ankle", "L_Foot", "R_Hip", "R_Knee", "R_Ankle",
+                                        "R_Foot", "Spine1", "Spine3", "Neck", "Head", "L_Collar", "L_Shoulder", "L_Elbow",
+                                        "L_Wrist", "R_Collar", "R_Shoulder", "R_Elbow", "R_Wrist"}, 1.0);
     // Blender's names in inches: thigh.L, shin.L, upper_arm.L with shoulder.L its clavicle, the chest under both.
     const double in = 1 / 0.0254;
     const std::vector<RigSpec> blender = {
@@ -344,15 +351,10 @@ TEST_CASE("synthesize: any BVH file (bvh:FILE) maps its rig by joint names and g
         {"forearm.L", 14, 0, -0.28 * in, 0, false, 0, 0, 0}, {"hand.L", 15, 0, -0.25 * in, 0, true, 0, -3, 0},
         {"shoulder.R", 10, -0.05 * in, 0.09 * in, 0, false, 0, 0, 0}, {"upper_arm.R", 17, -0.14 * in, 0, 0, false, 0, 0, 0},
         {"forearm.R", 18, 0, -0.28 * in, 0, false, 0, 0, 0}, {"hand.R", 19, 0, -0.25 * in, 0, true, 0, -3, 0}};
-    const std::string bpath = (dir / "blender_names.bvh").string();
-    std::ofstream(bpath) << bvh_text(blender, 0.95 * in);
-    const BvhMotion bm = read_bvh(bpath);
-    const std::vector<RigJoint> br = auto_rig(bm, bpath);
-    const std::vector<std::string> bwant = {"hips", "thigh.L", "shin.L", "foot.L", "toe.L", "thigh.R", "shin.R", "foot.R",
-                                            "toe.R", "spine", "chest", "neck", "head", "shoulder.L", "upper_arm.L", "forearm.L",
-                                            "hand.L", "shoulder.R", "upper_arm.R", "forearm.R", "hand.R"};
-    for (int j = 0; j < kJoints; ++j) CHECK(br[std::size_t(j)].joint == bwant[std::size_t(j)]);
-    CHECK(auto_units(bm, br, bpath) == 0.0254);
+    const std::string bpath = check_rig(blender, 0.95 * in, "blender_names.bvh",
+                                        {"hips", "thigh.L", "shin.L", "foot.L", "toe.L", "thigh.R", "shin.R", "foot.R",
+                                         "toe.R", "spine", "chest", "neck", "head", "shoulder.L", "upper_arm.L", "forearm.L",
+                                         "hand.L", "shoulder.R", "upper_arm.R", "forearm.R", "hand.R"}, 0.0254);
     // Both give the same body in metres.
     const SynthClip a = synthesize(Body::Humanoid, "bvh:" + path, 2, 300, 0), b = synthesize(Body::Humanoid, "bvh:" + bpath, 2, 300, 0);
     CHECK(max_abs_diff(a.gt.joints, b.gt.joints) < 1e-5);
