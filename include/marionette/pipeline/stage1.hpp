@@ -145,7 +145,8 @@ struct Stage1Options {
   double consistency = 0;
   // Whether training computes the 3^3 stride-1 convs by Winograd (cpu::winograd_enabled(), the library's
   // default) or by the direct kernels. Off: every robot run at grid 64 trained with Winograd came out worse
-  // (SC 0.767, 0.827, 0.903 against 0.932-0.945 for three seeds with the direct kernels) although each
+  // (SC 0.767, 0.827, 0.903 against 0.891-0.945 for four seeds with the direct kernels; with Winograd on the
+  // decoder's 32^3 convs only, below the direct run of the same seed on all four) although each
   // Winograd call agrees with the direct kernel within ~3e-6 (docs/QUALITY.md, "Which convolution kernels").
   // Until that is understood, training uses the direct kernels unless asked; inference is unaffected.
   bool winograd = false;
