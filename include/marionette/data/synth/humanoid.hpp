@@ -390,11 +390,16 @@ inline double bvh_units_named(const std::string& name, const std::string& who) {
   fail(who, ": unknown BVH units '", name, "' (m, cm, mm, inch, cmu = 1/0.45 inch as in CMU's files)");
 }
 
-// The rest pose's leg (hip to knee to ankle, world distances with every channel zero), in file units.
-inline double rig_leg_length(const BvhMotion& m, const std::vector<RigJoint>& r, const std::string& path) {
+// The rig's rest pose: a one-frame motion with every channel zero.
+inline BvhMotion bvh_rest(const BvhMotion& m) {
   BvhMotion rest = m;
   rest.frames = Eigen::MatrixXd::Zero(1, m.frames.cols());
-  const std::vector<Eigen::Isometry3d> G = bvh_global_transforms(rest, 0);
+  return rest;
+}
+
+// The rest pose's leg (hip to knee to ankle, world distances with every channel zero), in file units.
+inline double rig_leg_length(const BvhMotion& m, const std::vector<RigJoint>& r, const std::string& path) {
+  const std::vector<Eigen::Isometry3d> G = bvh_global_transforms(bvh_rest(m), 0);
   const auto at = [&](int ours) { return G[std::size_t(rig_index(m, r[std::size_t(ours)].joint, path))].translation(); };
   return 0.5 * ((at(LeftUpLeg) - at(LeftLeg)).norm() + (at(LeftLeg) - at(LeftFoot)).norm() +
                 (at(RightUpLeg) - at(RightLeg)).norm() + (at(RightLeg) - at(RightFoot)).norm());
@@ -426,12 +431,13 @@ inline std::string bvh_units_guess(const std::string& path) {
   return "?";
 }
 
-inline BodyInstance make_mocap(const MocapSpec& spec, int frames, Rng& rng) {
+// m: the file already read (by the bvh:FILE path, which needed it for the rig); null reads it here.
+inline BodyInstance make_mocap(const MocapSpec& spec, int frames, Rng& rng, std::shared_ptr<BvhMotion> m = nullptr) {
   const std::string path = spec.full_path ? spec.file : (std::filesystem::path(bvh_dir()) / spec.file).string();
   MARIONETTE_CHECK(spec.full_path || std::filesystem::exists(path), "synthesize: humanoid motion '", spec.motion, "' needs ", path,
                    ", which is missing: install Debian's assimp-testmodels package (apt-get install assimp-testmodels)"
                    " or point MARIONETTE_BVH_DIR at a folder holding ", spec.file);
-  auto m = std::make_shared<BvhMotion>(read_bvh(path));
+  if (!m) m = std::make_shared<BvhMotion>(read_bvh(path));
   bvh_scale(*m, spec.meters_per_unit);
   std::vector<int> joint(kJoints);
   std::vector<Eigen::Vector3d> local(kJoints, Eigen::Vector3d::Zero());
@@ -449,8 +455,7 @@ inline BodyInstance make_mocap(const MocapSpec& spec, int frames, Rng& rng) {
                    " were asked for");
   const int start = int(rng.below(std::uint64_t(m->frames.rows() - span)));
   // Rest pose: the same rig with every channel zero.
-  BvhMotion rest = *m;
-  rest.frames = Eigen::MatrixXd::Zero(1, m->frames.cols());
+  const BvhMotion rest = bvh_rest(*m);
   const Pose rest_pose = rig_pose(bvh_global_transforms(rest, 0), joint, local);
   const std::vector<CapsuleDef> defs = capsules(rest_pose.p);
 
@@ -482,12 +487,12 @@ inline BodyInstance make_humanoid(const std::string& motion, int frames, Rng& rn
     s.full_path = true;
     MARIONETTE_CHECK(!s.file.empty(), "synthesize: humanoid motion '", motion, "' needs a file path after the colon");
     MARIONETTE_CHECK(std::filesystem::is_regular_file(s.file), "synthesize: humanoid motion '", motion, "': no such BVH file ", s.file);
-    const BvhMotion m = read_bvh(s.file);
-    const std::vector<RigJoint> r = auto_rig(m, s.file);
+    auto m = std::make_shared<BvhMotion>(read_bvh(s.file));
+    const std::vector<RigJoint> r = auto_rig(*m, s.file);
     std::copy(r.begin(), r.end(), s.map);
     s.meters_per_unit = motion[3] == '@' ? bvh_units_named(motion.substr(4, colon - 4), "synthesize: " + motion)
-                                         : auto_units(m, r, s.file);
-    return make_mocap(s, frames, rng);
+                                         : auto_units(*m, r, s.file);
+    return make_mocap(s, frames, rng, m);
   }
   Local (*fn)(double, const MotionJitter&) = motion == "walk" ? walk : motion == "dance" ? dance : motion == "jump" ? jump : nullptr;
   MARIONETTE_CHECK(fn != nullptr, "synthesize: humanoid has no motion '", motion,
