@@ -266,14 +266,16 @@ TEST_CASE("Winograd F(2x2x2, 3x3x3) agrees with the direct kernels: forward, inp
   f = g, f.Ci = f.Co = 64, f.D = f.Do = 32, f.H = f.Ho = f.W = f.Wo = 32;
   REQUIRE(cpu::winograd_min_extent() == 0);
   CHECK(cpu::conv_detail::use_winograd(g) == cpu::winograd_enabled());
-  cpu::winograd_min_extent() = 32;
-  CHECK_FALSE(cpu::conv_detail::use_winograd(g));  // 8^3
-  CHECK(cpu::conv_detail::use_winograd(f) == cpu::winograd_enabled());
-  CHECK(cpu::conv_detail::use_winograd_wgrad(f) == cpu::winograd_enabled());
-  f.H = f.Ho = 16;  // one axis under the extent
-  CHECK_FALSE(cpu::conv_detail::use_winograd(f));
-  CHECK_FALSE(cpu::conv_detail::use_winograd_wgrad(f));
-  cpu::winograd_min_extent() = 0;
+  {
+    cpu::WinogradScope only_32(cpu::winograd_enabled(), 32);  // restores the switches even if a check throws
+    CHECK_FALSE(cpu::conv_detail::use_winograd(g));  // 8^3
+    CHECK(cpu::conv_detail::use_winograd(f) == cpu::winograd_enabled());
+    CHECK(cpu::conv_detail::use_winograd_wgrad(f) == cpu::winograd_enabled());
+    f.H = f.Ho = 16;  // one axis under the extent
+    CHECK_FALSE(cpu::conv_detail::use_winograd(f));
+    CHECK_FALSE(cpu::conv_detail::use_winograd_wgrad(f));
+  }
+  CHECK(cpu::winograd_min_extent() == 0);
 }
 
 TEST_CASE("conv3d backward computes only the gradients that are needed") {

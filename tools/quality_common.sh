@@ -1,11 +1,11 @@
 # tools/quality_common.sh: what tools/skeleton_quality.sh and tools/table2.sh share. Sourced, not run.
 # The caller defines usage() and sets `script` (its name for messages), `steps` and `out` (its defaults)
 # before sourcing, and may define script_option NAME VALUE for options of its own (return 1 for a name it
-# does not know); then quality_parse_args "$@" sets bodies, steps, frames, out, bin, threads, seed, extra
+# does not know); then quality_parse_args "$@" sets bodies, steps, frames, points, out, bin, threads, seed, extra
 # (the arguments after --, for every train-skeleton call) and mk (the marionette command line), and
 # creates out.
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-bodies="robot,humanoid,hand,quadruped"; frames=80; seed=0
+bodies="robot,humanoid,hand,quadruped"; frames=80; points=3000; seed=0
 bin="$root/build/release/tools/marionette"; threads=""
 extra=()
 
@@ -15,6 +15,7 @@ quality_parse_args() {
       --bodies) bodies="$2"; shift 2 ;;
       --steps) steps="$2"; shift 2 ;;
       --frames) frames="$2"; shift 2 ;;
+      --points) points="$2"; shift 2 ;;
       --out) out="$2"; shift 2 ;;
       --bin) bin="$2"; shift 2 ;;
       --threads) threads="$2"; shift 2 ;;

@@ -12,6 +12,8 @@ usage: tools/skeleton_quality.sh [options] [-- extra train-skeleton flags]
   --bodies LIST     comma-separated bodies (default: robot,humanoid,hand,quadruped)
   --steps N         training steps per body (default: 1200)
   --frames N        frames per synthesized sequence (default: 80)
+  --points N        surface points per frame (default: 3000, as every table of docs/QUALITY.md before session 15;
+                    the paper's data has 20000, which fills a 64^3 grid's surface voxels, 3000 only 33-59%)
   --out DIR         where runs, outputs and the table go (default: out/quality)
   --bin PATH        the marionette binary (default: build/release/tools/marionette)
   --threads N       OpenMP threads (default: all cores)
@@ -59,7 +61,7 @@ for body in "${list[@]}"; do
   esac
   data="$out/$body/data"
   rm -rf "$out/$body"; mkdir -p "$out/$body"
-  "${mk[@]}" synth --body "$body" "${motion[@]}" --frames "$frames" --points 3000 --seed "$seed" --out "$data" > "$out/$body/synth_log.txt" 2>&1
+  "${mk[@]}" synth --body "$body" "${motion[@]}" --frames "$frames" --points "$points" --seed "$seed" --out "$data" > "$out/$body/synth_log.txt" 2>&1
   sums="0 0 0"
   for ts in "${seeds[@]}"; do
     d="$out/$body"; [[ ${#seeds[@]} -gt 1 ]] && d="$out/$body/seed$ts"

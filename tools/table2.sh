@@ -14,6 +14,8 @@ usage: tools/table2.sh [options] [-- extra train-skeleton flags]
   --bodies LIST     comma-separated bodies (default: robot,humanoid,hand,quadruped)
   --steps N         training steps of each variant (default: 1200)
   --frames N        frames per synthesized sequence (default: 80)
+  --points N        surface points per frame (default: 3000, as every table of docs/QUALITY.md before session 15;
+                    the paper's data has 20000, which fills a 64^3 grid's surface voxels, 3000 only 33-59%)
   --out DIR         where runs, outputs and the table go (default: out/table2)
   --bin PATH        the marionette binary (default: build/release/tools/marionette)
   --threads N       OpenMP threads (default: all cores)
@@ -40,7 +42,7 @@ for body in "${list[@]}"; do
   preset=$(preset_of "$body") || exit 2
   d="$out/$body"
   rm -rf "$d"; mkdir -p "$d"
-  "${mk[@]}" synth --body "$body" --frames "$frames" --points 3000 --seed "$seed" --out "$d/data" > "$d/log.txt" 2>&1
+  "${mk[@]}" synth --body "$body" --frames "$frames" --points "$points" --seed "$seed" --out "$d/data" > "$d/log.txt" 2>&1
   declare -A ch sc fr kk
   for variant in unsupervised supervised; do
     flags=(); [[ "$variant" == supervised ]] && flags=(--supervise-gt)
