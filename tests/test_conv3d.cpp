@@ -267,7 +267,7 @@ TEST_CASE("Winograd F(2x2x2, 3x3x3) agrees with the direct kernels: forward, inp
   REQUIRE(cpu::winograd_min_extent() == 0);
   CHECK(cpu::conv_detail::use_winograd(g) == cpu::winograd_enabled());
   {
-    cpu::WinogradScope only_32(cpu::winograd_enabled(), 32);  // restores the switches even if a check throws
+    cpu::WinogradScope only_32(cpu::winograd_enabled(), 32);  // restores the switches on the way out, exceptions included
     CHECK_FALSE(cpu::conv_detail::use_winograd(g));  // 8^3
     CHECK(cpu::conv_detail::use_winograd(f) == cpu::winograd_enabled());
     CHECK(cpu::conv_detail::use_winograd_wgrad(f) == cpu::winograd_enabled());

@@ -15,7 +15,7 @@ usage: tools/table2.sh [options] [-- extra train-skeleton flags]
   --steps N         training steps of each variant (default: 1200)
   --frames N        frames per synthesized sequence (default: 80)
   --points N        surface points per frame (default: 3000, as every table of docs/QUALITY.md before session 15;
-                    the paper's data has 20000, which fills a 64^3 grid's surface voxels, 3000 only 33-59%)
+                    the paper's data has 20000, which fills 80-89% of a 64^3 grid's surface voxels, 3000 only 30-53%)
   --out DIR         where runs, outputs and the table go (default: out/table2)
   --bin PATH        the marionette binary (default: build/release/tools/marionette)
   --threads N       OpenMP threads (default: all cores)
