@@ -89,6 +89,11 @@ run(TRUE ${CLI} skeleton --model ${WORK}/rundec --input ${WORK}/data --out ${WOR
 run(TRUE ${CLI} skeleton --model ${WORK}/run --input ${WORK}/data --out ${WORK}/skel10 --stride 10 --no-volumes)
 run(FALSE ${CLI} skeleton --model ${WORK}/run --input ${WORK}/data --out ${WORK}/badstride --stride 11)
 expect_in("${last_output}" "stride")
+# --track relabels keypoint identities after detection and says how many frames it touched; a negative margin is refused.
+run(TRUE ${CLI} skeleton --model ${WORK}/run --input ${WORK}/data --out ${WORK}/skeltrack --track --no-volumes)
+expect_in("${last_output}" "--track relabelled")
+run(FALSE ${CLI} skeleton --model ${WORK}/run --input ${WORK}/data --out ${WORK}/badtrack --track --track-margin -1)
+expect_in("${last_output}" "track-margin")
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --consistency 10 --steps 1 --out ${WORK}/runcons)
 expect_in("${last_output}" "cons ")
 file(STRINGS ${WORK}/runcons/checkpoint.ckpt cons REGEX "consistency")

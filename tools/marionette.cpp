@@ -14,6 +14,7 @@
 #include <marionette/pipeline/evaluate.hpp>
 #include <marionette/pipeline/export.hpp>
 #include <marionette/pipeline/stage1.hpp>
+#include <marionette/pipeline/track.hpp>
 
 #include <chrono>
 #include <cstdio>
@@ -173,6 +174,8 @@ struct SkeletonArgs {
   std::string model, input, out;
   pipeline::ExportOptions exp;
   pipeline::DetectOptions detect;
+  bool track = false;
+  pipeline::TrackOptions track_opt;
   bool volumes = true;
 };
 
@@ -194,6 +197,11 @@ void run_skeleton(const SkeletonArgs& a) {
   std::vector<pipeline::PreparedClip> clips;
   Tensor<float> recon;
   Tensor<float> kp = pipeline::detect_keypoints(*m, seq, a.detect, &clips, a.volumes ? &recon : nullptr);
+  if (a.track) {
+    const auto tr = pipeline::track_keypoints(kp, ClipNormalization::fit(seq).L, a.track_opt);
+    std::printf("skeleton: --track relabelled %d of %lld frames (%d differ from the detector's numbering)\n",
+                tr.relabelled_frames, (long long)kp.dim(0), tr.changed_frames);
+  }
   SkeletonReport rep;
   Skeleton s = pipeline::skeleton_of(*m, &rep);
   pipeline::ExportOptions eo = a.exp;
@@ -327,6 +335,13 @@ int main(int argc, char** argv) {
                    "a detector window starts every N frames and each frame's keypoints are the mean over its "
                    "windows (N = the window: disjoint windows, the least work)")
       ->capture_default_str()->check(CLI::Range(1, 100000));
+  skel->add_flag("--track", ka.track,
+                 "keep each keypoint on one body part across frames: relabel a frame's keypoints where that moves them "
+                 "much less from the frame before (not in the paper; docs/QUALITY.md)");
+  skel->add_option("--track-margin", ka.track_opt.margin,
+                   "with --track: relabel only if the keypoints' total displacement falls by more than this fraction "
+                   "of the sequence's longest side")
+      ->capture_default_str()->check(CLI::NonNegativeNumber);
   skel->add_flag("!--no-volumes", ka.volumes, "do not write voxels.npy / recon.npy");
 
   std::string ep, eg, ej;
