@@ -1,7 +1,7 @@
 # tools/quality_common.sh: what tools/skeleton_quality.sh and tools/table2.sh share. Sourced, not run.
 # The caller defines usage() and sets `script` (its name for messages), `steps` and `out` (its defaults)
-# before sourcing, and may define script_option NAME VALUE for options of its own (return 1 for a name it
-# does not know); then quality_parse_args "$@" sets bodies, steps, frames, points, out, bin, threads, seed, extra
+# before sourcing, and may define script_option NAME VALUE for options of its own (return 0 when it took NAME
+# and VALUE, 3 when NAME alone (a flag), 1 for a name it does not know); then quality_parse_args "$@" sets bodies, steps, frames, points, out, bin, threads, seed, extra
 # (the arguments after --, for every train-skeleton call) and mk (the marionette command line), and
 # creates out.
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -22,8 +22,11 @@ quality_parse_args() {
       --seed) seed="$2"; shift 2 ;;
       -h|--help) usage; exit 0 ;;
       --) shift; extra=("$@"); break ;;
-      *)  # the caller's own options, one value each: script_option NAME VALUE succeeds if it took them
-        if [[ $# -ge 2 ]] && declare -F script_option > /dev/null && script_option "$1" "$2"; then shift 2; continue; fi
+      *)  # the caller's own options: script_option NAME VALUE returns 0 if it took both, 3 if only NAME (a flag)
+        rc=1
+        if declare -F script_option > /dev/null; then script_option "$1" "${2-}" && rc=0 || rc=$?; fi
+        if [[ $rc -eq 0 && $# -ge 2 ]]; then shift 2; continue; fi
+        if [[ $rc -eq 3 ]]; then shift; continue; fi
         echo "$script: unknown argument '$1' (see --help)" >&2; exit 2 ;;
     esac
   done

@@ -24,6 +24,8 @@ usage: tools/skeleton_quality.sh [options] [-- extra train-skeleton flags]
                     --seed); the table gets a row per seed and a mean row per body (default: --seed alone).
                     SC moves by ~0.05-0.1 with the training seed at a few thousand steps (docs/QUALITY.md),
                     so compare changes over several.
+  --track           extract with `marionette skeleton --track` (identity tracking across frames, not in the
+                    paper; docs/QUALITY.md, "Identity switches")
   -h, --help        this text
 
 Everything after -- goes to every `marionette train-skeleton` call (e.g. -- --config paper --encoder sparse).
@@ -31,9 +33,10 @@ Writes DIR/quality.md (the table) and DIR/<body>/eval.json (DIR/<body>/seed<N>/e
 EOF
 }
 
-script=skeleton_quality.sh; steps=1200; out="out/quality"; train_seeds=""; motion=()
+script=skeleton_quality.sh; steps=1200; out="out/quality"; train_seeds=""; motion=(); track=()
 script_option() {
   case "$1" in
+    --track) track=(--track); return 3 ;;
     --train-seeds) train_seeds="$2" ;;
     --motion) motion=(--motion "$2") ;;
     *) return 1 ;;
@@ -66,12 +69,12 @@ for body in "${list[@]}"; do
   for ts in "${seeds[@]}"; do
     d="$out/$body"; [[ ${#seeds[@]} -gt 1 ]] && d="$out/$body/seed$ts"
     mkdir -p "$d"
-    echo "== $body${motion[1]:+ (${motion[1]})}: $frames frames (synth seed $seed), train $steps steps with seed $ts (preset $preset) ${extra[*]:-}"
+    echo "== $body${motion[1]:+ (${motion[1]})}: $frames frames (synth seed $seed), train $steps steps with seed $ts (preset $preset) ${extra[*]:-}${track:+ (skeleton --track)}"
     t0=$(date +%s)
     "${mk[@]}" train-skeleton --data "$data" --preset "$preset" --steps "$steps" --seed "$ts" --out "$d/run" \
       "${extra[@]}" > "$d/log.txt" 2>&1
     t1=$(date +%s)
-    "${mk[@]}" skeleton --model "$d/run" --input "$data" --out "$d/skeleton" >> "$d/log.txt" 2>&1
+    "${mk[@]}" skeleton --model "$d/run" --input "$data" --out "$d/skeleton" "${track[@]}" >> "$d/log.txt" 2>&1
     "${mk[@]}" eval --pred "$d/skeleton" --gt "$data" --json "$d/eval.json" | tee -a "$d/log.txt"
     sc=$(field "$d/eval.json" sc_score); fr=$(field "$d/eval.json" mean_joint_distance_fraction)
     ch=$(field "$d/eval.json" chamfer_x1e4); dk=$(field "$d/eval.json" distinct_keypoints); nj=$(field "$d/eval.json" joints)
