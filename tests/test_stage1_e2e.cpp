@@ -73,8 +73,10 @@ TEST_CASE("stage 1 end to end: the fast detector learns keypoints that follow a 
   // 0.958 in 92 s alone on one thread (the same as the standalone build; at two threads 0.967 in 78 s), 118 s in
   // the CI's ctest run beside the other tests. Those SC-scores used disjoint 10-frame windows; detect_keypoints's
   // default since a5d1c34 averages overlapping ones, with which this test gives 0.950 (108-122 s on one thread,
-  // two runs on a quiet machine; with the Winograd convs of 303c518 0.950 again, in 92.5 s; training uses the
-  // direct kernels again since session 11 (Stage1Options::winograd): 118 s in `ctest -j2`).
+  // two runs on a quiet machine; with the Winograd convs of 303c518 0.950 again, in 92.5 s; sessions 11-15 trained
+  // with the direct kernels: 118 s in `ctest -j2`; since session 16 training defaults to Winograd on grids of
+  // 32^3 and up, which takes none of this configuration's convs (its 32^3 layers have 4-8 channels or 5^3 taps):
+  // the same run, 0.950, 88 s in `ctest -j2` beside three other tests).
   o.steps = 600;
   o.checkpoint_every = o.steps;
   o.quiet = true;

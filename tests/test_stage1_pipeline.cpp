@@ -59,8 +59,16 @@ TEST_CASE("train_stage1: Stage1Options::winograd picks the conv kernels for the 
   std::vector<Sequence> data = {swinging_bar(12, 1)};
   auto o = tiny_options();
   o.steps = 2;
-  CHECK_FALSE(o.winograd);  // training defaults to the direct kernels (docs/QUALITY.md)
-  CHECK_FALSE(o.to_json().contains("winograd"));  // absent when off: older runs keep their identity
+  // Training defaults to Winograd on grids of 32^3 and up (since session 16, docs/QUALITY.md); off, the keys are
+  // absent, so runs trained with the direct kernels before keep their identity.
+  CHECK(o.winograd);
+  CHECK(o.winograd_min_extent == 32);
+  CHECK(o.to_json().value("winograd", false));
+  CHECK(o.to_json().value("winograd_min_extent", 0) == 32);
+  o.winograd = false;
+  o.winograd_min_extent = 0;
+  CHECK_FALSE(o.to_json().contains("winograd"));
+  CHECK_FALSE(o.to_json().contains("winograd_min_extent"));
   const bool before = cpu::winograd_enabled();
   const std::string d = temp_dir("kernels");
   for (bool on : {true, false}) {

@@ -302,11 +302,11 @@ int main(int argc, char** argv) {
                     "weight of the cross-window consistency term (not the paper's; 0 = off): each clip gets a "
                     "shifted partner window whose keypoints on the shared frames must agree, 2x the work per step")
       ->capture_default_str()->check(CLI::NonNegativeNumber);
-  train->add_flag("--winograd", ta.opt.winograd,
-                  "compute the 3^3 convs by Winograd while training (faster; off by default: its runs came out worse, "
-                  "docs/QUALITY.md)");
+  train->add_flag("--winograd,!--no-winograd", ta.opt.winograd,
+                  "compute the 3^3 convs by Winograd while training (the default since session 16: 1.4x faster; "
+                  "--no-winograd: the direct kernels, as runs trained before it; docs/QUALITY.md)");
   train->add_option("--winograd-min-extent", ta.opt.winograd_min_extent,
-                    "with --winograd: only on grids of at least N^3 (0: all; e.g. 32 keeps the 16^3 layers direct)")
+                    "with Winograd: only on grids of at least N^3 (0: all; 32 keeps the 16^3 layers direct)")
       ->capture_default_str()->check(CLI::NonNegativeNumber);
   train->add_option("--checkpoint-every", ta.opt.checkpoint_every, "steps between checkpoints")->capture_default_str();
   train->add_option("--seed", ta.opt.seed, "random seed (init and data order)")->capture_default_str();

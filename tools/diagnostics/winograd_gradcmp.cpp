@@ -6,6 +6,8 @@
 //       tools/diagnostics/winograd_gradcmp.cpp -o /tmp/gradcmp && /tmp/gradcmp 64 sparse
 // Arguments: grid (32 or 64) and encoder (dense or sparse); the fast configuration, the robot's reach clip.
 // ZERO=<term> sets one loss weight to 0 (recon, sparse, sep, vol, local, time, complex, traj, vol_reverse).
+// THREADS=1: compare two threads ("wino" in the output) with one ("direct"), both on the direct kernels, and the
+// double judge on one thread (session 16: the two are equally far from it, docs/QUALITY.md).
 // Session 10: grid 32 dense, worst 4.5e-6; grid 64 sparse, every parameter of the context encoder
 // (ctx_enc.*) 1e-3..4.5e-3 away. Session 11 (docs/QUALITY.md, "Which convolution kernels"): the double
 // judge sides with the direct kernels there (2e-6), yet every Winograd call of the step agrees with the
@@ -43,7 +45,12 @@ int main(int argc, char** argv) {
   std::vector<std::vector<Tensor<float>>> grads(2); double loss[2];
   std::vector<Tensor<float>> mus(2);
   for (int mode = 0; mode < 2; ++mode) {
-    cpu::winograd_enabled() = mode == 0;
+    if (getenv("THREADS")) {
+      cpu::winograd_enabled() = false;
+      set_num_threads(mode == 0 ? 2 : 1);
+    } else {
+      cpu::winograd_enabled() = mode == 0;
+    }
     Var<float> v(vox);
     auto out = model.detector.forward(v);
     auto L = model::stage1_losses(out.mu, out.raw_alpha, out.recon, v, model.affinity.combined(), model.affinity.decomposed(), pc.points, opt.weights);
@@ -89,6 +96,7 @@ int main(int argc, char** argv) {
     printf("L_vol assignments that differ: %ld of %ld; keypoint spread (rms over k) %.3e; max |mu diff| %.3e\n", flips, total, std::sqrt(spread), mudiff);
   }
   // The judge: the same step in double precision (direct kernels; Winograd is float-only), same weights.
+  if (getenv("THREADS")) set_num_threads(1);
   Rng init_rng_d(pipeline::detail::mix(opt.seed, 0));
   pipeline::SkeletonModel<double> dmodel(init_rng_d, opt.detector);
   {

@@ -143,15 +143,18 @@ struct Stage1Options {
   // then comes with a partner: the same sequence's window shifted by 1 to T-1 frames (either way, drawn
   // with the clip), normalized on its own, so a step runs 2 * batch clips; every other loss sees all of them.
   double consistency = 0;
-  // Whether training computes the 3^3 stride-1 convs by Winograd (cpu::winograd_enabled(), the library's
-  // default) or by the direct kernels. Off: every robot run at grid 64 trained with Winograd came out worse
-  // (SC 0.767, 0.827, 0.903 against 0.891-0.945 for four seeds with the direct kernels; with Winograd on the
-  // decoder's 32^3 convs only, below the direct run of the same seed on all four) although each
-  // Winograd call agrees with the direct kernel within ~3e-6 (docs/QUALITY.md, "Which convolution kernels").
-  // Until that is understood, training uses the direct kernels unless asked; inference is unaffected.
-  bool winograd = false;
+  // Whether training computes the 3^3 stride-1 convs by Winograd (cpu::winograd_enabled()) or by the direct
+  // kernels, and on which grids. On, on grids of 32^3 and up, since session 16: the paper step is then 1.93x
+  // PyTorch's instead of 1.37x (docs/BENCH.md). Sessions 11-14 kept it off because robot runs trained with it
+  // came out worse than one-thread direct runs of the same seeds; sessions 15-16 ran the direct kernels on two
+  // threads (another summation order, what a user with two cores gets) on the same four seeds, and they land
+  // where Winograd does (SC 0.902 / 0.922 / 0.823 / 0.722 against Winograd-on-32^3's 0.864 / 0.916 / 0.820 / 0.748):
+  // any perturbation gives another draw of a chaotic run (docs/QUALITY.md, "Which convolution kernels").
+  // false (`train-skeleton --no-winograd`) is the direct kernels, and the identity of runs from before.
+  bool winograd = true;
   // With winograd: only on convs whose grid is at least this (cpu::winograd_min_extent(); 0 = all grids).
-  int winograd_min_extent = 0;
+  // 32 keeps the 16^3-and-coarser layers on the direct kernels at 97% of full Winograd's speed.
+  int winograd_min_extent = 32;
 
   static constexpr double kFastVolWeight = 10;  // L_vol's weight in the fast configuration, every preset
 
