@@ -13,8 +13,9 @@
 // Case fields: config (paper | fast), encoder (dense | sparse), batch B, frames T, k K (default 24), preset
 // (default aist), warmup (default 1) and reps (default 3: the paper configuration takes seconds per step),
 // kernels: "library" (default: the library's switches as they are, Winograd on every grid it applies to),
-// "direct" (no Winograd: what train_stage1 uses by default, Stage1Options::winograd) or "winograd>=N" (Winograd
-// only on grids of extent >= N, Stage1Options::winograd_min_extent), set for the case and restored after it.
+// "direct" (no Winograd: what train_stage1 used in sessions 11-15, and with Stage1Options::winograd = false) or
+// "winograd>=N" (Winograd only on grids of extent >= N, Stage1Options::winograd_min_extent; N = 32 is what
+// train_stage1 uses by default since session 16), set for the case and restored after it.
 // "fwd" = forward + losses with the tape recording (no backward); "f+b" = the whole step (forward, losses,
 // backward, Adam), the median of `reps` steps after `warmup` untimed ones.
 //

@@ -85,7 +85,9 @@ TEST_CASE("train_stage1: Stage1Options::winograd picks the conv kernels for the 
   q.steps = 4;
   CHECK(q.to_json().value("winograd", false));
   cpu::winograd_enabled() = false;
-  CHECK(error_message([&] { pipeline::train_stage1(data, q, d + "_d"); }).find("different options") != std::string::npos);
+  const std::string refused = error_message([&] { pipeline::train_stage1(data, q, d + "_d"); });
+  CHECK(refused.find("different options") != std::string::npos);
+  CHECK(refused.find("--no-winograd") != std::string::npos);  // a direct run of before: how to continue it
   CHECK(cpu::winograd_enabled() == false);
   CHECK(pipeline::train_stage1(data, q, d + "_w").resumed_from == 2);  // with the same choice it resumes
   // winograd_min_extent: set for the run, restored after it, part of the identity (only with winograd).

@@ -96,7 +96,9 @@ TEST_CASE("track_keypoints: a swapped block and a 3-cycle are undone, intensitie
   for (int t = 25; t < 29; ++t) permute_frame(kp, t, {4, 1, 2, 3, 5, 0});  // 0 -> 4 -> 5 -> 0
   for (int t = 35; t < 40; ++t) permute_frame(kp, t, {1, 0, 2, 3, 4, 5});  // to the end
   REQUIRE_FALSE(same(kp, ref));
+  const Tensor<float> alias = kp;  // shares kp's buffer: relabelled too
   const auto r = pipeline::track_keypoints(kp, 2.5);
+  CHECK(same(alias, ref));
   CHECK(r.relabelled_frames == 5);  // in at 10, out at 20, in at 25, out at 29, in at 35
   CHECK(r.changed_frames == 19);    // the frames above; the tracks keep the detector's majority numbering
   CHECK(same(kp, ref));

@@ -335,13 +335,13 @@ int main(int argc, char** argv) {
                    "a detector window starts every N frames and each frame's keypoints are the mean over its "
                    "windows (N = the window: disjoint windows, the least work)")
       ->capture_default_str()->check(CLI::Range(1, 100000));
-  skel->add_flag("--track", ka.track,
+  auto* track_flag = skel->add_flag("--track", ka.track,
                  "keep each keypoint on one body part across frames: relabel a frame's keypoints where that moves them "
                  "much less from the frame before (not in the paper; docs/QUALITY.md)");
   skel->add_option("--track-margin", ka.track_opt.margin,
                    "with --track: relabel only if the keypoints' total displacement falls by more than this fraction "
                    "of the sequence's longest side")
-      ->capture_default_str()->check(CLI::NonNegativeNumber);
+      ->capture_default_str()->check(CLI::NonNegativeNumber)->needs(track_flag);
   skel->add_flag("!--no-volumes", ka.volumes, "do not write voxels.npy / recon.npy");
 
   std::string ep, eg, ej;

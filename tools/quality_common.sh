@@ -25,7 +25,10 @@ quality_parse_args() {
       *)  # the caller's own options: script_option NAME VALUE returns 0 if it took both, 3 if only NAME (a flag)
         rc=1
         if declare -F script_option > /dev/null; then script_option "$1" "${2-}" && rc=0 || rc=$?; fi
-        if [[ $rc -eq 0 && $# -ge 2 ]]; then shift 2; continue; fi
+        if [[ $rc -eq 0 ]]; then
+          [[ $# -ge 2 ]] || { echo "$script: $1 needs a value (see --help)" >&2; exit 2; }
+          shift 2; continue
+        fi
         if [[ $rc -eq 3 ]]; then shift; continue; fi
         echo "$script: unknown argument '$1' (see --help)" >&2; exit 2 ;;
     esac

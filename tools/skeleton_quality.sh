@@ -87,6 +87,7 @@ for body in "${list[@]}"; do
       '{printf "| %s | %s | %s | mean of %d | %.3f | %s | | %.1f%% | %.1f | |\n", b, p, st, $4, $1 / $4, t, 100 * $2 / $4, $3 / $4}' >> "$table.tmp"
   fi
 done
+[[ ${#track[@]} -eq 0 ]] || echo "(keypoints extracted with \`marionette skeleton --track\`)" >> "$table.tmp"
 mv "$table.tmp" "$table"
 echo "== $table"
 cat "$table"

@@ -10,6 +10,7 @@
 // double precision. Among equal-cost optima the one found depends on the index order only (deterministic).
 // Used by pipeline/track.hpp to keep keypoint identities across frames; n is K <= a few dozen there.
 #pragma once
+#include <algorithm>
 #include <cmath>
 #include <cstddef>
 #include <limits>

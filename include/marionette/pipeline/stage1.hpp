@@ -145,7 +145,7 @@ struct Stage1Options {
   double consistency = 0;
   // Whether training computes the 3^3 stride-1 convs by Winograd (cpu::winograd_enabled()) or by the direct
   // kernels, and on which grids. On, on grids of 32^3 and up, since session 16: the paper step is then 1.93x
-  // PyTorch's instead of 1.37x (docs/BENCH.md). Sessions 11-14 kept it off because robot runs trained with it
+  // PyTorch's instead of 1.37x (docs/BENCH.md). Sessions 11-15 kept it off because robot runs trained with it
   // came out worse than one-thread direct runs of the same seeds; sessions 15-16 ran the direct kernels on two
   // threads (another summation order, what a user with two cores gets) on the same four seeds, and they land
   // where Winograd does (SC 0.902 / 0.922 / 0.823 / 0.722 against Winograd-on-32^3's 0.864 / 0.916 / 0.820 / 0.748):
@@ -411,8 +411,15 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
     lo.check_config = [&](const std::string& file_cfg) -> std::string {
       json f = json::parse(file_cfg, nullptr, false);
       if (f.is_discarded() || !f.contains("identity")) return "not a stage-1 run checkpoint";
-      if (f["identity"].get<std::string>() != identity)
-        return "it was trained with different options (" + f["identity"].get<std::string>() + "); use another --out";
+      const std::string was = f["identity"].get<std::string>();
+      if (was != identity) {
+        // Runs of sessions 11-15 trained with the direct kernels, whose identity has no "winograd" key.
+        const bool direct_run = opt.winograd && was.find("\"winograd\"") == std::string::npos;
+        return "it was trained with different options (" + was + "); use another --out" +
+               (direct_run ? " (it was trained with the direct conv kernels, the default before session 16: "
+                             "train-skeleton --no-winograd / Stage1Options::winograd = false continues it)"
+                           : "");
+      }
       return "";
     };
     io::load_checkpoint(ckpt, model, &adam, &extras, lo);

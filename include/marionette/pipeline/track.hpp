@@ -18,7 +18,9 @@
 // it followed in most frames (a second assignment, on those counts), so that a sequence without switches
 // comes back unchanged and the skeleton's affinity (indexed by channel) still names the right keypoints.
 #pragma once
+#include <algorithm>
 #include <cmath>
+#include <string>
 #include <vector>
 
 #include "../core/error.hpp"
@@ -29,8 +31,8 @@ namespace marionette::pipeline {
 
 struct TrackOptions {
   // A frame is relabelled only when that lowers the total frame-to-frame displacement of its K keypoints
-  // by more than margin x extent. 0.02: of 0, 0.02, 0.05 and 0.1 on eleven trained runs, the one that never
-  // lowered the SC-score (docs/QUALITY.md, "Identity switches").
+  // by more than margin x extent. 0.02: of 0, 0.02, 0.05 and 0.1, tried on eleven trained runs, the one that
+  // lowered none of their SC-scores (docs/QUALITY.md, "Identity switches").
   double margin = 0.02;
 };
 
@@ -39,7 +41,8 @@ struct TrackReport {
   int changed_frames = 0;     // frames whose output differs from the detector's numbering
 };
 
-// kp: (L, K, C >= 3), columns 0..2 positions (all C columns move together). Relabels in place.
+// kp: (L, K, C >= 3), columns 0..2 positions (all C columns move together). Relabels kp's own buffer, so
+// every Tensor sharing it sees the new order.
 inline TrackReport track_keypoints(Tensor<float>& kp, double extent, const TrackOptions& opt = {}) {
   MARIONETTE_CHECK(kp.defined() && kp.rank() == 3 && kp.dim(2) >= 3, "track_keypoints: expected keypoints (L, K, >=3), got ",
                    kp.defined() ? kp.shape().to_string() : std::string("an undefined tensor"));
@@ -89,7 +92,7 @@ inline TrackReport track_keypoints(Tensor<float>& kp, double extent, const Track
     }
     rep.changed_frames += changed;
   }
-  kp = std::move(out);
+  std::copy(out.data(), out.data() + out.numel(), kp.data());
   return rep;
 }
 

@@ -1176,8 +1176,9 @@ namespace marionette::cpu {
 
 // Whether the 3^3 stride-1 convs with 16+ channels use Winograd (conv3d_winograd.hpp) or the direct
 // `correlate` / `transposed` / `weight_grad` kernels (the weight gradient only on the shapes of
-// winograd_wgrad_applies); on by default. The switch exists for benchmarks and tests that compare
-// the two; it is not thread-safe against running convs.
+// winograd_wgrad_applies); on by default. The switch exists for training (Stage1Options::winograd and
+// winograd_min_extent, through WinogradScope) and for benchmarks and tests that compare the two; it is not
+// thread-safe against running convs.
 inline bool& winograd_enabled() {
   static bool on = true;
   return on;
