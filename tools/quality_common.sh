@@ -1,9 +1,9 @@
 # tools/quality_common.sh: what tools/skeleton_quality.sh and tools/table2.sh share. Sourced, not run.
 # The caller defines usage() and sets `script` (its name for messages), `steps` and `out` (its defaults)
 # before sourcing, and may define script_option NAME VALUE for options of its own (return 0 when it took NAME
-# and VALUE, 3 when NAME alone (a flag), 1 for a name it does not know); then quality_parse_args "$@" sets bodies, steps, frames, points, out, bin, threads, seed, extra
-# (the arguments after --, for every train-skeleton call) and mk (the marionette command line), and
-# creates out.
+# and VALUE, 3 when NAME alone (a flag), 1 for a name it does not know); then quality_parse_args "$@" sets
+# bodies, steps, frames, points, out, bin, threads, seed, extra (the arguments after --, for every
+# train-skeleton call) and mk (the marionette command line), and creates out.
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 bodies="robot,humanoid,hand,quadruped"; frames=80; points=3000; seed=0
 bin="$root/build/release/tools/marionette"; threads=""
