@@ -9,6 +9,7 @@ option(MARIONETTE_BUILD_EXAMPLES "Build the examples (run as smoke tests)" ${_to
 option(MARIONETTE_BUILD_BENCH "Build the microbenchmarks" ${_top})
 option(MARIONETTE_BUILD_TOOLS "Build the marionette command-line tool" ${_top})
 option(MARIONETTE_OPENMP "Use OpenMP behind marionette::parallel_for" ON)
+option(MARIONETTE_ASSIMP "Read rigged, animated characters through assimp (libassimp-dev) in the tool and tests, if found" ON)
 set(MARIONETTE_SIMD "native" CACHE STRING "SIMD for marionette's own targets: native, avx512, avx2, none")
 set_property(CACHE MARIONETTE_SIMD PROPERTY STRINGS native avx512 avx2 none)
 
@@ -22,6 +23,11 @@ find_package(nanoflann REQUIRED)
 find_package(cereal REQUIRED)
 if(MARIONETTE_OPENMP)
   find_package(OpenMP REQUIRED)
+endif()
+# assimp is optional and never a dependency of the library target: only io/assimp_scene.hpp includes it,
+# and only `marionette import` and its test use that header (marionette_assimp below).
+if(MARIONETTE_ASSIMP)
+  find_package(assimp CONFIG QUIET)
 endif()
 
 # ---- the library: an INTERFACE target ------------------------------------------------------------
@@ -58,6 +64,15 @@ if(CMAKE_CXX_COMPILER_ID STREQUAL "GNU")
   target_compile_options(marionette_build_flags INTERFACE -Wno-maybe-uninitialized)
 endif()
 target_link_libraries(marionette_build_flags INTERFACE marionette::marionette)
+# For the executables that read character files: assimp and MARIONETTE_HAVE_ASSIMP=1 when found, nothing else.
+add_library(marionette_assimp INTERFACE)
+if(MARIONETTE_ASSIMP AND assimp_FOUND)
+  target_link_libraries(marionette_assimp INTERFACE assimp::assimp)
+  target_compile_definitions(marionette_assimp INTERFACE MARIONETTE_HAVE_ASSIMP=1)
+  message(STATUS "marionette: assimp ${assimp_VERSION} found: `marionette import` reads character files")
+else()
+  message(STATUS "marionette: assimp not found (Debian: libassimp-dev): `marionette import` is left out")
+endif()
 
 # ---- subprojects ---------------------------------------------------------------------------------
 if(MARIONETTE_BUILD_TESTS OR MARIONETTE_BUILD_EXAMPLES)

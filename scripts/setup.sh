@@ -6,7 +6,7 @@ set -euo pipefail
 SUDO=""
 if [ "$(id -u)" != 0 ]; then SUDO=sudo; fi
 PKGS=(g++ cmake ninja-build ccache libeigen3-dev libnanoflann-dev doctest-dev libcereal-dev libcli11-dev
-      nlohmann-json3-dev libstb-dev assimp-testmodels assimp-utils)
+      nlohmann-json3-dev libstb-dev assimp-testmodels assimp-utils libassimp-dev)
 if [ "${1:-}" = "--bench" ]; then
   PKGS+=(python3-torch python3-numpy libopenblas0-openmp libjemalloc2)
 fi

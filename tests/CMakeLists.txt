@@ -25,7 +25,7 @@ set(_group_pipeline test_stage1_pipeline test_stage1_supervised test_stage2 test
 set(_group_models test_model_stage1 test_sparse_encoder test_vrnn)
 set(_group_kernels test_conv3d test_sparse_conv test_gaussian test_parity test_upsample test_norm test_gru)
 set(_group_ops test_autograd test_shape_ops test_linalg test_loss test_nn test_optim test_rotation test_storage)
-set(_group_io test_bvh test_checkpoint test_data test_gltf test_io_formats test_metrics test_npy test_skeleton test_track
+set(_group_io test_bvh test_checkpoint test_data test_gltf test_io_formats test_metrics test_npy test_scene test_skeleton test_track
     test_skinning test_synth test_viz)
 set(_groups pipeline models kernels ops io)
 if(MARIONETTE_SLOW_TESTS)
@@ -57,6 +57,9 @@ function(marionette_test_executable exe)
     set_target_properties(${exe} PROPERTIES UNITY_BUILD ON UNITY_BUILD_BATCH_SIZE 0)
   endif()
   target_link_libraries(${exe} PRIVATE doctest::doctest marionette_build_flags)
+  if(test_scene IN_LIST ARGN)  # the character-file reader, when the build has assimp (top-level CMakeLists.txt)
+    target_link_libraries(${exe} PRIVATE marionette_assimp)
+  endif()
   target_compile_definitions(${exe} PRIVATE MARIONETTE_TEST_DATA="${CMAKE_CURRENT_SOURCE_DIR}")
 endfunction()
 

@@ -16,6 +16,7 @@
 #include <limits>
 #include <sstream>
 
+#include "mesh_testing.hpp"
 #include "testing.hpp"
 
 using namespace marionette;
@@ -199,22 +200,6 @@ void check_structure(const Gltf& g, const std::string& bin_path) {
   }
 }
 
-// Joints root (0,0,0) -> elbow (0,1,0) -> tip (0,2,0) and a cylinder of radius 0.1 around them.
-void cylinder(Points& p, Faces& f) {
-  const int rings = 21, seg = 8;
-  p.resize(rings * seg, 3);
-  f.resize((rings - 1) * seg * 2, 3);
-  for (int r = 0; r < rings; ++r)
-    for (int s = 0; s < seg; ++s) {
-      const double a = 2 * M_PI * s / seg;
-      p.row(r * seg + s) << float(0.1 * std::cos(a)), float(0.1 * r), float(0.1 * std::sin(a));
-      if (r + 1 < rings) {
-        const int i = r * seg + s, j = r * seg + (s + 1) % seg;
-        f.row(2 * i) << i, i + seg, j;
-        f.row(2 * i + 1) << j, i + seg, j + seg;
-      }
-    }
-}
 Tensor<float> to_tensor(const Points& p) {
   Tensor<float> t({index_t(p.rows()), 3});
   std::copy(p.data(), p.data() + p.size(), t.data());
@@ -229,7 +214,7 @@ TEST_CASE("write_gltf: a skinned, animated cylinder reads back, and glTF's skinn
   OutDir dir("arm");
   Points p;
   Faces f;
-  cylinder(p, f);
+  arm_cylinder(p, f);
   const Tensor<float> kp = arm_keypoints();
   const SkinWeights w = skin_weights(to_tensor(p), kp, kArmParents);
   // 3 frames: the whole arm turns about a tilted axis and moves; the elbow's bone turns with the root,
@@ -455,7 +440,7 @@ TEST_CASE("write_gltf: bad input is refused before writing; a failed write leave
   OutDir dir("fail");
   Points p;
   Faces f;
-  cylinder(p, f);
+  arm_cylinder(p, f);
   const Tensor<float> kp = arm_keypoints();
   const SkinWeights w = skin_weights(to_tensor(p), kp, kArmParents);
   Tensor<float> R = identity_rotations(3).reshape(std::vector<index_t>{1, 3, 3, 3});

@@ -8,7 +8,7 @@ find_package(nlohmann_json REQUIRED)
 # fresh build (CI) runs many targets in parallel anyway.
 add_executable(marionette_cli marionette.cpp cli_dynamics.cpp cli_retarget.cpp)
 set_target_properties(marionette_cli PROPERTIES OUTPUT_NAME marionette UNITY_BUILD ON UNITY_BUILD_BATCH_SIZE 0)
-target_link_libraries(marionette_cli PRIVATE marionette_build_flags CLI11::CLI11 nlohmann_json::nlohmann_json)
+target_link_libraries(marionette_cli PRIVATE marionette_build_flags marionette_assimp CLI11::CLI11 nlohmann_json::nlohmann_json)
 install(TARGETS marionette_cli RUNTIME DESTINATION ${CMAKE_INSTALL_BINDIR})
 
 # The dynamics module's quality run (a long run, not a test; docs/DYNAMICS.md): not installed.
@@ -18,7 +18,12 @@ target_link_libraries(marionette_dynamics_quality PRIVATE marionette_build_flags
 # The marionette command end to end on a tiny run: synth -> train-skeleton -> skeleton -> eval, plus the
 # bad-input paths (each must fail with a message naming the file, and leave no output folder).
 if(MARIONETTE_BUILD_TESTS)
-  add_test(NAME cli_smoke COMMAND ${CMAKE_COMMAND} -DCLI=$<TARGET_FILE:marionette_cli>
+  if(MARIONETTE_ASSIMP AND assimp_FOUND)
+    set(_import 1)
+  else()
+    set(_import 0)
+  endif()
+  add_test(NAME cli_smoke COMMAND ${CMAKE_COMMAND} -DCLI=$<TARGET_FILE:marionette_cli> -DIMPORT=${_import}
            -DWORK=${CMAKE_BINARY_DIR}/tests/cli_smoke -P ${PROJECT_SOURCE_DIR}/tests/cli_smoke.cmake)
   set_tests_properties(cli_smoke PROPERTIES LABELS cli ENVIRONMENT "OMP_NUM_THREADS=2" TIMEOUT 600)
 endif()

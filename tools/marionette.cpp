@@ -2,6 +2,7 @@
 // by include/marionette/pipeline (what an application embedding marionette calls too).
 //
 //   marionette synth --body robot --motion wave --frames 60 --out data/arm
+//   marionette import --scene dancer.fbx --out data/dancer       (a rigged character, via assimp)
 //   marionette train-skeleton --data data/arm --preset panda --out runs/arm
 //   marionette skeleton --model runs/arm --input data/arm/points.npy --out out/arm
 //   marionette eval --pred out/arm --gt data/arm
@@ -15,6 +16,9 @@
 #include <marionette/pipeline/export.hpp>
 #include <marionette/pipeline/stage1.hpp>
 #include <marionette/pipeline/track.hpp>
+#if MARIONETTE_HAVE_ASSIMP
+#include <marionette/io/assimp_scene.hpp>
+#endif
 
 #include <chrono>
 #include <cstdio>
@@ -58,6 +62,36 @@ std::string default_motion(Body b) {
   return "";
 }
 
+// A synth folder: points.npy (or frames/*.ply), gt_joints.npy and gt_parents.json (parents, names,
+// frame_time and what `meta` adds), written as one folder atomically. synth and import write these.
+void write_clip_folder(const std::string& out, const std::string& format, const Sequence& seq, const GroundTruth& gt,
+                       nlohmann::json meta) {
+  pipeline::detail::write_folder_atomically(out, [&](const std::string& dir) {
+    if (format == "npy") {
+      const index_t T = index_t(seq.frames.size()), N = seq.frames[0].rows();
+      for (const Points& f : seq.frames)
+        MARIONETTE_CHECK(f.rows() == N, out, ": the frames have different point counts (", N, ", ", f.rows(),
+                         "), which points.npy cannot hold (--format ply can)");
+      Tensor<float> pts({T, N, 3});
+      for (index_t t = 0; t < T; ++t)
+        std::copy(seq.frames[std::size_t(t)].data(), seq.frames[std::size_t(t)].data() + N * 3, pts.data() + t * N * 3);
+      write_npy(dir + "/points.npy", pts);
+    } else {
+      fs::create_directories(dir + "/frames");
+      for (std::size_t t = 0; t < seq.frames.size(); ++t) {
+        char name[64];
+        std::snprintf(name, sizeof name, "/frames/frame_%04zu.ply", t);
+        write_ply(dir + name, seq.frames[t]);
+      }
+    }
+    write_npy(dir + "/gt_joints.npy", gt.joints);
+    meta["parents"] = gt.parents;
+    meta["names"] = gt.names;
+    meta["frame_time"] = seq.frame_time;
+    write_text_atomic(dir + "/gt_parents.json", meta.dump(1));
+  });
+}
+
 void run_synth(SynthArgs a) {
   if (!a.bvh.empty()) {  // the humanoid driven by the file: the motion "bvh:FILE" (synth/humanoid.hpp)
     MARIONETTE_CHECK(a.motion.empty() && (a.body == "robot" || a.body == "humanoid"), "synth: --bvh drives the "
@@ -74,29 +108,63 @@ void run_synth(SynthArgs a) {
   const Body body = parse_body(a.body);
   const std::string motion = a.motion.empty() ? default_motion(body) : a.motion;
   SynthClip c = synthesize(body, motion, a.frames, a.points, a.seed);
-  pipeline::detail::write_folder_atomically(a.out, [&](const std::string& dir) {
-    if (a.format == "npy") {
-      const index_t T = index_t(c.seq.frames.size()), N = c.seq.frames[0].rows();
-      Tensor<float> pts({T, N, 3});
-      for (index_t t = 0; t < T; ++t)
-        std::copy(c.seq.frames[std::size_t(t)].data(), c.seq.frames[std::size_t(t)].data() + N * 3, pts.data() + t * N * 3);
-      write_npy(dir + "/points.npy", pts);
-    } else {
-      fs::create_directories(dir + "/frames");
-      for (std::size_t t = 0; t < c.seq.frames.size(); ++t) {
-        char name[64];
-        std::snprintf(name, sizeof name, "/frames/frame_%04zu.ply", t);
-        write_ply(dir + name, c.seq.frames[t]);
-      }
-    }
-    write_npy(dir + "/gt_joints.npy", c.gt.joints);
-    nlohmann::json j = {{"parents", c.gt.parents}, {"names", c.gt.names}, {"body", a.body}, {"motion", motion},
-                        {"frame_time", c.seq.frame_time}, {"seed", a.seed}};
-    write_text_atomic(dir + "/gt_parents.json", j.dump(1));
-  });
+  write_clip_folder(a.out, a.format, c.seq, c.gt, {{"body", a.body}, {"motion", motion}, {"seed", a.seed}});
   std::printf("synth: %s/%s, %d frames x %d points, %lld ground-truth joints -> %s\n", a.body.c_str(), motion.c_str(),
               a.frames, a.points, (long long)c.gt.joints.dim(1), a.out.c_str());
 }
+
+// ---- import -----------------------------------------------------------------------------------------
+// A rigged, animated character file (FBX, glTF, Collada, .x, ... through assimp) as a synth folder: its
+// skinned surface sampled per frame, and its bones' pivots as the ground-truth joints (io/scene.hpp).
+struct ImportArgs {
+  std::string scene, out, format = "npy";
+  int animation = 0, frames = 0, points = 20000;
+  double fps = 30;
+  std::uint64_t seed = 0;
+  bool list = false;
+};
+
+#if MARIONETTE_HAVE_ASSIMP
+void run_import(const ImportArgs& a) {
+  Assimp::Importer importer;
+  MARIONETTE_CHECK(fs::is_regular_file(a.scene), "import: ", a.scene, ": no such file");
+  const aiScene* scene = importer.ReadFile(a.scene, kAssimpFlags);
+  MARIONETTE_CHECK(scene != nullptr, "import: ", a.scene, ": assimp cannot read it: ", importer.GetErrorString());
+  if (a.list) {
+    const auto names = assimp_animation_names(scene);
+    std::printf("import: %s: %zu animation(s)\n", a.scene.c_str(), names.size());
+    for (std::size_t i = 0; i < names.size(); ++i) {
+      const aiAnimation* an = scene->mAnimations[i];
+      const double tps = an->mTicksPerSecond > 0 ? an->mTicksPerSecond : 25.0;
+      std::printf("  %zu  %-24s %.3f s, %u channels\n", i, names[i].empty() ? "(no name)" : names[i].c_str(),
+                  an->mDuration / tps, an->mNumChannels);
+    }
+    return;
+  }
+  MARIONETTE_CHECK(!a.out.empty(), "import: --out is required (unless --list)");
+  const SceneRig rig = assimp_rig(scene, a.animation, a.scene);
+  SceneSampling smp;
+  smp.fps = a.fps;
+  smp.frames = a.frames;
+  smp.points = a.points;
+  smp.seed = a.seed;
+  const SceneClip c = sample_scene(rig, smp);
+  write_clip_folder(a.out, a.format, c.seq, c.gt,
+                    {{"source", a.scene}, {"animation", rig.animation_name}, {"animation_index", a.animation},
+                     {"seed", a.seed}, {"units", "the file's"}});
+  Eigen::RowVector3f lo = c.seq.frames[0].colwise().minCoeff(), hi = c.seq.frames[0].colwise().maxCoeff();
+  std::printf("import: %s, animation %d '%s': %zu frames at %g fps x %lld points, %lld joints (the bones' pivots), "
+              "first frame's box %.3g x %.3g x %.3g (the file's units) -> %s\n",
+              a.scene.c_str(), a.animation, rig.animation_name.c_str(), c.seq.frames.size(), a.fps,
+              (long long)c.seq.frames[0].rows(), (long long)c.gt.joints.dim(1), hi(0) - lo(0), hi(1) - lo(1), hi(2) - lo(2),
+              a.out.c_str());
+}
+#else
+void run_import(const ImportArgs&) {
+  fail("import: this marionette was built without assimp (Debian's libassimp-dev; CMake finds it and builds the "
+       "command with it)");
+}
+#endif
 
 // ---- train-skeleton ---------------------------------------------------------------------------------
 struct TrainArgs {
@@ -261,6 +329,24 @@ int main(int argc, char** argv) {
       ->check(CLI::IsMember({"npy", "ply"}));
   synth->add_option("--out", sa.out, "output folder")->required();
 
+  ImportArgs ia;
+  auto* imp = app.add_subcommand("import", "Sample a rigged, animated character (FBX, glTF, Collada, .x, ... via assimp) "
+                                           "into points and ground-truth joints (the bones' pivots)");
+  imp->add_option("--scene", ia.scene, "the character file")->required();
+  imp->add_option("--out", ia.out, "output folder (a synth folder: points.npy, gt_joints.npy, gt_parents.json)");
+  imp->add_flag("--list", ia.list, "list the file's animations and stop");
+  imp->add_option("--animation", ia.animation, "which animation (an index of --list)")->capture_default_str()
+      ->check(CLI::NonNegativeNumber);
+  imp->add_option("--fps", ia.fps, "frames per second to sample the animation at")->capture_default_str()
+      ->check(CLI::PositiveNumber);
+  imp->add_option("--frames", ia.frames, "frames (0: the whole animation at --fps)")->capture_default_str()
+      ->check(CLI::NonNegativeNumber);
+  imp->add_option("--points", ia.points, "surface points per frame (0: the skinned vertices)")->capture_default_str()
+      ->check(CLI::NonNegativeNumber);
+  imp->add_option("--seed", ia.seed, "surface sampling seed (frame t uses seed + t)")->capture_default_str();
+  imp->add_option("--format", ia.format, "npy (points.npy) or ply (frames/*.ply)")->capture_default_str()
+      ->check(CLI::IsMember({"npy", "ply"}));
+
   TrainArgs ta;
   int keypoints_override = 0;
   double fusion_init = -1, heat_init_std = -1;
@@ -368,6 +454,7 @@ int main(int argc, char** argv) {
   if (threads > 0) set_num_threads(threads);
   try {
     if (*synth) run_synth(sa);
+    if (*imp) run_import(ia);
     if (*train) {
       ta.keypoints = keypoints_override;
       ta.fusion_init = fusion_init;

@@ -5,7 +5,7 @@
 # bodies, steps, frames, points, out, bin, threads, seed, extra (the arguments after --, for every
 # train-skeleton call) and mk (the marionette command line), and creates out.
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-bodies="robot,humanoid,hand,quadruped"; frames=80; points=3000; seed=0
+bodies="robot,humanoid,hand,quadruped"; frames=80; frames_given=0; points=3000; seed=0
 bin="$root/build/release/tools/marionette"; threads=""
 extra=()
 
@@ -14,7 +14,7 @@ quality_parse_args() {
     case "$1" in
       --bodies) bodies="$2"; shift 2 ;;
       --steps) steps="$2"; shift 2 ;;
-      --frames) frames="$2"; shift 2 ;;
+      --frames) frames="$2"; frames_given=1; shift 2 ;;
       --points) points="$2"; shift 2 ;;
       --out) out="$2"; shift 2 ;;
       --bin) bin="$2"; shift 2 ;;

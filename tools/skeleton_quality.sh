@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# tools/skeleton_quality.sh: the skeleton module's quality on the built-in bodies (issue 4), from real runs.
-# For each body: synthesize a sequence with ground truth, train stage 1 on it, extract the skeleton, evaluate
+# tools/skeleton_quality.sh: the skeleton module's quality on the built-in bodies (issue 4), or on a rigged
+# character file, from real runs.
+# For each body: synthesize (or import) a sequence with ground truth, train stage 1 on it, extract the skeleton, evaluate
 # (SC-score, joint-to-keypoint distance as a fraction of body size, Chamfer x1e4 of the reconstruction), and
 # write one markdown table + the JSON reports. A long run (minutes per body), not a test.
 set -euo pipefail
@@ -26,6 +27,11 @@ usage: tools/skeleton_quality.sh [options] [-- extra train-skeleton flags]
                     so compare changes over several.
   --track           extract with `marionette skeleton --track` (identity tracking across frames, not in the
                     paper; docs/QUALITY.md, "Identity switches")
+  --scene FILE      a rigged, animated character instead of the built-in bodies (`marionette import`: FBX, glTF,
+                    Collada, .x, ...; its bones' pivots are the ground truth; --points and --seed apply, --frames
+                    0 (the default here: the whole animation) or a count); the table's body is the file's name
+  --animation N     the --scene file's animation (default 0; `marionette import --scene FILE --list`)
+  --preset NAME     the --scene file's preset (default aist; the built-in bodies use their own)
   -h, --help        this text
 
 Everything after -- goes to every `marionette train-skeleton` call (e.g. -- --config paper --encoder sparse).
@@ -34,9 +40,13 @@ EOF
 }
 
 script=skeleton_quality.sh; steps=1200; out="out/quality"; train_seeds=""; motion=(); track=()
+scene=""; animation=0; scene_preset=aist
 script_option() {
   case "$1" in
     --track) track=(--track); return 3 ;;
+    --scene) scene="$2" ;;
+    --animation) animation="$2" ;;
+    --preset) scene_preset="$2" ;;
     --train-seeds) train_seeds="$2" ;;
     --motion) motion=(--motion "$2") ;;
     *) return 1 ;;
@@ -54,22 +64,34 @@ table="$out/quality.md"
   echo "| body | preset | steps | train seed | SC-score | target | distinct keypoints / joints | joint distance / body size | Chamfer x1e4 | train s |"
   echo "|---|---|---|---|---|---|---|---|---|---|"
 } > "$table.tmp"
+if [[ -n "$scene" ]]; then
+  [[ -f "$scene" ]] || { echo "$script: --scene $scene: no such file" >&2; exit 2; }
+  name=$(basename "$scene"); bodies="${name%.*}"
+  [[ "$frames_given" == 1 ]] || frames=0
+fi
 IFS=, read -ra list <<< "$bodies"
 for body in "${list[@]}"; do
-  preset=$(preset_of "$body") || exit 2
-  case "$body" in  # issue 4's SC-score targets
-    robot) target=0.95 ;;
-    hand) target=0.90 ;;
-    *) target=0.85 ;;
-  esac
   data="$out/$body/data"
   rm -rf "$out/$body"; mkdir -p "$out/$body"
-  "${mk[@]}" synth --body "$body" "${motion[@]}" --frames "$frames" --points "$points" --seed "$seed" --out "$data" > "$out/$body/synth_log.txt" 2>&1
+  if [[ -n "$scene" ]]; then
+    preset="$scene_preset"; target="-"  # issue 4 sets targets for the built-in bodies only
+    made=("${mk[@]}" import --scene "$scene" --animation "$animation" --frames "$frames" --points "$points" --seed "$seed" --out "$data")
+  else
+    preset=$(preset_of "$body") || exit 2
+    case "$body" in  # issue 4's SC-score targets
+      robot) target=0.95 ;;
+      hand) target=0.90 ;;
+      *) target=0.85 ;;
+    esac
+    made=("${mk[@]}" synth --body "$body" "${motion[@]}" --frames "$frames" --points "$points" --seed "$seed" --out "$data")
+  fi
+  "${made[@]}" > "$out/$body/synth_log.txt" 2>&1 ||
+    { echo "$script: ${made[*]} failed:" >&2; tail -n 3 "$out/$body/synth_log.txt" >&2; exit 1; }
   sums="0 0 0"
   for ts in "${seeds[@]}"; do
     d="$out/$body"; [[ ${#seeds[@]} -gt 1 ]] && d="$out/$body/seed$ts"
     mkdir -p "$d"
-    echo "== $body${motion[1]:+ (${motion[1]})}: $frames frames (synth seed $seed), train $steps steps with seed $ts (preset $preset) ${extra[*]:-}${track:+ (skeleton --track)}"
+    echo "== $body${motion[1]:+ (${motion[1]})}: $(grep -o '[0-9]* frames' "$out/$body/synth_log.txt" | head -1) (synth seed $seed), train $steps steps with seed $ts (preset $preset) ${extra[*]:-}${track:+ (skeleton --track)}"
     t0=$(date +%s)
     "${mk[@]}" train-skeleton --data "$data" --preset "$preset" --steps "$steps" --seed "$ts" --out "$d/run" \
       "${extra[@]}" > "$d/log.txt" 2>&1

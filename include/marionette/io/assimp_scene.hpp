@@ -1,0 +1,153 @@
+// marionette/io/assimp_scene.hpp: reads a rigged, animated character with the Open Asset Import Library
+// (Debian's libassimp-dev: FBX, glTF 2, Collada, DirectX .x, Blender, MD5, ...) into a SceneRig
+// (io/scene.hpp), which sample_scene turns into a point-cloud sequence and its ground-truth joints.
+//
+//   SceneRig rig = assimp_rig("dancer.fbx");              // the file's first animation
+//   SceneClip c = sample_scene(rig, SceneSampling{});     // 30 fps, 20,000 surface points per frame
+//
+// Optional: the library does not need assimp; CMake links it into the marionette command when it finds
+// it (`marionette import`), and only code that includes this header needs it. Polygons are triangulated
+// (aiProcess_Triangulate), points and lines dropped; nodes are numbered in depth-first order; a bone or a
+// channel names its node, and the first node of that name is taken (assimp's own rule). A file assimp
+// cannot read, one without an animation, or an animation index out of range is a marionette::Error that
+// names the file.
+#pragma once
+#include <assimp/postprocess.h>
+#include <assimp/scene.h>
+
+#include <assimp/Importer.hpp>
+#include <limits>
+#include <string>
+#include <unordered_map>
+#include <vector>
+
+#include "scene.hpp"
+
+namespace marionette {
+
+// How marionette asks assimp to read a file: polygons as triangles, points and lines split off.
+constexpr unsigned kAssimpFlags = aiProcess_Triangulate | aiProcess_SortByPType | aiProcess_ValidateDataStructure;
+
+namespace assimp_detail {
+
+inline Eigen::Matrix4d matrix(const aiMatrix4x4& m) {
+  Eigen::Matrix4d M;
+  M << m.a1, m.a2, m.a3, m.a4, m.b1, m.b2, m.b3, m.b4, m.c1, m.c2, m.c3, m.c4, m.d1, m.d2, m.d3, m.d4;
+  return M;
+}
+
+inline void add_nodes(const aiNode* node, int parent, SceneRig& rig, std::vector<const aiNode*>& order) {
+  const int index = int(order.size());
+  order.push_back(node);
+  rig.node_names.emplace_back(node->mName.C_Str());
+  rig.node_parents.push_back(parent);
+  rig.node_rest.push_back(matrix(node->mTransformation));
+  for (unsigned c = 0; c < node->mNumChildren; ++c) add_nodes(node->mChildren[c], index, rig, order);
+}
+
+}  // namespace assimp_detail
+
+// The names of the file's animations, in order (to choose one by index).
+inline std::vector<std::string> assimp_animation_names(const aiScene* scene) {
+  std::vector<std::string> names;
+  for (unsigned a = 0; a < scene->mNumAnimations; ++a) names.emplace_back(scene->mAnimations[a]->mName.C_Str());
+  return names;
+}
+
+inline SceneRig assimp_rig(const aiScene* scene, int animation, const std::string& path) {
+  using namespace assimp_detail;
+  MARIONETTE_CHECK(scene && scene->mRootNode, path, ": the file has no scene graph");
+  SceneRig rig;
+  rig.source = path;
+  std::vector<const aiNode*> order;
+  add_nodes(scene->mRootNode, -1, rig, order);
+  std::unordered_map<std::string, int> by_name;
+  for (std::size_t i = 0; i < order.size(); ++i) by_name.emplace(rig.node_names[i], int(i));  // first one wins
+  rig.channels.resize(order.size());
+
+  // Meshes, once per node that instances them.
+  for (std::size_t i = 0; i < order.size(); ++i) {
+    for (unsigned k = 0; k < order[i]->mNumMeshes; ++k) {
+      MARIONETTE_CHECK(order[i]->mMeshes[k] < scene->mNumMeshes, path, ": node '", rig.node_names[i],
+                       "' names mesh ", order[i]->mMeshes[k], " of ", scene->mNumMeshes);
+      const aiMesh* am = scene->mMeshes[order[i]->mMeshes[k]];
+      SceneMesh m;
+      m.name = am->mName.C_Str();
+      m.node = int(i);
+      m.vertices.resize(am->mNumVertices, 3);
+      for (unsigned v = 0; v < am->mNumVertices; ++v)
+        m.vertices.row(v) << am->mVertices[v].x, am->mVertices[v].y, am->mVertices[v].z;
+      index_t tri = 0;
+      for (unsigned f = 0; f < am->mNumFaces; ++f) tri += am->mFaces[f].mNumIndices == 3;
+      m.faces.resize(tri, 3);
+      tri = 0;
+      for (unsigned f = 0; f < am->mNumFaces; ++f) {
+        const aiFace& face = am->mFaces[f];
+        if (face.mNumIndices != 3) continue;
+        m.faces.row(tri++) << int(face.mIndices[0]), int(face.mIndices[1]), int(face.mIndices[2]);
+      }
+      for (unsigned b = 0; b < am->mNumBones; ++b) {
+        const aiBone* ab = am->mBones[b];
+        auto it = by_name.find(ab->mName.C_Str());
+        MARIONETTE_CHECK(it != by_name.end(), path, ": bone '", ab->mName.C_Str(), "' of mesh '", m.name,
+                         "' names no node of the scene");
+        SceneBone bone;
+        bone.node = it->second;
+        bone.offset = matrix(ab->mOffsetMatrix);
+        bone.weights.reserve(ab->mNumWeights);
+        for (unsigned w = 0; w < ab->mNumWeights; ++w)
+          bone.weights.emplace_back(int(ab->mWeights[w].mVertexId), ab->mWeights[w].mWeight);
+        m.bones.push_back(std::move(bone));
+      }
+      rig.meshes.push_back(std::move(m));
+    }
+  }
+
+  // The animation.
+  MARIONETTE_CHECK(scene->mNumAnimations > 0, path, ": the file has no animation (marionette needs an animated "
+                                                    "character; a still mesh can be read as one .obj frame)");
+  MARIONETTE_CHECK(animation >= 0 && unsigned(animation) < scene->mNumAnimations, path, ": animation ", animation,
+                   " asked for, the file has ", scene->mNumAnimations, " (0 to ", scene->mNumAnimations - 1, ")");
+  const aiAnimation* an = scene->mAnimations[animation];
+  rig.animation_name = an->mName.C_Str();
+  rig.ticks_per_second = an->mTicksPerSecond > 0 ? an->mTicksPerSecond : 25.0;  // assimp's default when unset
+  double lo = std::numeric_limits<double>::infinity(), hi = -lo;
+  for (unsigned c = 0; c < an->mNumChannels; ++c) {
+    const aiNodeAnim* ch = an->mChannels[c];
+    auto it = by_name.find(ch->mNodeName.C_Str());
+    MARIONETTE_CHECK(it != by_name.end(), path, ": animation channel ", c, " names node '", ch->mNodeName.C_Str(),
+                     "', which the scene does not have");
+    SceneChannel& sc = rig.channels[std::size_t(it->second)];
+    for (unsigned k = 0; k < ch->mNumPositionKeys; ++k) {
+      const aiVectorKey& key = ch->mPositionKeys[k];
+      sc.position.push_back({key.mTime, Eigen::Vector3d(key.mValue.x, key.mValue.y, key.mValue.z)});
+    }
+    for (unsigned k = 0; k < ch->mNumRotationKeys; ++k) {
+      const aiQuatKey& key = ch->mRotationKeys[k];
+      sc.rotation.push_back({key.mTime, Eigen::Quaterniond(key.mValue.w, key.mValue.x, key.mValue.y, key.mValue.z)});
+    }
+    for (unsigned k = 0; k < ch->mNumScalingKeys; ++k) {
+      const aiVectorKey& key = ch->mScalingKeys[k];
+      sc.scaling.push_back({key.mTime, Eigen::Vector3d(key.mValue.x, key.mValue.y, key.mValue.z)});
+    }
+    for (const auto* keys : {&sc.position, &sc.scaling})
+      if (!keys->empty()) lo = std::min(lo, keys->front().time), hi = std::max(hi, keys->back().time);
+    if (!sc.rotation.empty()) lo = std::min(lo, sc.rotation.front().time), hi = std::max(hi, sc.rotation.back().time);
+  }
+  if (lo > hi) lo = 0, hi = std::max(0.0, an->mDuration);  // no keys at all: the declared duration
+  rig.start = lo;
+  rig.end = hi;
+  validate_rig(rig);
+  return rig;
+}
+
+inline SceneRig assimp_rig(const std::string& path, int animation = 0) {
+  MARIONETTE_CHECK(std::filesystem::is_regular_file(path), path, ": no such file");
+  Assimp::Importer importer;
+  const aiScene* scene = importer.ReadFile(path, kAssimpFlags);
+  MARIONETTE_CHECK(scene != nullptr, path, ": assimp cannot read it: ", importer.GetErrorString());
+  MARIONETTE_CHECK(!(scene->mFlags & AI_SCENE_FLAGS_INCOMPLETE), path, ": assimp read an incomplete scene");
+  return assimp_rig(scene, animation, path);
+}
+
+}  // namespace marionette
