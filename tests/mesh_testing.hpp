@@ -1,5 +1,6 @@
-// A test mesh shared by the glTF and scene tests (both in the io group's unity build).
+// A test mesh and motion shared by the glTF and scene tests (both in the io group's unity build).
 #pragma once
+#include <marionette/core/tensor.hpp>
 #include <marionette/io/sequence.hpp>
 
 #include <cmath>
@@ -20,5 +21,27 @@ inline void arm_cylinder(marionette::Points& p, marionette::Faces& f) {
         f.row(2 * i + 1) << j, i + seg, j + seg;
       }
     }
+}
+
+// The arm's motion over T frames as bone rotations R (T, 3, 3, 3) and a root path (T, 3): the whole arm
+// turns by turn_deg per frame about a tilted axis and moves; the tip's bone bends bend_deg per frame further.
+inline void arm_motion(marionette::index_t T, double turn_deg, double bend_deg, marionette::Tensor<float>& R,
+                       marionette::Tensor<float>& root) {
+  using marionette::index_t;
+  R = marionette::Tensor<float>({T, 3, 3, 3});
+  root = marionette::Tensor<float>({T, 3});
+  auto turn = [](double deg, const Eigen::Vector3d& axis) {
+    return Eigen::AngleAxisd(deg * M_PI / 180, axis.normalized()).toRotationMatrix();
+  };
+  for (index_t t = 0; t < T; ++t) {
+    const Eigen::Matrix3d Q0 = turn(turn_deg * double(t), Eigen::Vector3d(1, 0.3, -0.2));
+    const Eigen::Matrix3d Q[3] = {Q0, Q0, Q0 * turn(bend_deg * double(t), Eigen::Vector3d::UnitZ())};
+    for (int k = 0; k < 3; ++k)
+      for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c) R[((t * 3 + k) * 3 + r) * 3 + c] = float(Q[k](r, c));
+    root[3 * t] = 0.5f * float(t);
+    root[3 * t + 1] = 0.1f;
+    root[3 * t + 2] = -0.2f * float(t);
+  }
 }
 }  // namespace mt_test

@@ -205,9 +205,6 @@ Tensor<float> to_tensor(const Points& p) {
   std::copy(p.data(), p.data() + p.size(), t.data());
   return t;
 }
-Eigen::Matrix3d axis_angle(double deg, const Eigen::Vector3d& axis) {
-  return Eigen::AngleAxisd(deg * M_PI / 180, axis.normalized()).toRotationMatrix();
-}
 }  // namespace
 
 TEST_CASE("write_gltf: a skinned, animated cylinder reads back, and glTF's skinning reproduces the LBS") {
@@ -220,17 +217,8 @@ TEST_CASE("write_gltf: a skinned, animated cylinder reads back, and glTF's skinn
   // 3 frames: the whole arm turns about a tilted axis and moves; the elbow's bone turns with the root,
   // the tip's bone bends 0, 45, 90 degrees further.
   const index_t T = 3;
-  Tensor<float> R({T, 3, 3, 3}), root({T, 3});
-  for (index_t t = 0; t < T; ++t) {
-    const Eigen::Matrix3d Q0 = axis_angle(20.0 * t, Eigen::Vector3d(1, 0.3, -0.2));
-    const Eigen::Matrix3d Q[3] = {Q0, Q0, Q0 * axis_angle(45.0 * t, Eigen::Vector3d::UnitZ())};
-    for (int k = 0; k < 3; ++k)
-      for (int r = 0; r < 3; ++r)
-        for (int c = 0; c < 3; ++c) R[((t * 3 + k) * 3 + r) * 3 + c] = float(Q[k](r, c));
-    root[3 * t] = 0.5f * float(t);
-    root[3 * t + 1] = 0.1f;
-    root[3 * t + 2] = -0.2f * float(t);
-  }
+  Tensor<float> R, root;
+  arm_motion(T, 20, 45, R, root);
   const Tensor<float> off = Tensor<float>::from({3, 3}, {0, 0, 0, 0, 1, 0, 0, 1, 0});
   const Tensor<float> mu = fk_joint_positions(root, R, off, kArmParents);
   const Tensor<float> lbs = linear_blend_skinning(to_tensor(p), w, kp, identity_rotations(3), mu, R);

@@ -178,17 +178,8 @@ TEST_CASE("assimp_rig: our glTF writer's skinned arm, read through assimp, poses
   const Tensor<float> kp = arm_keypoints();
   const SkinWeights w = skin_weights(pts, kp, kArmParents);
   const index_t T = 4;
-  Tensor<float> R({T, 3, 3, 3}), root({T, 3});
-  for (index_t t = 0; t < T; ++t) {
-    const Eigen::Matrix3d Q0 = Eigen::AngleAxisd(0.3 * double(t), Eigen::Vector3d(1, 0.3, -0.2).normalized()).toRotationMatrix();
-    const Eigen::Matrix3d Q[3] = {Q0, Q0, Q0 * Eigen::AngleAxisd(0.7 * double(t), Eigen::Vector3d::UnitZ()).toRotationMatrix()};
-    for (int k = 0; k < 3; ++k)
-      for (int r = 0; r < 3; ++r)
-        for (int c = 0; c < 3; ++c) R[((t * 3 + k) * 3 + r) * 3 + c] = float(Q[k](r, c));
-    root[3 * t] = 0.5f * float(t);
-    root[3 * t + 1] = 0.1f;
-    root[3 * t + 2] = -0.2f * float(t);
-  }
+  Tensor<float> R, root;
+  arm_motion(T, 17, 40, R, root);
   const Tensor<float> off = Tensor<float>::from({3, 3}, {0, 0, 0, 0, 1, 0, 0, 1, 0});
   const Tensor<float> mu = fk_joint_positions(root, R, off, kArmParents);
   const Tensor<float> lbs = linear_blend_skinning(pts, w, kp, identity_rotations(3), mu, R);
