@@ -124,6 +124,14 @@ TEST_CASE("skinned_mesh: normalized weights; an unweighted vertex follows its me
   CHECK(j.nodes == std::vector<int>({2, 3}));
   CHECK(j.parents == std::vector<int>({-1, 0}));
   CHECK(j.names == std::vector<std::string>({"arm", "hand"}));
+  // Excluded bones leave the joints; a child re-hangs from the nearest kept bone above it (none here).
+  const SceneJoints h = scene_joints(r, "^ar");
+  CHECK(h.nodes == std::vector<int>({3}));
+  CHECK(h.parents == std::vector<int>({-1}));
+  expect_error([&] { scene_joints(r, "(arm"); }, {"toy: the bone pattern '(arm' is not a regular expression"});
+  SceneSampling all;
+  all.exclude = "a";
+  expect_error([&] { sample_scene(r, all); }, {"every bone matches the excluded pattern 'a'"});
 }
 
 TEST_CASE("sample_scene: frames over the key range at fps, the bone pivots, surface samples, seeded") {
@@ -254,6 +262,13 @@ TEST_CASE("assimp_rig: a real character (BCN_Epileptic.X of assimp-testmodels) a
   std::sort(d.begin(), d.end());
   CHECK(d.back() < 0.07 * 1.8);
   CHECK(d[d.size() / 2] < 0.02 * 1.8);
+  // Without the 18 face and hair bones: 36 joints, the neck's children still there, the same surface.
+  s.exclude = "Lip|Jaw|Mouth|Eye|Cheek|PTail";
+  s.frames = 2;
+  const SceneClip b = sample_scene(rig, s);
+  REQUIRE(b.gt.joints.dim(1) == 36);
+  CHECK(b.gt.names.back() == "B_Neck");
+  CHECK(b.seq.frames[1] == c.seq.frames[1]);
 }
 
 TEST_CASE("assimp_rig: bad files are refused with their name") {

@@ -117,7 +117,7 @@ void run_synth(SynthArgs a) {
 // A rigged, animated character file (FBX, glTF, Collada, .x, ... through assimp) as a synth folder: its
 // skinned surface sampled per frame, and its bones' pivots as the ground-truth joints (io/scene.hpp).
 struct ImportArgs {
-  std::string scene, out, format = "npy";
+  std::string scene, out, format = "npy", exclude;
   int animation = 0, frames = 0, points = 20000;
   double fps = 30;
   std::uint64_t seed = 0;
@@ -148,10 +148,11 @@ void run_import(const ImportArgs& a) {
   smp.frames = a.frames;
   smp.points = a.points;
   smp.seed = a.seed;
+  smp.exclude = a.exclude;
   const SceneClip c = sample_scene(rig, smp);
   write_clip_folder(a.out, a.format, c.seq, c.gt,
                     {{"source", a.scene}, {"animation", rig.animation_name}, {"animation_index", a.animation},
-                     {"seed", a.seed}, {"units", "the file's"}});
+                     {"seed", a.seed}, {"units", "the file's"}, {"excluded_bones", a.exclude}});
   Eigen::RowVector3f lo = c.seq.frames[0].colwise().minCoeff(), hi = c.seq.frames[0].colwise().maxCoeff();
   std::printf("import: %s, animation %d '%s': %zu frames at %g fps x %lld points, %lld joints (the bones' pivots), "
               "first frame's box %.3g x %.3g x %.3g (the file's units) -> %s\n",
@@ -344,6 +345,8 @@ int main(int argc, char** argv) {
   imp->add_option("--points", ia.points, "surface points per frame (0: the skinned vertices)")->capture_default_str()
       ->check(CLI::NonNegativeNumber);
   imp->add_option("--seed", ia.seed, "surface sampling seed (frame t uses seed + t)")->capture_default_str();
+  imp->add_option("--exclude", ia.exclude, "leave the bones whose names match this regular expression out of the "
+                                           "ground truth (e.g. \"Eye|Lip|Jaw\" for a face rig); the surface still moves with them");
   imp->add_option("--format", ia.format, "npy (points.npy) or ply (frames/*.ply)")->capture_default_str()
       ->check(CLI::IsMember({"npy", "ply"}));
 

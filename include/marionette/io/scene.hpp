@@ -24,6 +24,7 @@
 #include <Eigen/Geometry>
 #include <algorithm>
 #include <cmath>
+#include <regex>
 #include <string>
 #include <vector>
 
@@ -210,10 +211,19 @@ struct SceneJoints {
   std::vector<int> nodes, parents;
   std::vector<std::string> names;
 };
-inline SceneJoints scene_joints(const SceneRig& rig) {
+// `exclude` (an ECMAScript regular expression, searched in each bone's name; empty: none) leaves bones out,
+// e.g. "Eye|Lip|Jaw" for a face rig's; their children then hang from the nearest bone kept above them.
+inline SceneJoints scene_joints(const SceneRig& rig, const std::string& exclude = "") {
+  std::regex skip;
+  try {
+    if (!exclude.empty()) skip = std::regex(exclude, std::regex::ECMAScript);
+  } catch (const std::regex_error& e) {
+    fail(rig.source, ": the bone pattern '", exclude, "' is not a regular expression (", e.what(), ")");
+  }
   std::vector<int> index(rig.node_names.size(), -1);
   for (const SceneMesh& m : rig.meshes)
-    for (const SceneBone& b : m.bones) index[std::size_t(b.node)] = 0;
+    for (const SceneBone& b : m.bones)
+      if (exclude.empty() || !std::regex_search(rig.node_names[std::size_t(b.node)], skip)) index[std::size_t(b.node)] = 0;
   SceneJoints j;
   for (std::size_t i = 0; i < index.size(); ++i) {
     if (index[i] < 0) continue;
@@ -232,6 +242,7 @@ struct SceneSampling {
   int frames = 0;           // 0 = every frame of the animation's key range at fps
   int points = 20000;       // surface samples per frame (spec 1.1's P); 0 = the skinned vertices
   std::uint64_t seed = 0;   // frame t samples with seed + t
+  std::string exclude;      // bones left out of the ground truth (scene_joints); their meshes still move
 };
 
 struct SceneClip {
@@ -245,9 +256,10 @@ inline SceneClip sample_scene(const SceneRig& rig, const SceneSampling& s) {
   const std::string& who = rig.source;
   MARIONETTE_CHECK(s.fps > 0 && std::isfinite(s.fps), who, ": frames per second must be positive, not ", s.fps);
   MARIONETTE_CHECK(s.frames >= 0 && s.points >= 0, who, ": frames ", s.frames, " and points ", s.points);
-  const SceneJoints joints = scene_joints(rig);
-  MARIONETTE_CHECK(!joints.nodes.empty(), who, ": no mesh is skinned to a bone, so there are no joints to "
-                                                "evaluate against (marionette needs a rigged character)");
+  const SceneJoints joints = scene_joints(rig, s.exclude);
+  MARIONETTE_CHECK(!joints.nodes.empty(), who, s.exclude.empty() ? ": no mesh is skinned to a bone, so there are no "
+                                                                   "joints to evaluate against (marionette needs a rigged character)"
+                                                                 : ": every bone matches the excluded pattern '" + s.exclude + "'");
   const double seconds = (rig.end - rig.start) / rig.ticks_per_second;
   const int T = s.frames > 0 ? s.frames : int(std::floor(seconds * s.fps + 1e-9)) + 1;
   SceneClip c;
