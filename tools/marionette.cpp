@@ -127,9 +127,7 @@ struct ImportArgs {
 #if MARIONETTE_HAVE_ASSIMP
 void run_import(const ImportArgs& a) {
   Assimp::Importer importer;
-  MARIONETTE_CHECK(fs::is_regular_file(a.scene), "import: ", a.scene, ": no such file");
-  const aiScene* scene = importer.ReadFile(a.scene, kAssimpFlags);
-  MARIONETTE_CHECK(scene != nullptr, "import: ", a.scene, ": assimp cannot read it: ", importer.GetErrorString());
+  const aiScene* scene = assimp_read(a.scene, importer);
   if (a.list) {
     const auto names = assimp_animation_names(scene);
     std::printf("import: %s: %zu animation(s)\n", a.scene.c_str(), names.size());

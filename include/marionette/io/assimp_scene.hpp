@@ -141,13 +141,19 @@ inline SceneRig assimp_rig(const aiScene* scene, int animation, const std::strin
   return rig;
 }
 
-inline SceneRig assimp_rig(const std::string& path, int animation = 0) {
+// Reads `path` with `importer` (which owns the scene: keep it alive while the scene is used); a missing file,
+// one assimp cannot read, or an incomplete scene is an Error naming the file.
+inline const aiScene* assimp_read(const std::string& path, Assimp::Importer& importer) {
   MARIONETTE_CHECK(std::filesystem::is_regular_file(path), path, ": no such file");
-  Assimp::Importer importer;
   const aiScene* scene = importer.ReadFile(path, kAssimpFlags);
   MARIONETTE_CHECK(scene != nullptr, path, ": assimp cannot read it: ", importer.GetErrorString());
   MARIONETTE_CHECK(!(scene->mFlags & AI_SCENE_FLAGS_INCOMPLETE), path, ": assimp read an incomplete scene");
-  return assimp_rig(scene, animation, path);
+  return scene;
+}
+
+inline SceneRig assimp_rig(const std::string& path, int animation = 0) {
+  Assimp::Importer importer;
+  return assimp_rig(assimp_read(path, importer), animation, path);
 }
 
 }  // namespace marionette
