@@ -239,6 +239,21 @@ TEST_CASE("Stage1Options: loss-weight overrides apply after the preset; unknown 
   CHECK(error_message([&] { o.resolve(); }).find("'sep' must be finite and >= 0") != std::string::npos);
 }
 
+TEST_CASE("Stage1Options: K and sigma_g come from the preset unless overridden, and go into the detector's config") {
+  pipeline::Stage1Options o;
+  o.preset = "animals";
+  o.resolve();
+  CHECK(o.detector.keypoints == 24);
+  CHECK(o.detector.sigma_g == 2.0);
+  CHECK(o.detector.sigma_std() == doctest::Approx(2.0 / 8));  // the fast grid's 8^3 heat map
+  o.keypoints_override = 7;
+  o.sigma_override = 0.75;
+  o.resolve();
+  CHECK(o.detector.keypoints == 7);
+  CHECK(o.detector.sigma_g == 0.75);
+  CHECK(o.to_json().at("detector").at("sigma_g") == 0.75);  // a resumed run keeps it
+}
+
 TEST_CASE("Stage1Options: the LR steps default to the configuration's (paper 0.3 / 0.7, fast 0.9 / 0.97); set ones stay") {
   pipeline::Stage1Options o;
   o.detector = model::DetectorConfig::paper();
@@ -280,6 +295,7 @@ TEST_CASE("Stage1Options::resolve_and_check: refuses each bad option by name, gi
   refused([](O& o) { o.first_decay = 1.5; }, "first_decay 1.5");
   refused([](O& o) { o.consistency = std::nan(""); }, "consistency weight");
   refused([](O& o) { o.winograd_min_extent = -2; }, "winograd_min_extent -2");
+  refused([](O& o) { o.sigma_override = -1; }, "sigma_g -1");
   refused([](O& o) { o.detector.grid = 48; }, "grid");  // the detector's own check (DetectorConfig::validate)
   refused([](O& o) { o.weight_overrides = {{"sep", -1.0}}; }, "'sep' must be finite");  // resolve()'s
 }

@@ -168,6 +168,7 @@ void run_import(const ImportArgs&) {
 // ---- train-skeleton ---------------------------------------------------------------------------------
 struct TrainArgs {
   int keypoints = 0;         // > 0 overrides the preset
+  double sigma_g = 0;        // > 0 overrides the preset
   int grid = 0;              // > 0 overrides the config's voxel grid G
   std::vector<int> decoder_widths;  // non-empty: the decoder's widths at g, 2g, 4g
   double fusion_init = -1;   // >= 0 overrides the config
@@ -210,6 +211,7 @@ pipeline::Stage1Result run_train(TrainArgs a) {
     a.opt.weight_overrides.emplace_back(w.substr(0, eq), v);
   }
   a.opt.keypoints_override = a.keypoints;
+  a.opt.sigma_override = a.sigma_g;
   std::vector<Sequence> seqs;
   for (const auto& p : a.data) seqs.push_back(load_data(p));
   if (a.opt.supervise_gt) {  // paper Table 2's GT-supervised variant: the joints of each synth folder
@@ -369,6 +371,10 @@ int main(int argc, char** argv) {
   train->add_option("--second-decay", ta.second_decay, "fraction of the run after which the LR is divided by 10 (paper 0.7, fast 0.97)")
       ->check(CLI::Range(0.0, 1.0));
   train->add_option("--keypoints", keypoints_override, "override the preset's K");
+  train->add_option("--sigma-g", ta.sigma_g,
+                    "override the preset's Gaussian width sigma_g, in heat-map cells (spec 2.4: 1.5 on a 16^3 map is a "
+                    "std of 1.5/16 in [-1, 1] units; the fast 32^3 grid's 8^3 map makes the same 1.5 twice as wide)")
+      ->check(CLI::PositiveNumber);
   train->add_option("--grid", ta.grid, "override the config's voxel grid G (a multiple of 32; the heat map is G/4)")
       ->check(CLI::PositiveNumber);
   train->add_option("--decoder-widths", ta.decoder_widths,

@@ -33,7 +33,7 @@ struct DetectorConfig {
   index_t context_width = 256;             // temporal-mean encoder width Wc (0 disables the context branch)
   std::array<index_t, 3> hg_widths = {32, 48, 72};
   index_t dec_adjust = 128, dec_mid = 64, dec_out = 32;  // decoder widths at g, 2g, 4g
-  double sigma_g = 1.5;                    // Gaussian std in heatmap cells of a 16-grid (spec 2.4)
+  double sigma_g = 1.5;                    // Gaussian std in heat-map cells (spec 2.4's 16^3 map: see sigma_std)
   std::string encoder = "dense";           // "dense" or "sparse"
   // Init of the 2->1 fusion m = softplus(a h + b h_ctx + c): 0 = the paper's N(0, 0.02^2) for a, b
   // (spec 2.6); s > 0 sets a = b = s, c = 0. With a ~ 0.02 the heatmaps start uniform, every keypoint
