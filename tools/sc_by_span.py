@@ -1,0 +1,64 @@
+#!/usr/bin/env python3
+"""tools/sc_by_span.py: is the SC-score lost within a few frames, or across the sequence's poses?
+
+usage: tools/sc_by_span.py PRED GT [--spans 10,20]
+
+PRED is an output folder of `marionette skeleton` (keypoints.npy, (T, K, 4)); GT a folder with gt_joints.npy
+(T, J, 3), as written by `marionette synth` or `marionette import`. Prints the SC-score of the whole sequence
+(spec 7, as `marionette eval`: keypoints with intensity < 0.2 excluded) and, for each span length S, the mean
+of the SC-scores computed on the disjoint S-frame spans 0..S-1, S..2S-1, ... (a last partial span left out).
+A span's score counts only the changes of a joint's nearest keypoint inside it, so whole < per-span means
+that the keypoints keep their parts for a few frames and drift to others as the pose changes; a per-span
+score under 1 is jitter within a few frames. The per-joint whole-sequence shares follow.
+numpy only (run it with a python3 that has numpy, e.g. /usr/bin/python3 on Debian).
+"""
+import argparse
+import os
+import sys
+
+import numpy as np
+
+
+def sc_score(nearest, k):
+    """Spec 7's SC for (frames, J) nearest-keypoint indices: mean over joints of the most frequent one's share."""
+    return float(np.mean([np.bincount(nearest[:, j], minlength=k).max() / len(nearest) for j in range(nearest.shape[1])]))
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("pred")
+    ap.add_argument("gt")
+    ap.add_argument("--spans", default="10,20", help="comma-separated span lengths in frames (default 10,20)")
+    a = ap.parse_args()
+    try:
+        spans = [int(s) for s in a.spans.split(",")]
+    except ValueError:
+        sys.exit(f"sc_by_span: --spans {a.spans}: not a comma-separated list of integers")
+    if any(s < 1 for s in spans):
+        sys.exit(f"sc_by_span: --spans {a.spans}: every span must be >= 1 frame")
+    kp_path, gt_path = os.path.join(a.pred, "keypoints.npy"), os.path.join(a.gt, "gt_joints.npy")
+    for p in (kp_path, gt_path):
+        if not os.path.isfile(p):
+            sys.exit(f"sc_by_span: {p}: no such file")
+    kp, gt = np.load(kp_path), np.load(gt_path)
+    if kp.ndim != 3 or kp.shape[2] != 4 or gt.ndim != 3 or gt.shape[2] != 3 or kp.shape[0] != gt.shape[0]:
+        sys.exit(f"sc_by_span: {kp_path} {kp.shape} and {gt_path} {gt.shape} must be (T, K, 4) and (T, J, 3)")
+    frames, k = kp.shape[0], kp.shape[1]
+    xyz = kp[..., :3].astype(np.float64).copy()
+    xyz[kp[..., 3] < 0.2] = 1e4  # as the authors' metric
+    nearest = ((gt[:, :, None, :] - xyz[:, None, :, :]) ** 2).sum(-1).argmin(-1)  # (T, J)
+    print(f"frames {frames}, joints {gt.shape[1]}, keypoints {k}")
+    print(f"SC, whole sequence      {sc_score(nearest, k):.3f}")
+    for s in spans:
+        starts = range(0, frames - s + 1, s)
+        if not starts:
+            print(f"SC, mean over {s:3d}-frame spans: (the sequence is shorter than a span)")
+            continue
+        per = [sc_score(nearest[b:b + s], k) for b in starts]
+        print(f"SC, mean over {s:3d}-frame spans ({len(per)})  {np.mean(per):.3f}")
+    shares = [np.bincount(nearest[:, j], minlength=k).max() / frames for j in range(gt.shape[1])]
+    print("per joint, whole sequence", " ".join(f"{x:.2f}" for x in shares))
+
+
+if __name__ == "__main__":
+    main()
