@@ -180,6 +180,21 @@ TEST_CASE("stage-1 losses: gradient check through every term") {
             .find("no ground-truth joints") != std::string::npos);
 }
 
+TEST_CASE("DetectorConfig::validate: names the bad field") {
+  DetectorConfig c = DetectorConfig::fast();
+  c.validate();
+  c.grid = 48;
+  CHECK(error_message([&] { c.validate(); }).find("'fast': grid 48 must be a multiple of 32") != std::string::npos);
+  c = DetectorConfig::fast();
+  c.dec_mid = 24;
+  CHECK(error_message([&] { c.validate(); }).find("decoder widths 32,24,8") != std::string::npos);
+  for (double bad : {0.0, -1.0, std::nan("")}) {
+    c = DetectorConfig::fast();
+    c.sigma_g = bad;
+    CHECK(error_message([&] { c.validate(); }).find("sigma_g") != std::string::npos);
+  }
+}
+
 TEST_CASE("presets: spec 6.1 table") {
   CHECK(preset("panda").keypoints == 12);
   CHECK(preset("hanco").w.vol == 0.1);

@@ -13,6 +13,7 @@
 // model/sparse_encoder.hpp; both map (N, 1, G, G, G) voxels to (N, W, g, g, g) features.
 #pragma once
 #include <array>
+#include <cmath>
 #include <string>
 #include <vector>
 
@@ -91,6 +92,8 @@ struct DetectorConfig {
     for (index_t w : {dec_adjust, dec_mid, dec_out})
       MARIONETTE_CHECK(w >= 1 && (w <= 16 || w % 16 == 0), "DetectorConfig '", name, "': decoder widths ", dec_adjust, ",",
                        dec_mid, ",", dec_out, " must each be 1-16 or a multiple of 16 (GroupNorm of 16 channels a group)");
+    MARIONETTE_CHECK(std::isfinite(sigma_g) && sigma_g > 0, "DetectorConfig '", name, "': sigma_g ", sigma_g,
+                     " must be finite and > 0 (the Gaussians' std in heat-map cells)");
     MARIONETTE_CHECK(block_init == "paper" || block_init == "kaiming", "DetectorConfig '", name,
                      "': block_init must be paper or kaiming, got '", block_init, "'");
     MARIONETTE_CHECK(encoder == "dense" || encoder == "sparse", "DetectorConfig '", name, "': encoder must be dense or sparse, got '",
