@@ -12,10 +12,11 @@ the same at both kinds of step, so a larger keypoint step at the boundaries is t
 numpy only (run it with a python3 that has numpy, e.g. /usr/bin/python3 on Debian).
 """
 import argparse
-import os
 import sys
 
 import numpy as np
+
+from pred_gt import load_pred_gt, nearest_keypoints
 
 
 def main():
@@ -24,18 +25,10 @@ def main():
     ap.add_argument("gt")
     ap.add_argument("--window", type=int, default=10, help="frames per detector window (default 10)")
     a = ap.parse_args()
-    kp_path, gt_path = os.path.join(a.pred, "keypoints.npy"), os.path.join(a.gt, "gt_joints.npy")
-    for p in (kp_path, gt_path):
-        if not os.path.isfile(p):
-            sys.exit(f"keypoint_jumps: {p}: no such file")
-    kp, gt = np.load(kp_path), np.load(gt_path)
-    if kp.ndim != 3 or kp.shape[2] != 4 or gt.ndim != 3 or gt.shape[2] != 3 or kp.shape[0] != gt.shape[0]:
-        sys.exit(f"keypoint_jumps: {kp_path} {kp.shape} and {gt_path} {gt.shape} must be (T, K, 4) and (T, J, 3)")
+    kp, gt = load_pred_gt(a.pred, a.gt, "keypoint_jumps")
     if kp.shape[0] <= a.window:
         sys.exit(f"keypoint_jumps: {kp.shape[0]} frames: no window boundary with --window {a.window}")
-    xyz = kp[..., :3].astype(np.float64).copy()
-    xyz[kp[..., 3] < 0.2] = 1e4
-    nearest = ((gt[:, :, None, :] - xyz[:, None, :, :]) ** 2).sum(-1).argmin(-1)  # (T, J)
+    nearest = nearest_keypoints(kp, gt)  # (T, J)
     changed = nearest[1:] != nearest[:-1]
     kstep = np.linalg.norm(kp[1:, :, :3] - kp[:-1, :, :3], axis=-1).mean(-1)
     gstep = np.linalg.norm(gt[1:] - gt[:-1], axis=-1).mean(-1)

@@ -13,10 +13,11 @@ score under 1 is jitter within a few frames. The per-joint whole-sequence shares
 numpy only (run it with a python3 that has numpy, e.g. /usr/bin/python3 on Debian).
 """
 import argparse
-import os
 import sys
 
 import numpy as np
+
+from pred_gt import load_pred_gt, nearest_keypoints
 
 
 def sc_score(nearest, k):
@@ -36,17 +37,9 @@ def main():
         sys.exit(f"sc_by_span: --spans {a.spans}: not a comma-separated list of integers")
     if any(s < 1 for s in spans):
         sys.exit(f"sc_by_span: --spans {a.spans}: every span must be >= 1 frame")
-    kp_path, gt_path = os.path.join(a.pred, "keypoints.npy"), os.path.join(a.gt, "gt_joints.npy")
-    for p in (kp_path, gt_path):
-        if not os.path.isfile(p):
-            sys.exit(f"sc_by_span: {p}: no such file")
-    kp, gt = np.load(kp_path), np.load(gt_path)
-    if kp.ndim != 3 or kp.shape[2] != 4 or gt.ndim != 3 or gt.shape[2] != 3 or kp.shape[0] != gt.shape[0]:
-        sys.exit(f"sc_by_span: {kp_path} {kp.shape} and {gt_path} {gt.shape} must be (T, K, 4) and (T, J, 3)")
+    kp, gt = load_pred_gt(a.pred, a.gt, "sc_by_span")
     frames, k = kp.shape[0], kp.shape[1]
-    xyz = kp[..., :3].astype(np.float64).copy()
-    xyz[kp[..., 3] < 0.2] = 1e4  # as the authors' metric
-    nearest = ((gt[:, :, None, :] - xyz[:, None, :, :]) ** 2).sum(-1).argmin(-1)  # (T, J)
+    nearest = nearest_keypoints(kp, gt)  # (T, J)
     print(f"frames {frames}, joints {gt.shape[1]}, keypoints {k}")
     print(f"SC, whole sequence      {sc_score(nearest, k):.3f}")
     for s in spans:
