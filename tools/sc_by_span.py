@@ -9,7 +9,8 @@ PRED is an output folder of `marionette skeleton` (keypoints.npy, (T, K, 4)); GT
 of the SC-scores computed on the disjoint S-frame spans 0..S-1, S..2S-1, ... (a last partial span left out).
 A span's score counts only the changes of a joint's nearest keypoint inside it, so whole < per-span means
 that the keypoints keep their parts for a few frames and drift to others as the pose changes; a per-span
-score under 1 is jitter within a few frames. The per-joint whole-sequence shares follow.
+score under 1 is a change inside a span (jitter, or two keypoints' distances to a joint crossing; smoothing the
+keypoints over time tells the two apart, docs/QUALITY.md). The per-joint whole-sequence shares follow.
 numpy only (run it with a python3 that has numpy, e.g. /usr/bin/python3 on Debian).
 """
 import argparse
@@ -20,9 +21,14 @@ import numpy as np
 from pred_gt import load_pred_gt, nearest_keypoints
 
 
+def joint_shares(nearest, k):
+    """Per joint, the share of frames of (frames, J) nearest-keypoint indices in which its most frequent one is nearest."""
+    return [np.bincount(nearest[:, j], minlength=k).max() / len(nearest) for j in range(nearest.shape[1])]
+
+
 def sc_score(nearest, k):
-    """Spec 7's SC for (frames, J) nearest-keypoint indices: mean over joints of the most frequent one's share."""
-    return float(np.mean([np.bincount(nearest[:, j], minlength=k).max() / len(nearest) for j in range(nearest.shape[1])]))
+    """Spec 7's SC: the mean of joint_shares."""
+    return float(np.mean(joint_shares(nearest, k)))
 
 
 def main():
@@ -49,8 +55,7 @@ def main():
             continue
         per = [sc_score(nearest[b:b + s], k) for b in starts]
         print(f"SC, mean over {s:3d}-frame spans ({len(per)})  {np.mean(per):.3f}")
-    shares = [np.bincount(nearest[:, j], minlength=k).max() / frames for j in range(gt.shape[1])]
-    print("per joint, whole sequence", " ".join(f"{x:.2f}" for x in shares))
+    print("per joint, whole sequence", " ".join(f"{x:.2f}" for x in joint_shares(nearest, k)))
 
 
 if __name__ == "__main__":

@@ -126,7 +126,7 @@ struct Stage1Options {
   std::uint64_t seed = 0;
   bool quiet = false;
   int keypoints_override = 0;     // > 0: use this K instead of the preset's
-  double sigma_override = 0;      // > 0: use this sigma_g (heat-map cells, spec 2.4) instead of the preset's
+  double sigma_override = 0;      // != 0: use this sigma_g (heat-map cells, spec 2.4) instead of the preset's
   double vol_reverse = -1;        // >= 0 overrides the default (0 for paper, 1 for fast; docs/DESIGN.md)
   // Loss weights set after the preset ("recon", "sparse", "sep", "vol", "local", "time", "complex", "traj",
   // "vol_reverse"), for ablations: {{"recon", 0}} trains the keypoints on the volume and graph losses alone.
@@ -164,7 +164,7 @@ struct Stage1Options {
   void resolve() {
     model::Preset p = model::preset(preset);
     detector.keypoints = keypoints_override > 0 ? keypoints_override : p.keypoints;
-    detector.sigma_g = sigma_override > 0 ? sigma_override : p.sigma_g;
+    detector.sigma_g = sigma_override != 0 ? sigma_override : p.sigma_g;  // a bad one: DetectorConfig::validate
     weights = p.w;
     // The fast configuration weighs L_vol by 10 on every preset, as spec 6.1 does on all but HanCo (0.1). With
     // 0.1 a short CPU run never spreads the hand's keypoints over its fingers nor reconstructs its volume
@@ -215,8 +215,6 @@ struct Stage1Options {
                      consistency, " must be finite and >= 0");
     MARIONETTE_CHECK(winograd_min_extent >= 0, "Stage1Options: winograd_min_extent ", winograd_min_extent,
                      " must be >= 0");
-    MARIONETTE_CHECK(std::isfinite(sigma_override) && sigma_override >= 0, "Stage1Options: sigma_g ", sigma_override,
-                     " must be finite and > 0 (0: the preset's)");
   }
   json to_json() const {
     json j = {{"stage", 1},
