@@ -215,6 +215,22 @@ TEST_CASE("assimp_rig: our glTF writer's skinned arm, read through assimp, poses
     CHECK(err < 1e-5);   // float file, coordinates ~2
     CHECK(jerr < 1e-5);
   }
+
+  // A second node instancing the same skinned mesh (glTF ignores the transform of a skinned mesh's node, so it
+  // is the same surface): read once, not twice.
+  json doc = json::parse(std::ifstream(path));
+  json twin = doc["nodes"][doc["scenes"][0]["nodes"][0].get<int>()];
+  REQUIRE(twin.contains("skin"));
+  twin["translation"] = json::array({5, 0, 0});
+  doc["nodes"].push_back(twin);
+  doc["scenes"][0]["nodes"].push_back(doc["nodes"].size() - 1);
+  std::ofstream(path) << doc.dump();
+  const SceneRig twice = assimp_rig(path);
+  CHECK(twice.meshes.size() == 1);
+  const SceneClip d = sample_scene(twice, s);
+  REQUIRE(d.seq.frames.size() == std::size_t(T));
+  REQUIRE(d.seq.frames[1].rows() == V);
+  CHECK(d.seq.frames[1] == c.seq.frames[1]);
 }
 
 TEST_CASE("assimp_rig: a real character (BCN_Epileptic.X of assimp-testmodels) as a rigid skeleton in its surface") {

@@ -10,7 +10,7 @@
 // (aiProcess_Triangulate), points and lines dropped; nodes are numbered in depth-first order; a bone or a
 // channel names its node, and the first node of that name is taken (assimp's own rule). A file assimp
 // cannot read, one without an animation, or an animation index out of range is a marionette::Error that
-// names the file.
+// names the file. A skinned mesh that several nodes instance is read once (its bones pose it, not its node).
 #pragma once
 #include <assimp/postprocess.h>
 #include <assimp/scene.h>
@@ -19,6 +19,7 @@
 #include <limits>
 #include <string>
 #include <unordered_map>
+#include <utility>
 #include <vector>
 
 #include "scene.hpp"
@@ -65,12 +66,15 @@ inline SceneRig assimp_rig(const aiScene* scene, int animation, const std::strin
   for (std::size_t i = 0; i < order.size(); ++i) by_name.emplace(rig.node_names[i], int(i));  // first one wins
   rig.channels.resize(order.size());
 
-  // Meshes, once per node that instances them.
+  // Meshes, once per node that instances them; a skinned mesh only once, since its pose comes from its bones
+  // and not from the node (two instances would be the same surface twice, twice as densely sampled).
+  std::vector<char> skinned_taken(scene->mNumMeshes, 0);
   for (std::size_t i = 0; i < order.size(); ++i) {
     for (unsigned k = 0; k < order[i]->mNumMeshes; ++k) {
       MARIONETTE_CHECK(order[i]->mMeshes[k] < scene->mNumMeshes, path, ": node '", rig.node_names[i],
                        "' names mesh ", order[i]->mMeshes[k], " of ", scene->mNumMeshes);
       const aiMesh* am = scene->mMeshes[order[i]->mMeshes[k]];
+      if (am->mNumBones > 0 && std::exchange(skinned_taken[order[i]->mMeshes[k]], 1)) continue;
       SceneMesh m;
       m.name = am->mName.C_Str();
       m.node = int(i);
