@@ -11,7 +11,13 @@ DATA is a folder with points.npy (T, N, >=3), as `marionette synth` and `marione
 itself. Frame 0 starts from k-means++ (seeded); every frame runs Lloyd iterations until no point changes its
 centre (at most --max-iters). --cold starts every frame from k-means++ instead, to see what the warm start buys.
 The centres are in the input's coordinates. Not the paper's method: a floor that the detector should beat.
+
+--targets also writes OUT/gt_joints.npy (the centres, T x K x 3) and a copy of points.npy, so that OUT is a
+training folder in which the centres stand in for ground-truth joints: `marionette train-skeleton --data OUT
+--supervise-gt --keypoints K ...` then trains the detector to put keypoint k on centre k (L_vol replaced by the
+MSE to the centres, the GT-supervised variant's loss, but with no ground truth used; docs/QUALITY.md).
 """
+import shutil
 import argparse
 import os
 import sys
@@ -55,6 +61,8 @@ def main():
     ap.add_argument("--seed", type=int, default=0, help="seed of frame 0's k-means++ (default 0)")
     ap.add_argument("--max-iters", type=int, default=100, help="Lloyd iterations per frame at most (default 100)")
     ap.add_argument("--cold", action="store_true", help="start every frame from k-means++, not from the last frame")
+    ap.add_argument("--targets", action="store_true",
+                    help="also write OUT/gt_joints.npy (the centres) and OUT/points.npy, a folder for train-skeleton --supervise-gt")
     a = ap.parse_args()
     who = "kmeans_keypoints"
     path = os.path.join(a.data, "points.npy") if os.path.isdir(a.data) else a.data
@@ -87,11 +95,21 @@ def main():
     if sys.stderr.isatty():
         print(file=sys.stderr)
     os.makedirs(a.out, exist_ok=True)
-    dst = os.path.join(a.out, "keypoints.npy")
-    tmp = dst + ".tmp.npy"
-    np.save(tmp, kp)
-    os.replace(tmp, dst)  # atomic: a killed run leaves the old file or none
-    print(f"{who}: {T} frames x {a.k} centres ({'cold' if a.cold else 'warm'} start, seed {a.seed}) -> {dst}")
+
+    def save_atomic(name, write):  # a killed run leaves the old file or none
+        dst = os.path.join(a.out, name)
+        tmp = dst + ".tmp.npy"
+        write(tmp)
+        os.replace(tmp, dst)
+        return dst
+
+    dst = save_atomic("keypoints.npy", lambda f: np.save(f, kp))
+    if a.targets:
+        save_atomic("gt_joints.npy", lambda f: np.save(f, np.ascontiguousarray(kp[..., :3])))
+        if os.path.abspath(path) != os.path.abspath(os.path.join(a.out, "points.npy")):
+            save_atomic("points.npy", lambda f: shutil.copyfile(path, f))
+    print(f"{who}: {T} frames x {a.k} centres ({'cold' if a.cold else 'warm'} start, seed {a.seed}) -> {dst}"
+          + (" (and gt_joints.npy, points.npy: a folder for train-skeleton --supervise-gt)" if a.targets else ""))
 
 
 if __name__ == "__main__":
