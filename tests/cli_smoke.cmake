@@ -86,6 +86,13 @@ run(FALSE ${CLI} train-skeleton --data ${WORK}/data/points.npy --supervise-gt --
 expect_in("${last_output}" "gt_joints.npy")
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --supervise-gt --keypoints 6 --steps 1 --out ${WORK}/badsup2)
 expect_in("${last_output}" "J = 11")
+# k-means targets (not the paper's): any point data, K from the preset (panda: 12); not with --supervise-gt.
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data/points.npy --kmeans-targets --steps 2 --quiet --out ${WORK}/runkm)
+expect_in("${last_output}" "tracked k-means targets")
+run(TRUE ${CLI} skeleton --model ${WORK}/runkm --input ${WORK}/data --out ${WORK}/skelkm --no-volumes)
+expect_in("${last_output}" "12 keypoints")
+run(FALSE ${CLI} train-skeleton --data ${WORK}/data --kmeans-targets --supervise-gt --steps 1 --out ${WORK}/badkm)
+expect_in("${last_output}" "give one")
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --grid 48 --steps 1 --out ${WORK}/badgrid)
 expect_in("${last_output}" "grid 48 must be a multiple of 32")
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --encoder sparse --grid 64 --steps 1 --quiet --out ${WORK}/run64)

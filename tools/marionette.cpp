@@ -12,6 +12,7 @@
 //   marionette demo
 #include <CLI/CLI.hpp>
 #include <marionette/data/synth.hpp>
+#include <marionette/geometry/kmeans.hpp>
 #include <marionette/pipeline/evaluate.hpp>
 #include <marionette/pipeline/export.hpp>
 #include <marionette/pipeline/stage1.hpp>
@@ -180,6 +181,7 @@ struct TrainArgs {
   std::vector<std::string> weight_args;  // NAME=VALUE loss-weight overrides
   std::vector<std::string> data;
   std::string preset = "panda", config = "fast", out;
+  bool kmeans_targets = false;  // supervise by tracked k-means centres (geometry/kmeans.hpp), not GT joints
   pipeline::Stage1Options opt;
 };
 
@@ -223,13 +225,23 @@ pipeline::Stage1Result run_train(TrainArgs a) {
     const Tensor<float>& g = a.opt.ground_truth[0].joints;
     if (a.keypoints == 0 && g.rank() == 3) a.opt.keypoints_override = int(g.dim(1));  // K = J unless --keypoints
   }
+  if (a.kmeans_targets) {  // not the paper's: K centres per sequence, seeded by --seed, stand in for the joints
+    MARIONETTE_CHECK(!a.opt.supervise_gt, "train-skeleton: --kmeans-targets and --supervise-gt are two kinds of "
+                                          "targets; give one");
+    pipeline::Stage1Options probe = a.opt;
+    probe.resolve_and_check();
+    for (const Sequence& s : seqs)
+      a.opt.ground_truth.push_back(GroundTruth{tracked_kmeans(s, probe.detector.keypoints, a.opt.seed), {}, {}});
+    a.opt.supervise_gt = true;
+  }
   {  // a bad configuration fails before the banner (train_stage1 resolves and checks it again, the same way)
     pipeline::Stage1Options probe = a.opt;
     probe.resolve_and_check();
     std::fprintf(stderr, "train-skeleton: %zu sequence(s), config %s, preset %s (K = %d)%s, %lld steps of %d x %d frames -> %s\n",
                  seqs.size(), a.config.c_str(), a.preset.c_str(), probe.detector.keypoints,
-                 a.opt.supervise_gt ? ", GT-supervised (paper Table 2)" : "", a.opt.steps, a.opt.batch, a.opt.clip_len,
-                 a.out.c_str());
+                 a.kmeans_targets ? ", on tracked k-means targets (not the paper's)"
+                 : a.opt.supervise_gt ? ", GT-supervised (paper Table 2)" : "",
+                 a.opt.steps, a.opt.batch, a.opt.clip_len, a.out.c_str());
   }
   auto r = pipeline::train_stage1(seqs, a.opt, a.out);
   std::fprintf(stderr, "train-skeleton: %lld steps%s in %.1f s, final loss %.4f, checkpoint %s\n", r.steps_done,
@@ -409,6 +421,10 @@ int main(int argc, char** argv) {
   train->add_flag("--supervise-gt", ta.opt.supervise_gt,
                   "GT-supervised variant (paper Table 2): L_vol replaced by the MSE of keypoint k to GT joint k, same "
                   "weight; every --data must be a synth folder with gt_joints.npy; K = J unless --keypoints");
+  train->add_flag("--kmeans-targets", ta.kmeans_targets,
+                  "not the paper's: L_vol replaced by the MSE of keypoint k to centre k of a k-means of each frame's "
+                  "points started from the last frame's centres (seeded by --seed; no ground truth used; "
+                  "docs/QUALITY.md, session 19)");
   train->add_flag("--quiet", ta.opt.quiet, "no progress lines");
   train->add_option("--out", ta.out, "run folder (resumed if it holds a checkpoint)")->required();
 
