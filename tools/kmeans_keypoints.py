@@ -16,6 +16,7 @@ The centres are in the input's coordinates. Not the paper's method: a floor that
 training folder in which the centres stand in for ground-truth joints: `marionette train-skeleton --data OUT
 --supervise-gt --keypoints K ...` then trains the detector to put keypoint k on centre k (L_vol replaced by the
 MSE to the centres, the GT-supervised variant's loss, but with no ground truth used; docs/QUALITY.md).
+`train-skeleton --kmeans-targets` does the same in one step with geometry/kmeans.hpp's C++ k-means.
 """
 import shutil
 import argparse
