@@ -81,17 +81,15 @@ TEST_CASE("tracked_kmeans: one centre is each frame's mean; the seed alone decid
   CHECK(std::equal(a.begin(), a.end(), b.begin()));
   // K = N: k-means++ draws every point of frame 0 once (a drawn point has weight 0 after), so each is a centre.
   const Tensor<float> all = tracked_kmeans(s, 30, 5);
-  for (int t = 0; t < 1; ++t) {
-    const Points& P = s.frames[std::size_t(t)];
-    for (int k = 0; k < 30; ++k) {
-      double best = 1e30;
-      for (index_t i = 0; i < P.rows(); ++i) {
-        double e = 0;
-        for (int d = 0; d < 3; ++d) e = std::max(e, double(std::abs(all[(t * 30 + k) * 3 + d] - P(i, d))));
-        best = std::min(best, e);
-      }
-      CHECK(best == 0);
+  const Points& P = s.frames[0];
+  for (int k = 0; k < 30; ++k) {
+    double best = 1e30;
+    for (index_t i = 0; i < P.rows(); ++i) {
+      double e = 0;
+      for (int d = 0; d < 3; ++d) e = std::max(e, double(std::abs(all[k * 3 + d] - P(i, d))));
+      best = std::min(best, e);
     }
+    CHECK(best == 0);
   }
 }
 

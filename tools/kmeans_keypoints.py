@@ -95,6 +95,9 @@ def main():
             print(f"\r{who}: frame {t + 1}/{T}", end="", file=sys.stderr)
     if sys.stderr.isatty():
         print(file=sys.stderr)
+    if a.targets and os.path.realpath(a.out) == os.path.realpath(os.path.dirname(os.path.abspath(path))):
+        sys.exit(f"{who}: --targets would write the centres over {a.out}/gt_joints.npy, the data's own ground truth; "
+                 "give another OUT")
     os.makedirs(a.out, exist_ok=True)
 
     def save_atomic(name, write):  # a killed run leaves the old file or none

@@ -216,6 +216,12 @@ pipeline::Stage1Result run_train(TrainArgs a) {
   a.opt.sigma_override = a.sigma_g;
   std::vector<Sequence> seqs;
   for (const auto& p : a.data) seqs.push_back(load_data(p));
+  MARIONETTE_CHECK(!(a.kmeans_targets && a.opt.supervise_gt), "train-skeleton: --kmeans-targets and --supervise-gt "
+                                                               "are two kinds of targets; give one");
+  // Each sequence's centres are numbered by their own k-means, so centre k of one sequence is not centre k of
+  // another: one sequence only.
+  MARIONETTE_CHECK(!a.kmeans_targets || seqs.size() == 1, "train-skeleton: --kmeans-targets takes one --data "
+                   "sequence (got ", seqs.size(), "): the centres' numbering is per sequence");
   if (a.opt.supervise_gt) {  // paper Table 2's GT-supervised variant: the joints of each synth folder
     for (const auto& p : a.data) {
       MARIONETTE_CHECK(fs::is_directory(p) && fs::exists(p + "/gt_joints.npy"), "train-skeleton: --supervise-gt: ", p,
@@ -226,13 +232,12 @@ pipeline::Stage1Result run_train(TrainArgs a) {
     if (a.keypoints == 0 && g.rank() == 3) a.opt.keypoints_override = int(g.dim(1));  // K = J unless --keypoints
   }
   if (a.kmeans_targets) {  // not the paper's: K centres per sequence, seeded by --seed, stand in for the joints
-    MARIONETTE_CHECK(!a.opt.supervise_gt, "train-skeleton: --kmeans-targets and --supervise-gt are two kinds of "
-                                          "targets; give one");
     pipeline::Stage1Options probe = a.opt;
     probe.resolve_and_check();
     for (const Sequence& s : seqs)
       a.opt.ground_truth.push_back(GroundTruth{tracked_kmeans(s, probe.detector.keypoints, a.opt.seed), {}, {}});
     a.opt.supervise_gt = true;
+    a.opt.kmeans_targets = true;
   }
   {  // a bad configuration fails before the banner (train_stage1 resolves and checks it again, the same way)
     pipeline::Stage1Options probe = a.opt;
@@ -423,7 +428,7 @@ int main(int argc, char** argv) {
                   "weight; every --data must be a synth folder with gt_joints.npy; K = J unless --keypoints");
   train->add_flag("--kmeans-targets", ta.kmeans_targets,
                   "not the paper's: L_vol replaced by the MSE of keypoint k to centre k of a k-means of each frame's "
-                  "points started from the last frame's centres (seeded by --seed; no ground truth used; "
+                  "points started from the last frame's centres (seeded by --seed; no ground truth used; one --data; "
                   "docs/QUALITY.md, session 19)");
   train->add_flag("--quiet", ta.opt.quiet, "no progress lines");
   train->add_option("--out", ta.out, "run folder (resumed if it holds a checkpoint)")->required();

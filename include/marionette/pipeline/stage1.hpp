@@ -140,6 +140,10 @@ struct Stage1Options {
   // are supervised when K > J).
   bool supervise_gt = false;
   std::vector<GroundTruth> ground_truth;  // data, not an option: not in to_json
+  // Not the paper's: the ground_truth above holds tracked k-means centres (train-skeleton --kmeans-targets,
+  // geometry/kmeans.hpp), not joints. Only recorded, so that such a run and a GT-supervised one do not resume
+  // each other.
+  bool kmeans_targets = false;
   // Not in the paper: > 0 adds model::window_consistency_loss with this weight. Each of the `batch` clips
   // then comes with a partner: the same sequence's window shifted by 1 to T-1 frames (either way, drawn
   // with the clip), normalized on its own, so a step runs 2 * batch clips; every other loss sees all of them.
@@ -235,6 +239,7 @@ struct Stage1Options {
             {"clip_grad_norm", clip_grad_norm},
             {"seed", seed}};
     if (consistency > 0) j["consistency"] = consistency;  // absent when off, so older runs keep their identity
+    if (kmeans_targets) j["targets"] = "kmeans";          // likewise
     if (winograd) j["winograd"] = true;                   // likewise
     if (winograd && winograd_min_extent > 0) j["winograd_min_extent"] = winograd_min_extent;
     return j;
