@@ -231,11 +231,7 @@ pipeline::Stage1Result run_train(TrainArgs a) {
     const Tensor<float>& g = a.opt.ground_truth[0].joints;
     if (a.keypoints == 0 && g.rank() == 3) a.opt.keypoints_override = int(g.dim(1));  // K = J unless --keypoints
   }
-  if (a.kmeans_targets) {  // not the paper's: K centres per sequence, seeded by --seed, stand in for the joints
-    pipeline::Stage1Options probe = a.opt;
-    probe.resolve_and_check();
-    for (const Sequence& s : seqs)
-      a.opt.ground_truth.push_back(GroundTruth{tracked_kmeans(s, probe.detector.keypoints, a.opt.seed), {}, {}});
+  if (a.kmeans_targets) {  // not the paper's: the GT-supervised loss, with k-means centres for the joints (below)
     a.opt.supervise_gt = true;
     a.opt.kmeans_targets = true;
   }
@@ -247,6 +243,9 @@ pipeline::Stage1Result run_train(TrainArgs a) {
                  a.kmeans_targets ? ", on tracked k-means targets (not the paper's)"
                  : a.opt.supervise_gt ? ", GT-supervised (paper Table 2)" : "",
                  a.opt.steps, a.opt.batch, a.opt.clip_len, a.out.c_str());
+    if (a.kmeans_targets)  // K centres per sequence, seeded by --seed, stand in for the joints
+      for (const Sequence& s : seqs)
+        a.opt.ground_truth.push_back(GroundTruth{tracked_kmeans(s, probe.detector.keypoints, a.opt.seed), {}, {}});
   }
   auto r = pipeline::train_stage1(seqs, a.opt, a.out);
   std::fprintf(stderr, "train-skeleton: %lld steps%s in %.1f s, final loss %.4f, checkpoint %s\n", r.steps_done,
@@ -429,7 +428,8 @@ int main(int argc, char** argv) {
   train->add_flag("--kmeans-targets", ta.kmeans_targets,
                   "not the paper's: L_vol replaced by the MSE of keypoint k to centre k of a k-means of each frame's "
                   "points started from the last frame's centres (seeded by --seed; no ground truth used; one --data; "
-                  "docs/QUALITY.md, session 19)");
+                  "docs/QUALITY.md, session 19); add --weight vol=10 --weight vol_reverse=1 to keep L_vol beside it "
+                  "(higher SC in 6 of 8 paired runs, session 20)");
   train->add_flag("--quiet", ta.opt.quiet, "no progress lines");
   train->add_option("--out", ta.out, "run folder (resumed if it holds a checkpoint)")->required();
 

@@ -59,6 +59,9 @@ inline std::vector<double> kmeans_pp(const Points& P, int K, Rng& rng) {
   for (int k = 1; k < K; ++k) {
     index_t pick = N - 1;
     if (total > 0) {
+      // If rounding leaves r >= 0 after the last point, take the last point with weight: a zero-weight one
+      // already lies on a centre.
+      while (pick > 0 && d2[std::size_t(pick)] == 0) --pick;
       double r = rng.uniform() * total;
       for (index_t i = 0; i < N; ++i)
         if ((r -= d2[std::size_t(i)]) < 0) {
