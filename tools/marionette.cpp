@@ -181,7 +181,6 @@ struct TrainArgs {
   std::vector<std::string> weight_args;  // NAME=VALUE loss-weight overrides
   std::vector<std::string> data;
   std::string preset = "panda", config = "fast", out;
-  bool kmeans_targets = false;  // supervise by tracked k-means centres (geometry/kmeans.hpp), not GT joints
   pipeline::Stage1Options opt;
 };
 
@@ -216,11 +215,11 @@ pipeline::Stage1Result run_train(TrainArgs a) {
   a.opt.sigma_override = a.sigma_g;
   std::vector<Sequence> seqs;
   for (const auto& p : a.data) seqs.push_back(load_data(p));
-  MARIONETTE_CHECK(!(a.kmeans_targets && a.opt.supervise_gt), "train-skeleton: --kmeans-targets and --supervise-gt "
+  MARIONETTE_CHECK(!(a.opt.kmeans_targets && a.opt.supervise_gt), "train-skeleton: --kmeans-targets and --supervise-gt "
                                                                "are two kinds of targets; give one");
   // Each sequence's centres are numbered by their own k-means, so centre k of one sequence is not centre k of
   // another: one sequence only.
-  MARIONETTE_CHECK(!a.kmeans_targets || seqs.size() == 1, "train-skeleton: --kmeans-targets takes one --data "
+  MARIONETTE_CHECK(!a.opt.kmeans_targets || seqs.size() == 1, "train-skeleton: --kmeans-targets takes one --data "
                    "sequence (got ", seqs.size(), "): the centres' numbering is per sequence");
   if (a.opt.supervise_gt) {  // paper Table 2's GT-supervised variant: the joints of each synth folder
     for (const auto& p : a.data) {
@@ -231,19 +230,17 @@ pipeline::Stage1Result run_train(TrainArgs a) {
     const Tensor<float>& g = a.opt.ground_truth[0].joints;
     if (a.keypoints == 0 && g.rank() == 3) a.opt.keypoints_override = int(g.dim(1));  // K = J unless --keypoints
   }
-  if (a.kmeans_targets) {  // not the paper's: the GT-supervised loss, with k-means centres for the joints (below)
-    a.opt.supervise_gt = true;
-    a.opt.kmeans_targets = true;
-  }
+  // Not the paper's: the GT-supervised loss, with tracked k-means centres (geometry/kmeans.hpp, below) for the joints.
+  if (a.opt.kmeans_targets) a.opt.supervise_gt = true;
   {  // a bad configuration fails before the banner (train_stage1 resolves and checks it again, the same way)
     pipeline::Stage1Options probe = a.opt;
     probe.resolve_and_check();
     std::fprintf(stderr, "train-skeleton: %zu sequence(s), config %s, preset %s (K = %d)%s, %lld steps of %d x %d frames -> %s\n",
                  seqs.size(), a.config.c_str(), a.preset.c_str(), probe.detector.keypoints,
-                 a.kmeans_targets ? ", on tracked k-means targets (not the paper's)"
+                 a.opt.kmeans_targets ? ", on tracked k-means targets (not the paper's)"
                  : a.opt.supervise_gt ? ", GT-supervised (paper Table 2)" : "",
                  a.opt.steps, a.opt.batch, a.opt.clip_len, a.out.c_str());
-    if (a.kmeans_targets)  // K centres per sequence, seeded by --seed, stand in for the joints
+    if (a.opt.kmeans_targets)  // K centres per sequence, seeded by --seed, stand in for the joints
       for (const Sequence& s : seqs)
         a.opt.ground_truth.push_back(GroundTruth{tracked_kmeans(s, probe.detector.keypoints, a.opt.seed), {}, {}});
   }
@@ -425,7 +422,7 @@ int main(int argc, char** argv) {
   train->add_flag("--supervise-gt", ta.opt.supervise_gt,
                   "GT-supervised variant (paper Table 2): L_vol replaced by the MSE of keypoint k to GT joint k, same "
                   "weight; every --data must be a synth folder with gt_joints.npy; K = J unless --keypoints");
-  train->add_flag("--kmeans-targets", ta.kmeans_targets,
+  train->add_flag("--kmeans-targets", ta.opt.kmeans_targets,
                   "not the paper's: L_vol replaced by the MSE of keypoint k to centre k of a k-means of each frame's "
                   "points started from the last frame's centres (seeded by --seed; no ground truth used; one --data; "
                   "docs/QUALITY.md, session 19); add --weight vol=10 --weight vol_reverse=1 to keep L_vol beside it "
