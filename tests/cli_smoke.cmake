@@ -95,8 +95,9 @@ run(FALSE ${CLI} train-skeleton --data ${WORK}/data --kmeans-targets --supervise
 expect_in("${last_output}" "give one")
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --kmeans-targets --keypoints 5 --steps 1 --quiet --out ${WORK}/runkm5)
 expect_in("${last_output}" "K = 5")
-run(FALSE ${CLI} train-skeleton --data ${WORK}/data --data ${WORK}/data --kmeans-targets --steps 1 --out ${WORK}/badkm2)
-expect_in("${last_output}" "numbering is per sequence")
+# Several clips: each later one's centres start from the seen pose nearest its first frame (numbered alike).
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --data ${WORK}/data/points.npy --kmeans-targets --steps 1 --quiet --out ${WORK}/runkm2)
+expect_in("${last_output}" "2 sequence(s)")
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --grid 48 --steps 1 --out ${WORK}/badgrid)
 expect_in("${last_output}" "grid 48 must be a multiple of 32")
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --encoder sparse --grid 64 --steps 1 --quiet --out ${WORK}/run64)

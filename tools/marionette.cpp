@@ -217,10 +217,6 @@ pipeline::Stage1Result run_train(TrainArgs a) {
   for (const auto& p : a.data) seqs.push_back(load_data(p));
   MARIONETTE_CHECK(!(a.opt.kmeans_targets && a.opt.supervise_gt), "train-skeleton: --kmeans-targets and --supervise-gt "
                                                                "are two kinds of targets; give one");
-  // Each sequence's centres are numbered by their own k-means, so centre k of one sequence is not centre k of
-  // another: one sequence only.
-  MARIONETTE_CHECK(!a.opt.kmeans_targets || seqs.size() == 1, "train-skeleton: --kmeans-targets takes one --data "
-                   "sequence (got ", seqs.size(), "): the centres' numbering is per sequence");
   if (a.opt.supervise_gt) {  // paper Table 2's GT-supervised variant: the joints of each synth folder
     for (const auto& p : a.data) {
       MARIONETTE_CHECK(fs::is_directory(p) && fs::exists(p + "/gt_joints.npy"), "train-skeleton: --supervise-gt: ", p,
@@ -240,9 +236,9 @@ pipeline::Stage1Result run_train(TrainArgs a) {
                  a.opt.kmeans_targets ? ", on tracked k-means targets (not the paper's)"
                  : a.opt.supervise_gt ? ", GT-supervised (paper Table 2)" : "",
                  a.opt.steps, a.opt.batch, a.opt.clip_len, a.out.c_str());
-    if (a.opt.kmeans_targets)  // K centres per sequence, seeded by --seed, stand in for the joints
-      for (const Sequence& s : seqs)
-        a.opt.ground_truth.push_back(GroundTruth{tracked_kmeans(s, probe.detector.keypoints, a.opt.seed), {}, {}});
+    if (a.opt.kmeans_targets)  // K centres, seeded by --seed, stand in for the joints; numbered alike in every sequence
+      for (Tensor<float>& c : tracked_kmeans(seqs, probe.detector.keypoints, a.opt.seed))
+        a.opt.ground_truth.push_back(GroundTruth{std::move(c), {}, {}});
   }
   auto r = pipeline::train_stage1(seqs, a.opt, a.out);
   std::fprintf(stderr, "train-skeleton: %lld steps%s in %.1f s, final loss %.4f, checkpoint %s\n", r.steps_done,
@@ -424,8 +420,8 @@ int main(int argc, char** argv) {
                   "weight; every --data must be a synth folder with gt_joints.npy; K = J unless --keypoints");
   train->add_flag("--kmeans-targets", ta.opt.kmeans_targets,
                   "not the paper's: L_vol replaced by the MSE of keypoint k to centre k of a k-means of each frame's "
-                  "points started from the last frame's centres (seeded by --seed; no ground truth used; one --data; "
-                  "docs/QUALITY.md, session 19); add --weight vol=10 --weight vol_reverse=1 to keep L_vol beside it "
+                  "points started from the last frame's centres (seeded by --seed; no ground truth used; docs/QUALITY.md, "
+                  "session 19); each later --data starts from the centres of the seen frame nearest its first; add --weight vol=10 --weight vol_reverse=1 to keep L_vol beside it "
                   "(higher SC in 6 of 8 paired runs, session 20)");
   train->add_flag("--quiet", ta.opt.quiet, "no progress lines");
   train->add_option("--out", ta.out, "run folder (resumed if it holds a checkpoint)")->required();

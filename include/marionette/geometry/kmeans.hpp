@@ -3,6 +3,7 @@
 // as they move a little, and so follows one part of the body through the sequence.
 //
 //   Tensor<float> c = tracked_kmeans(seq, 24, /*seed=*/0);   // (T, 24, 3), in the sequence's coordinates
+//   std::vector<Tensor<float>> cs = tracked_kmeans(seqs, 24, 0);  // several clips of one body, numbered alike
 //
 // Frame 0 starts from k-means++ (Arthur and Vassilvitskii 2007: each next centre drawn with probability
 // proportional to the squared distance to the nearest one drawn so far), with the seeded Rng; every frame
@@ -104,24 +105,119 @@ inline void lloyd(const Points& P, std::vector<double>& c, int K, int max_iters)
   }
 }
 
+inline void check_frames(const Sequence& seq, int K, int max_iters) {
+  const std::string who = seq.source.empty() ? std::string("tracked_kmeans") : seq.source;
+  MARIONETTE_CHECK(!seq.frames.empty(), who, ": k-means needs at least one frame");
+  MARIONETTE_CHECK(K >= 1 && max_iters >= 1, who, ": k-means needs K >= 1 and max_iters >= 1 (got ", K, ", ", max_iters, ")");
+  for (std::size_t t = 0; t < seq.frames.size(); ++t)
+    MARIONETTE_CHECK(seq.frames[t].rows() >= K, who, ": frame ", t, " has ", seq.frames[t].rows(), " points, fewer than the ",
+                     K, " k-means centres");
+}
+
+// Tracks seq from the centres c of frame t0: Lloyd's iterations in frame t0, then each later frame from the
+// one before it, then each earlier frame (t0 - 1 down to 0) from the one after it.
+inline Tensor<float> track_from(const Sequence& seq, std::vector<double> c, index_t t0, int K, int max_iters) {
+  const index_t T = index_t(seq.frames.size());
+  Tensor<float> out({T, index_t(K), 3});
+  auto step = [&](index_t t) {
+    lloyd(seq.frames[std::size_t(t)], c, K, max_iters);
+    for (int k = 0; k < K; ++k)
+      for (int d = 0; d < 3; ++d) out[(t * K + k) * 3 + d] = float(c[std::size_t(k) * 3 + d]);
+  };
+  for (index_t t = t0; t < T; ++t) step(t);
+  for (int k = 0; k < K; ++k)
+    for (int d = 0; d < 3; ++d) c[std::size_t(k) * 3 + d] = double(out[(t0 * K + k) * 3 + d]);
+  for (index_t t = t0 - 1; t >= 0; --t) step(t);
+  return out;
+}
+
+inline void mean_of(const Points& P, double m[3]) {
+  m[0] = m[1] = m[2] = 0;
+  for (index_t i = 0; i < P.rows(); ++i)
+    for (int d = 0; d < 3; ++d) m[d] += double(P(i, d));
+  for (int d = 0; d < 3; ++d) m[d] /= double(std::max<index_t>(P.rows(), 1));
+}
+
+// The k-means energy of every step-th point of P, moved by -m, against the centres c: the mean squared
+// distance to the nearest centre.
+inline double energy(const Points& P, const double m[3], index_t step, const double* c, int K) {
+  double e = 0;
+  index_t n = 0;
+  for (index_t i = 0; i < P.rows(); i += step, ++n) {
+    double bd = std::numeric_limits<double>::infinity();
+    for (int k = 0; k < K; ++k) {
+      double d2 = 0;
+      for (int d = 0; d < 3; ++d) {
+        const double x = double(P(i, d)) - m[d] - c[std::size_t(k) * 3 + d];
+        d2 += x * x;
+      }
+      bd = std::min(bd, d2);
+    }
+    e += bd;
+  }
+  return e / double(std::max<index_t>(n, 1));
+}
+
 }  // namespace kmeans_detail
 
 // (T, K, 3) centres per frame, in the sequence's coordinates. Every frame needs at least K points.
 inline Tensor<float> tracked_kmeans(const Sequence& seq, int K, std::uint64_t seed, int max_iters = 100) {
-  const std::string who = seq.source.empty() ? std::string("tracked_kmeans") : seq.source;
-  MARIONETTE_CHECK(!seq.frames.empty(), who, ": k-means needs at least one frame");
-  MARIONETTE_CHECK(K >= 1 && max_iters >= 1, who, ": k-means needs K >= 1 and max_iters >= 1 (got ", K, ", ", max_iters, ")");
-  const index_t T = index_t(seq.frames.size());
-  Tensor<float> out({T, index_t(K), 3});
+  kmeans_detail::check_frames(seq, K, max_iters);
   Rng rng(seed);
-  std::vector<double> c;
-  for (index_t t = 0; t < T; ++t) {
-    const Points& P = seq.frames[std::size_t(t)];
-    MARIONETTE_CHECK(P.rows() >= K, who, ": frame ", t, " has ", P.rows(), " points, fewer than the ", K, " k-means centres");
-    if (t == 0) c = kmeans_detail::kmeans_pp(P, K, rng);
-    kmeans_detail::lloyd(P, c, K, max_iters);
-    for (int k = 0; k < K; ++k)
-      for (int d = 0; d < 3; ++d) out[(t * K + k) * 3 + d] = float(c[std::size_t(k) * 3 + d]);
+  return kmeans_detail::track_from(seq, kmeans_detail::kmeans_pp(seq.frames[0], K, rng), 0, K, max_iters);
+}
+
+// Several sequences of one body, their centres numbered alike. The first is tracked as above. A later one is
+// bridged to the frames tracked before it at the pair of frames that look most alike: of its frames and the
+// frames already tracked (of any sequence before it), the pair whose k-means energy is least, the new frame's
+// points against the old frame's centres with both frames moved to their points' mean. The new sequence is
+// tracked from that frame, started from the old frame's centres moved with it, forward to its end and back to
+// its start. So centre k keeps its part in a clip wherever the clip passes through a pose the body took
+// before, wherever in the room it is. Not matched: a clip whose poses are all new, or that faces another way
+// (the energy is not rotated); it gets the nearest pose's centres and Lloyd's iterations move them, so the
+// numbering is carried as far as the poses allow. The search looks at most at 32 frames of the new clip, 512
+// of the old ones and 500 points of a frame, evenly spaced, so its cost does not grow with the data.
+inline std::vector<Tensor<float>> tracked_kmeans(const std::vector<Sequence>& seqs, int K, std::uint64_t seed,
+                                                 int max_iters = 100) {
+  using namespace kmeans_detail;
+  for (const Sequence& s : seqs) check_frames(s, K, max_iters);
+  Rng rng(seed);
+  std::vector<Tensor<float>> out;
+  std::vector<std::vector<double>> seen;  // every tracked frame's centres, moved by minus its points' mean
+  for (const Sequence& s : seqs) {
+    const index_t T = index_t(s.frames.size());
+    if (seen.empty()) {
+      out.push_back(track_from(s, kmeans_pp(s.frames[0], K, rng), 0, K, max_iters));
+    } else {
+      const index_t F = index_t(seen.size()), new_step = (T + 31) / 32, old_step = (F + 511) / 512;
+      double best = std::numeric_limits<double>::infinity();
+      index_t t0 = 0, f0 = 0;
+      for (index_t t = 0; t < T; t += new_step) {
+        const Points& P = s.frames[std::size_t(t)];
+        double m[3];
+        mean_of(P, m);
+        const index_t pstep = std::max<index_t>(1, P.rows() / 500);
+        for (index_t f = 0; f < F; f += old_step) {
+          const double e = energy(P, m, pstep, seen[std::size_t(f)].data(), K);
+          if (e < best) best = e, t0 = t, f0 = f;  // the first among equals
+        }
+      }
+      double m[3];
+      mean_of(s.frames[std::size_t(t0)], m);
+      std::vector<double> c = seen[std::size_t(f0)];
+      for (int k = 0; k < K; ++k)
+        for (int d = 0; d < 3; ++d) c[std::size_t(k) * 3 + d] += m[d];
+      out.push_back(track_from(s, std::move(c), t0, K, max_iters));
+    }
+    const Tensor<float>& o = out.back();
+    for (index_t t = 0; t < T; ++t) {
+      double m[3];
+      mean_of(s.frames[std::size_t(t)], m);
+      std::vector<double> cand(std::size_t(K) * 3);
+      for (int k = 0; k < K; ++k)
+        for (int d = 0; d < 3; ++d) cand[std::size_t(k) * 3 + d] = double(o[(t * K + k) * 3 + d]) - m[d];
+      seen.push_back(std::move(cand));
+    }
   }
   return out;
 }
