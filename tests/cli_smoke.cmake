@@ -98,6 +98,13 @@ expect_in("${last_output}" "K = 5")
 # Several clips: each later one's centres start from the seen pose nearest its first frame (numbered alike).
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --data ${WORK}/data/points.npy --kmeans-targets --steps 1 --quiet --out ${WORK}/runkm2)
 expect_in("${last_output}" "2 sequence(s)")
+# The same centres as keypoints (the floor without learning), scored by eval; two clips go to clip_0, clip_1.
+run(TRUE ${CLI} kmeans --data ${WORK}/data --k 12 --seed 1 --out ${WORK}/km)
+run(TRUE ${CLI} eval --pred ${WORK}/km --gt ${WORK}/data)
+expect_in("${last_output}" "SC-score")
+run(TRUE ${CLI} kmeans --data ${WORK}/data --data ${WORK}/data/points.npy --k 4 --out ${WORK}/km2)
+expect_in("${last_output}" "clip_1/keypoints.npy")
+run(FALSE ${CLI} kmeans --data ${WORK}/data --k 0 --out ${WORK}/km0)
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --grid 48 --steps 1 --out ${WORK}/badgrid)
 expect_in("${last_output}" "grid 48 must be a multiple of 32")
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --encoder sparse --grid 64 --steps 1 --quiet --out ${WORK}/run64)

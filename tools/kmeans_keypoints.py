@@ -17,6 +17,8 @@ training folder in which the centres stand in for ground-truth joints: `marionet
 --supervise-gt --keypoints K ...` then trains the detector to put keypoint k on centre k (L_vol replaced by the
 MSE to the centres, the GT-supervised variant's loss, but with no ground truth used; docs/QUALITY.md).
 `train-skeleton --kmeans-targets` does the same in one step with geometry/kmeans.hpp's C++ k-means.
+`marionette kmeans --data DATA --k K --out OUT` writes the C++ centres as this script does (another k-means
+solution: its own seeded generator), and takes several clips of one body, numbered alike.
 """
 import shutil
 import argparse

@@ -301,6 +301,35 @@ void run_skeleton(const SkeletonArgs& a) {
               (long long)kp.dim(0), a.out.c_str());
 }
 
+// ---- kmeans -------------------------------------------------------------------------------------------
+// The floor without learning (docs/QUALITY.md, session 19) and the targets of train-skeleton --kmeans-targets:
+// tracked k-means of each frame's points, written as keypoints.npy (T, K, 4; intensity 1) for `eval --pred`.
+struct KmeansArgs {
+  std::vector<std::string> data;
+  std::string out;
+  int k = 0;
+  std::uint64_t seed = 0;
+};
+
+void run_kmeans(const KmeansArgs& a) {
+  std::vector<Sequence> seqs;
+  for (const auto& p : a.data) seqs.push_back(load_data(p));
+  const std::vector<Tensor<float>> cs = tracked_kmeans(seqs, a.k, a.seed);
+  for (std::size_t i = 0; i < cs.size(); ++i) {
+    const std::string dir = seqs.size() == 1 ? a.out : a.out + "/clip_" + std::to_string(i);
+    fs::create_directories(dir);
+    const index_t T = cs[i].dim(0), K = cs[i].dim(1);
+    Tensor<float> kp({T, K, 4});
+    for (index_t j = 0; j < T * K; ++j) {
+      for (int d = 0; d < 3; ++d) kp[j * 4 + d] = cs[i][j * 3 + d];
+      kp[j * 4 + 3] = 1;
+    }
+    write_npy(dir + "/keypoints.npy", kp);
+    std::printf("kmeans: %s: %lld frames x %lld centres (seed %llu) -> %s/keypoints.npy\n", a.data[i].c_str(),
+                (long long)T, (long long)K, (unsigned long long)a.seed, dir.c_str());
+  }
+}
+
 // ---- eval ---------------------------------------------------------------------------------------------
 pipeline::EvalReport run_eval(const std::string& pred, const std::string& gt, const std::string& json_out) {
   auto r = pipeline::evaluate_dirs(pred, gt);
@@ -451,6 +480,15 @@ int main(int argc, char** argv) {
       ->capture_default_str()->check(CLI::NonNegativeNumber)->needs(track_flag);
   skel->add_flag("!--no-volumes", ka.volumes, "do not write voxels.npy / recon.npy");
 
+  KmeansArgs ma;
+  auto* km = app.add_subcommand("kmeans", "Tracked k-means of each frame's points as keypoints (not the paper's: a floor "
+                                          "without learning, and the targets of train-skeleton --kmeans-targets)");
+  km->add_option("--data", ma.data, "sequence(s) (as --data of train-skeleton); several clips of one body are numbered "
+                 "alike, each written to OUT/clip_<i>")->required();
+  km->add_option("--k", ma.k, "centres (the detector's K to compare with)")->required()->check(CLI::PositiveNumber);
+  km->add_option("--seed", ma.seed, "seed of the first frame's k-means++")->capture_default_str();
+  km->add_option("--out", ma.out, "output folder (keypoints.npy, for eval --pred)")->required();
+
   std::string ep, eg, ej;
   auto* ev = app.add_subcommand("eval", "SC-score, joint distance and Chamfer of a skeleton output vs ground truth");
   ev->add_option("--pred", ep, "output folder of `marionette skeleton`")->required();
@@ -483,6 +521,7 @@ int main(int argc, char** argv) {
       run_train(ta);
     }
     if (*skel) run_skeleton(ka);
+    if (*km) run_kmeans(ma);
     if (*ev) run_eval(ep, eg, ej);
     if (*demo) {
       const Body body = parse_body(dbody);
