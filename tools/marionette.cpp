@@ -450,7 +450,8 @@ int main(int argc, char** argv) {
   train->add_flag("--kmeans-targets", ta.opt.kmeans_targets,
                   "not the paper's: L_vol replaced by the MSE of keypoint k to centre k of a k-means of each frame's "
                   "points started from the last frame's centres (seeded by --seed; no ground truth used; docs/QUALITY.md, "
-                  "session 19); each later --data starts from the centres of the seen frame nearest its first; add --weight vol=10 --weight vol_reverse=1 to keep L_vol beside it "
+                  "session 19); several --data clips are numbered alike, each later one bridged at its frame most "
+                  "like one seen (session 21); add --weight vol=10 --weight vol_reverse=1 to keep L_vol beside it "
                   "(higher SC in 6 of 8 paired runs, session 20)");
   train->add_flag("--quiet", ta.opt.quiet, "no progress lines");
   train->add_option("--out", ta.out, "run folder (resumed if it holds a checkpoint)")->required();
