@@ -127,6 +127,23 @@ TEST_CASE("Stage1Options: supervise_gt moves w_vol to the joint MSE and turns L_
   CHECK(e.weights.vol_reverse == 0.5);
   CHECK(e.weights.joint == 3.0);
   CHECK(e.weights.vol == 1.0);
+  // The k-means targets (not the paper's) take the same MSE weight but keep L_vol and its reverse.
+  pipeline::Stage1Options k = tiny_supervised(c);
+  k.kmeans_targets = true;
+  k.resolve();
+  CHECK(k.weights.joint == 10);
+  CHECK(k.weights.vol == 10);
+  CHECK(k.weights.vol_reverse == 1);
+  CHECK(k.to_json().at("targets") == "kmeans");
+  CHECK(pipeline::stage1_identity(k) != pipeline::stage1_identity(s));
+  // Session 19's MSE alone is two overrides away.
+  k = tiny_supervised(c);
+  k.kmeans_targets = true;
+  k.weight_overrides = {{"vol", 0.0}, {"vol_reverse", 0.0}};
+  k.resolve();
+  CHECK(k.weights.joint == 10);
+  CHECK(k.weights.vol == 0);
+  CHECK(k.weights.vol_reverse == 0);
 }
 
 TEST_CASE("train_stage1 supervise_gt: K < J, missing or mismatched ground truth are refused before any output") {

@@ -181,6 +181,8 @@ struct TrainArgs {
   std::vector<std::string> weight_args;  // NAME=VALUE loss-weight overrides
   std::vector<std::string> data;
   std::string preset = "panda", config = "fast", out;
+  // --kmeans-targets / --no-kmeans-targets; neither: on for the fast configuration, off for paper (session 22)
+  bool kmeans_on = false, kmeans_off = false;
   pipeline::Stage1Options opt;
 };
 
@@ -215,8 +217,12 @@ pipeline::Stage1Result run_train(TrainArgs a) {
   a.opt.sigma_override = a.sigma_g;
   std::vector<Sequence> seqs;
   for (const auto& p : a.data) seqs.push_back(load_data(p));
-  MARIONETTE_CHECK(!(a.opt.kmeans_targets && a.opt.supervise_gt), "train-skeleton: --kmeans-targets and --supervise-gt "
-                                                               "are two kinds of targets; give one");
+  MARIONETTE_CHECK(!(a.kmeans_on && a.kmeans_off), "train-skeleton: --kmeans-targets and --no-kmeans-targets: give one");
+  MARIONETTE_CHECK(!(a.kmeans_on && a.opt.supervise_gt), "train-skeleton: --kmeans-targets and --supervise-gt "
+                                                        "are two kinds of targets; give one");
+  // The fast configuration trains on tracked k-means targets beside L_vol unless told not to (docs/QUALITY.md,
+  // session 22: higher SC than the paper's losses on every body); --config paper keeps the paper's losses.
+  a.opt.kmeans_targets = a.kmeans_on || (a.config == "fast" && !a.kmeans_off && !a.opt.supervise_gt);
   if (a.opt.supervise_gt) {  // paper Table 2's GT-supervised variant: the joints of each synth folder
     for (const auto& p : a.data) {
       MARIONETTE_CHECK(fs::is_directory(p) && fs::exists(p + "/gt_joints.npy"), "train-skeleton: --supervise-gt: ", p,
@@ -447,12 +453,15 @@ int main(int argc, char** argv) {
   train->add_flag("--supervise-gt", ta.opt.supervise_gt,
                   "GT-supervised variant (paper Table 2): L_vol replaced by the MSE of keypoint k to GT joint k, same "
                   "weight; every --data must be a synth folder with gt_joints.npy; K = J unless --keypoints");
-  train->add_flag("--kmeans-targets", ta.opt.kmeans_targets,
-                  "not the paper's: L_vol replaced by the MSE of keypoint k to centre k of a k-means of each frame's "
-                  "points started from the last frame's centres (seeded by --seed; no ground truth used; docs/QUALITY.md, "
-                  "session 19); several --data clips are numbered alike, each later one bridged at its frame most "
-                  "like one seen (session 21); add --weight vol=10 --weight vol_reverse=1 to keep L_vol beside it "
-                  "(higher SC in 6 of 8 paired runs, session 20)");
+  train->add_flag("--kmeans-targets", ta.kmeans_on,
+                  "not the paper's, the fast configuration's default: beside L_vol, the MSE of keypoint k to centre k "
+                  "of a k-means of each frame's points started from the last frame's centres (weight w_vol; seeded "
+                  "by --seed; no ground truth used; several --data clips are numbered alike, each later one bridged "
+                  "at its frame most like one seen); higher SC than the paper's losses on every body "
+                  "(docs/QUALITY.md, sessions 19-22); with --config paper, adds it to the paper's losses");
+  train->add_flag("--no-kmeans-targets", ta.kmeans_off,
+                  "the paper's losses only (the fast configuration's training before session 22; every table of "
+                  "docs/QUALITY.md before it)");
   train->add_flag("--quiet", ta.opt.quiet, "no progress lines");
   train->add_option("--out", ta.out, "run folder (resumed if it holds a checkpoint)")->required();
 

@@ -141,8 +141,12 @@ struct Stage1Options {
   bool supervise_gt = false;
   std::vector<GroundTruth> ground_truth;  // data, not an option: not in to_json
   // Not the paper's: the ground_truth above holds tracked k-means centres (train-skeleton --kmeans-targets,
-  // geometry/kmeans.hpp), not joints. Only recorded, so that such a run and a GT-supervised one do not resume
-  // each other.
+  // geometry/kmeans.hpp), not joints, and supervise_gt is set with it. The MSE to them gets w_vol as above,
+  // but L_vol and its reverse keep their weights too (session 20: higher SC than the MSE alone in 6 of 8
+  // paired runs, the joint distance lower in all 8; docs/QUALITY.md); weight_overrides vol=0 and
+  // vol_reverse=0 give session 19's MSE alone. The `marionette` tool turns it on for the fast configuration
+  // by default since session 22 (train-skeleton --no-kmeans-targets: the paper's losses); this struct's
+  // default stays the paper's losses, and the caller fills ground_truth (tracked_kmeans(data, K, seed)).
   bool kmeans_targets = false;
   // Not in the paper: > 0 adds model::window_consistency_loss with this weight. Each of the `batch` clips
   // then comes with a partner: the same sequence's window shifted by 1 to T-1 frames (either way, drawn
@@ -181,8 +185,10 @@ struct Stage1Options {
     if (second_decay < 0) second_decay = paper ? 0.7 : 0.97;
     if (supervise_gt) {  // paper Table 2, "supervised": w_vol moves from L_vol to the MSE to the GT joints
       weights.joint = weights.vol;
-      weights.vol = 0;
-      if (vol_reverse < 0) weights.vol_reverse = 0;
+      if (!kmeans_targets) {  // the k-means targets keep L_vol beside the MSE (kmeans_targets above)
+        weights.vol = 0;
+        if (vol_reverse < 0) weights.vol_reverse = 0;
+      }
     }
     for (const auto& [name, value] : weight_overrides) {
       double* w = name == "recon"     ? &weights.recon
