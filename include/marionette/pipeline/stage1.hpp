@@ -427,10 +427,15 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
       if (was != identity) {
         // Runs of sessions 11-15 trained with the direct kernels, whose identity has no "winograd" key.
         const bool direct_run = opt.winograd && was.find("\"winograd\"") == std::string::npos;
+        // Fast runs before session 22 trained on the paper's losses, whose identity has no "targets" key.
+        const bool paper_losses_run = opt.kmeans_targets && was.find("\"targets\"") == std::string::npos;
         return "it was trained with different options (" + was + "); use another --out" +
                (direct_run ? " (it was trained with the direct conv kernels, the default before session 16: "
                              "train-skeleton --no-winograd / Stage1Options::winograd = false continues it)"
-                           : "");
+                           : "") +
+               (paper_losses_run ? " (it was trained without k-means targets, the fast configuration's default "
+                                   "before session 22: train-skeleton --no-kmeans-targets continues it)"
+                                 : "");
       }
       return "";
     };
