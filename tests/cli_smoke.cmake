@@ -107,6 +107,9 @@ run(TRUE ${CLI} train-skeleton --data ${WORK}/data --no-kmeans-targets --steps 1
 expect_not_in("${last_output}" "k-means")
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --steps 2 --out ${WORK}/runnokm)  # the default now differs
 expect_in("${last_output}" "--no-kmeans-targets continues it")
+run(FALSE ${CLI} train-skeleton --data ${WORK}/data --steps 3 --out ${WORK}/runsup)  # GT-supervised: not that hint
+expect_in("${last_output}" "use another --out")
+expect_not_in("${last_output}" "--no-kmeans-targets continues it")
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --kmeans-targets --keypoints 5 --steps 1 --quiet --out ${WORK}/runkm5)
 expect_in("${last_output}" "K = 5")
 # Several clips: each later one's centres start from the seen pose nearest its first frame (numbered alike).

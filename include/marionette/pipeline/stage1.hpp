@@ -425,10 +425,14 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
       if (f.is_discarded() || !f.contains("identity")) return "not a stage-1 run checkpoint";
       const std::string was = f["identity"].get<std::string>();
       if (was != identity) {
+        const json w = json::parse(was, nullptr, false);
+        const bool keyed = w.is_object();
         // Runs of sessions 11-15 trained with the direct kernels, whose identity has no "winograd" key.
-        const bool direct_run = opt.winograd && was.find("\"winograd\"") == std::string::npos;
-        // Fast runs before session 22 trained on the paper's losses, whose identity has no "targets" key.
-        const bool paper_losses_run = opt.kmeans_targets && was.find("\"targets\"") == std::string::npos;
+        const bool direct_run = opt.winograd && keyed && !w.contains("winograd");
+        // Fast runs before session 22 trained on the paper's losses: no "targets" key and not GT-supervised
+        // (a GT-supervised run has no "targets" key either, and --no-kmeans-targets does not continue it).
+        const bool paper_losses_run =
+            opt.kmeans_targets && keyed && !w.contains("targets") && !w.value("supervise_gt", false);
         return "it was trained with different options (" + was + "); use another --out" +
                (direct_run ? " (it was trained with the direct conv kernels, the default before session 16: "
                              "train-skeleton --no-winograd / Stage1Options::winograd = false continues it)"
