@@ -76,6 +76,7 @@ if(IMPORT AND EXISTS ${BCN})
 endif()
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --preset panda --steps 2 --checkpoint-every 1 --out ${WORK}/run)
 expect_in("${last_output}" "tracked k-means targets")  # the fast configuration's default since session 22
+expect_in("${last_output}" "kept solution")  # the least deforming of 16 k-means solutions since session 23
 run(TRUE ${CLI} skeleton --model ${WORK}/run --input ${WORK}/data --out ${WORK}/skel)
 foreach(f skeleton.json keypoints.npy skeleton.bvh preview.png frames/frame_0000.ply recon.npy voxels.npy)
   if(NOT EXISTS ${WORK}/skel/${f})
@@ -110,6 +111,12 @@ expect_in("${last_output}" "--no-kmeans-targets continues it")
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --steps 3 --out ${WORK}/runsup)  # GT-supervised: not that hint
 expect_in("${last_output}" "use another --out")
 expect_not_in("${last_output}" "--no-kmeans-targets continues it")
+# One k-means solution (sessions 19-22): no choice printed, and the default (16) does not continue that run.
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --kmeans-restarts 1 --steps 1 --quiet --out ${WORK}/runkr1)
+expect_not_in("${last_output}" "kept solution")
+run(FALSE ${CLI} train-skeleton --data ${WORK}/data --steps 2 --quiet --out ${WORK}/runkr1)
+expect_in("${last_output}" "--kmeans-restarts 1 continues it")
+run(FALSE ${CLI} train-skeleton --data ${WORK}/data --kmeans-restarts 0 --steps 1 --out ${WORK}/badkr)
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --kmeans-targets --keypoints 5 --steps 1 --quiet --out ${WORK}/runkm5)
 expect_in("${last_output}" "K = 5")
 # Several clips: each later one's centres start from the seen pose nearest its first frame (numbered alike).
@@ -117,6 +124,7 @@ run(TRUE ${CLI} train-skeleton --data ${WORK}/data --data ${WORK}/data/points.np
 expect_in("${last_output}" "2 sequence(s)")
 # The same centres as keypoints (the floor without learning), scored by eval; two clips go to clip_0, clip_1.
 run(TRUE ${CLI} kmeans --data ${WORK}/data --k 12 --seed 1 --out ${WORK}/km)
+expect_in("${last_output}" "kept solution")
 run(TRUE ${CLI} eval --pred ${WORK}/km --gt ${WORK}/data)
 expect_in("${last_output}" "SC-score")
 run(TRUE ${CLI} kmeans --data ${WORK}/data --data ${WORK}/data/points.npy --k 4 --out ${WORK}/km2)

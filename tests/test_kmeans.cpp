@@ -170,3 +170,117 @@ TEST_CASE("tracked_kmeans: too few points, no frames or no centres are refused w
   expect_error([&] { tracked_kmeans(s, 0, 0); }, {"clusters", "K >= 1"});
   expect_error([&] { tracked_kmeans(Sequence{}, 3, 0); }, {"at least one frame"});
 }
+
+TEST_CASE("centre_deformation: 0 for centres that move rigidly, the mean coefficient of variation otherwise") {
+  // Three centres turned and moved as one body over 5 frames: every pairwise distance is constant.
+  Tensor<float> rigid({5, 3, 3});
+  const double base[3][3] = {{0, 0, 0}, {1, 0, 0}, {0, 2, 0}};
+  for (int t = 0; t < 5; ++t) {
+    const double a = 0.3 * t, c = std::cos(a), s = std::sin(a);
+    for (int k = 0; k < 3; ++k) {
+      rigid[(t * 3 + k) * 3 + 0] = float(c * base[k][0] - s * base[k][1] + 0.5 * t);
+      rigid[(t * 3 + k) * 3 + 1] = float(s * base[k][0] + c * base[k][1]);
+      rigid[(t * 3 + k) * 3 + 2] = float(base[k][2] - 0.2 * t);
+    }
+  }
+  CHECK(centre_deformation({rigid}) < 1e-6);
+  // Two centres 1 apart in one frame and 3 in the other: mean 2, standard deviation 1, so 0.5. Split over two
+  // clips, the frames are pooled: the same.
+  Tensor<float> two({2, 2, 3});
+  two.fill(0);
+  two[(0 * 2 + 1) * 3 + 0] = 1;
+  two[(1 * 2 + 1) * 3 + 1] = 3;
+  CHECK(centre_deformation({two}) == doctest::Approx(0.5).epsilon(1e-12));
+  Tensor<float> f0({1, 2, 3}), f1({1, 2, 3});
+  std::copy(two.begin(), two.begin() + 6, f0.begin());
+  std::copy(two.begin() + 6, two.end(), f1.begin());
+  CHECK(centre_deformation({f0, f1}) == doctest::Approx(0.5).epsilon(1e-12));
+  // Three centres, 1 and 2 on one point in both frames: pairs (0,1) and (0,2) as above (0.5 each), pair (1,2)
+  // of mean distance 0 counts 0: (0.5 + 0.5 + 0) / 3.
+  Tensor<float> three({2, 3, 3});
+  three.fill(0);
+  three[(0 * 3 + 1) * 3 + 0] = 1, three[(0 * 3 + 2) * 3 + 0] = 1;
+  three[(1 * 3 + 1) * 3 + 1] = 3, three[(1 * 3 + 2) * 3 + 1] = 3;
+  CHECK(centre_deformation({three}) == doctest::Approx(1.0 / 3).epsilon(1e-12));
+  expect_error([&] { centre_deformation({}); }, {"(T, K, 3)"});
+  expect_error([&] { centre_deformation({three, two}); }, {"every clip needs (T, 3, 3)"});
+}
+
+namespace {
+
+// Three rods of 200 points (length 1 along x, 0.1 thick) 2.5 apart; rods 0 and 1 stay, rod 2 spins about its
+// middle, 0.15 rad a frame. Four centres split one rod in two: a still rod split, every centre stays put (the
+// points are drawn anew each frame, so up to jitter); the spinning one split, its two halves swing about the
+// other centres.
+Sequence rods(int T, std::uint64_t seed) {
+  Rng rng(seed);
+  Sequence s;
+  s.source = "rods";
+  const double mid[3][3] = {{0, 0, 0}, {2.5, 0, 0}, {1.25, 2.5, 0}};
+  for (int t = 0; t < T; ++t) {
+    Points P(600, 3);
+    for (int r = 0; r < 3; ++r) {
+      const double a = r == 2 ? 0.15 * t : 0.0, c = std::cos(a), sn = std::sin(a);
+      for (int i = 0; i < 200; ++i) {
+        const double u = rng.uniform(-0.5, 0.5), v = rng.uniform(-0.05, 0.05), w = rng.uniform(-0.05, 0.05);
+        P(r * 200 + i, 0) = float(mid[r][0] + c * u - sn * v);
+        P(r * 200 + i, 1) = float(mid[r][1] + sn * u + c * v);
+        P(r * 200 + i, 2) = float(mid[r][2] + w);
+      }
+    }
+    s.frames.push_back(P);
+  }
+  return s;
+}
+
+// How many of frame 0's centres lie within 0.6 of the spinning rod's middle.
+int centres_on_spinning_rod(const Tensor<float>& c) {
+  int n = 0;
+  for (index_t k = 0; k < c.dim(1); ++k) n += std::hypot(c[k * 3 + 0] - 1.25, c[k * 3 + 1] - 2.5) < 0.6;
+  return n;
+}
+
+}  // namespace
+
+TEST_CASE("tracked_kmeans_best_of: the least deforming of the restarts, the same on any thread count") {
+  const std::vector<Sequence> seqs{rods(20, 3)};
+  // One restart is tracked_kmeans itself.
+  const Tensor<float> single = tracked_kmeans(seqs[0], 4, 5);
+  const std::vector<Tensor<float>> one = tracked_kmeans_best_of(seqs, 4, 5, 1);
+  REQUIRE(one.size() == 1);
+  CHECK(std::equal(single.begin(), single.end(), one[0].begin()));
+  CHECK(kmeans_restart_seed(5, 0) == 5);
+  CHECK(kmeans_restart_seed(5, 1) != kmeans_restart_seed(5, 2));
+  CHECK(kmeans_restart_seed(5, 1) != kmeans_restart_seed(6, 1));
+
+  const int threads = num_threads();
+  for (std::uint64_t seed : {0u, 1u, 2u}) {
+    INFO("seed " << seed);
+    KmeansChoice why;
+    set_num_threads(1);
+    const std::vector<Tensor<float>> best = tracked_kmeans_best_of(seqs, 4, seed, 12, &why);
+    set_num_threads(2);
+    KmeansChoice why2;
+    const std::vector<Tensor<float>> best2 = tracked_kmeans_best_of(seqs, 4, seed, 12, &why2);
+    set_num_threads(threads);
+    CHECK(std::equal(best[0].begin(), best[0].end(), best2[0].begin()));
+    CHECK(why.chosen == why2.chosen);
+    REQUIRE(why.seeds.size() == 12);
+    REQUIRE(why.deformation.size() == 12);
+    // Each restart's deformation is that of tracked_kmeans from its seed, the kept one the least of them,
+    // and what is returned is that restart's centres.
+    for (int r = 0; r < 12; ++r) {
+      const Tensor<float> c = tracked_kmeans(seqs[0], 4, why.seeds[std::size_t(r)]);
+      CHECK(why.deformation[std::size_t(r)] == centre_deformation({c}));
+      CHECK(why.deformation[std::size_t(why.chosen)] <= why.deformation[std::size_t(r)]);
+      if (r == why.chosen) CHECK(std::equal(c.begin(), c.end(), best[0].begin()));
+    }
+    // The draws differ: some split the spinning rod, which deforms more than a still rod split (about 0.033
+    // against 0.011), and the one kept splits a still rod.
+    const auto [lo, hi] = std::minmax_element(why.deformation.begin(), why.deformation.end());
+    CHECK(*hi > 2 * *lo);
+    CHECK(centres_on_spinning_rod(best[0]) == 1);
+  }
+  expect_error([&] { tracked_kmeans_best_of(seqs, 4, 0, 0); }, {"at least one restart"});
+  expect_error([&] { tracked_kmeans_best_of(seqs, 700, 0, 4); }, {"rods", "fewer than the 700"});
+}

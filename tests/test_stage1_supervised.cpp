@@ -136,6 +136,16 @@ TEST_CASE("Stage1Options: supervise_gt moves w_vol to the joint MSE and turns L_
   CHECK(k.weights.vol_reverse == 1);
   CHECK(k.to_json().at("targets") == "kmeans");
   CHECK(pipeline::stage1_identity(k) != pipeline::stage1_identity(s));
+  // How many k-means solutions the targets were chosen from is in the identity, but one (sessions 19-22)
+  // leaves it as it was, and without the k-means targets the count says nothing.
+  CHECK_FALSE(k.to_json().contains("kmeans_restarts"));
+  pipeline::Stage1Options k16 = k;
+  k16.kmeans_restarts = 16;
+  CHECK(k16.to_json().at("kmeans_restarts") == 16);
+  CHECK(pipeline::stage1_identity(k16) != pipeline::stage1_identity(k));
+  pipeline::Stage1Options s16 = s;
+  s16.kmeans_restarts = 16;
+  CHECK(pipeline::stage1_identity(s16) == pipeline::stage1_identity(s));
   // Session 19's MSE alone is two overrides away.
   k = tiny_supervised(c);
   k.kmeans_targets = true;

@@ -18,7 +18,8 @@ training folder in which the centres stand in for ground-truth joints: `marionet
 MSE to the centres, the GT-supervised variant's loss, but with no ground truth used; docs/QUALITY.md).
 `train-skeleton --kmeans-targets` does the same in one step with geometry/kmeans.hpp's C++ k-means.
 `marionette kmeans --data DATA --k K --out OUT` writes the C++ centres as this script does (another k-means
-solution: its own seeded generator), and takes several clips of one body, numbered alike.
+solution: its own seeded generator), and takes several clips of one body, numbered alike; since session 23 it
+and train-skeleton keep the least deforming of 16 solutions (`--restarts 1`: one, as this script computes).
 """
 import shutil
 import argparse

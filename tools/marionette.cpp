@@ -184,7 +184,16 @@ struct TrainArgs {
   // --kmeans-targets / --no-kmeans-targets; neither: on for the fast configuration, off for paper (session 22)
   bool kmeans_on = false, kmeans_off = false;
   pipeline::Stage1Options opt;
+  TrainArgs() { opt.kmeans_restarts = 16; }  // the least deforming of 16 k-means solutions (session 23)
 };
+
+// Which of the tracked k-means solutions was kept (tracked_kmeans_best_of), on stderr.
+void print_kmeans_choice(const char* who, const KmeansChoice& c) {
+  if (c.seeds.size() < 2) return;
+  const auto [lo, hi] = std::minmax_element(c.deformation.begin(), c.deformation.end());
+  std::fprintf(stderr, "%s: k-means: kept solution %d of %zu (seed %llu), the least deforming: %.4f (the others up to %.4f)\n",
+               who, c.chosen, c.seeds.size(), (unsigned long long)c.seeds[std::size_t(c.chosen)], *lo, *hi);
+}
 
 pipeline::Stage1Result run_train(TrainArgs a) {
   a.opt.detector = a.config == "paper" ? model::DetectorConfig::paper() : model::DetectorConfig::fast();
@@ -242,9 +251,12 @@ pipeline::Stage1Result run_train(TrainArgs a) {
                  a.opt.kmeans_targets ? ", on tracked k-means targets (not the paper's)"
                  : a.opt.supervise_gt ? ", GT-supervised (paper Table 2)" : "",
                  a.opt.steps, a.opt.batch, a.opt.clip_len, a.out.c_str());
-    if (a.opt.kmeans_targets)  // K centres, seeded by --seed, stand in for the joints; numbered alike in every sequence
-      for (Tensor<float>& c : tracked_kmeans(seqs, probe.detector.keypoints, a.opt.seed))
+    if (a.opt.kmeans_targets) {  // K centres, seeded by --seed, stand in for the joints; numbered alike in every sequence
+      KmeansChoice why;
+      for (Tensor<float>& c : tracked_kmeans_best_of(seqs, probe.detector.keypoints, a.opt.seed, a.opt.kmeans_restarts, &why))
         a.opt.ground_truth.push_back(GroundTruth{std::move(c), {}, {}});
+      print_kmeans_choice("train-skeleton", why);
+    }
   }
   auto r = pipeline::train_stage1(seqs, a.opt, a.out);
   std::fprintf(stderr, "train-skeleton: %lld steps%s in %.1f s, final loss %.4f, checkpoint %s\n", r.steps_done,
@@ -313,14 +325,16 @@ void run_skeleton(const SkeletonArgs& a) {
 struct KmeansArgs {
   std::vector<std::string> data;
   std::string out;
-  int k = 0;
+  int k = 0, restarts = 16;
   std::uint64_t seed = 0;
 };
 
 void run_kmeans(const KmeansArgs& a) {
   std::vector<Sequence> seqs;
   for (const auto& p : a.data) seqs.push_back(load_data(p));
-  const std::vector<Tensor<float>> cs = tracked_kmeans(seqs, a.k, a.seed);
+  KmeansChoice why;
+  const std::vector<Tensor<float>> cs = tracked_kmeans_best_of(seqs, a.k, a.seed, a.restarts, &why);
+  print_kmeans_choice("kmeans", why);
   for (std::size_t i = 0; i < cs.size(); ++i) {
     const std::string dir = seqs.size() == 1 ? a.out : a.out + "/clip_" + std::to_string(i);
     fs::create_directories(dir);
@@ -459,6 +473,11 @@ int main(int argc, char** argv) {
                   "by --seed; no ground truth used; several --data clips are numbered alike, each later one bridged "
                   "at its frame most like one seen); higher SC than the paper's losses on every body "
                   "(docs/QUALITY.md, sessions 19-22); with --config paper, adds it to the paper's losses");
+  train->add_option("--kmeans-restarts", ta.opt.kmeans_restarts,
+                    "not the paper's: draw this many tracked k-means solutions for the targets and keep the one whose "
+                    "centres deform least over the frames (the mean coefficient of variation of their pairwise "
+                    "distances; docs/QUALITY.md, session 23); 1: the single solution of sessions 19-22")
+      ->capture_default_str()->check(CLI::PositiveNumber);
   train->add_flag("--no-kmeans-targets", ta.kmeans_off,
                   "the paper's losses only (the fast configuration's training before session 22; every table of "
                   "docs/QUALITY.md before it)");
@@ -497,6 +516,9 @@ int main(int argc, char** argv) {
                  "alike, each written to OUT/clip_<i>")->required();
   km->add_option("--k", ma.k, "centres (the detector's K to compare with)")->required()->check(CLI::PositiveNumber);
   km->add_option("--seed", ma.seed, "seed of the first frame's k-means++")->capture_default_str();
+  km->add_option("--restarts", ma.restarts, "solutions drawn (restart 0 from --seed); the least deforming is written, as "
+                 "train-skeleton --kmeans-restarts keeps; 1: the single solution of sessions 19-22")
+      ->capture_default_str()->check(CLI::PositiveNumber);
   km->add_option("--out", ma.out, "output folder (keypoints.npy, for eval --pred)")->required();
 
   std::string ep, eg, ej;

@@ -4,6 +4,8 @@
 //
 //   Tensor<float> c = tracked_kmeans(seq, 24, /*seed=*/0);   // (T, 24, 3), in the sequence's coordinates
 //   std::vector<Tensor<float>> cs = tracked_kmeans(seqs, 24, 0);  // several clips of one body, numbered alike
+//   KmeansChoice why;
+//   cs = tracked_kmeans_best_of(seqs, 24, 0, /*restarts=*/16, &why);   // the least deforming of 16 solutions
 //
 // Frame 0 starts from k-means++ (Arthur and Vassilvitskii 2007: each next centre drawn with probability
 // proportional to the squared distance to the nearest one drawn so far), with the seeded Rng; every frame
@@ -17,12 +19,14 @@
 // would be arbitrary from frame to frame (SC 0.09-0.15 on the built-in bodies).
 #pragma once
 #include <algorithm>
+#include <cmath>
 #include <cstdint>
 #include <limits>
 #include <string>
 #include <vector>
 
 #include "../core/error.hpp"
+#include "../core/parallel.hpp"
 #include "../core/rng.hpp"
 #include "../core/tensor.hpp"
 #include "../io/sequence.hpp"
@@ -219,6 +223,86 @@ inline std::vector<Tensor<float>> tracked_kmeans(const std::vector<Sequence>& se
       seen.push_back(std::move(cand));
     }
   }
+  return out;
+}
+
+
+// How much a solution's centres change their configuration over the frames (not the paper's; session 23): the
+// mean, over every pair of centres, of the coefficient of variation of their distance (its standard deviation
+// over the frames of every clip, over its mean). A body is rigid parts that turn at joints, so centres that
+// each stay on one part keep their distances but for the turning between the parts; a centre that slides over
+// a joint, or hands its points to another part, changes them. Pairs whose mean distance is 0 (two centres on
+// one point throughout) count 0. cs: (T, K, 3) per clip, as tracked_kmeans returns; K >= 2 (K = 1 gives 0).
+inline double centre_deformation(const std::vector<Tensor<float>>& cs) {
+  MARIONETTE_CHECK(!cs.empty() && cs[0].rank() == 3 && cs[0].dim(2) == 3, "centre_deformation: needs (T, K, 3) centres");
+  const index_t K = cs[0].dim(1);
+  std::vector<double> s1(std::size_t(K * K)), s2(std::size_t(K * K));
+  double frames = 0;
+  for (const Tensor<float>& c : cs) {
+    MARIONETTE_CHECK(c.rank() == 3 && c.dim(1) == K && c.dim(2) == 3, "centre_deformation: every clip needs (T, ", K, ", 3) centres");
+    for (index_t t = 0; t < c.dim(0); ++t, ++frames)
+      for (index_t a = 0; a < K; ++a)
+        for (index_t b = a + 1; b < K; ++b) {
+          double d2 = 0;
+          for (int d = 0; d < 3; ++d) {
+            const double x = double(c[(t * K + a) * 3 + d]) - double(c[(t * K + b) * 3 + d]);
+            d2 += x * x;
+          }
+          const double dist = std::sqrt(d2);
+          s1[std::size_t(a * K + b)] += dist;
+          s2[std::size_t(a * K + b)] += d2;
+        }
+  }
+  double sum = 0;
+  index_t pairs = 0;
+  for (index_t a = 0; a < K; ++a)
+    for (index_t b = a + 1; b < K; ++b, ++pairs) {
+      const double m = s1[std::size_t(a * K + b)] / frames, v = s2[std::size_t(a * K + b)] / frames - m * m;
+      if (m > 0) sum += std::sqrt(std::max(v, 0.0)) / m;
+    }
+  return pairs ? sum / double(pairs) : 0.0;
+}
+
+// The seed of restart r of tracked_kmeans_best_of: r = 0 is `seed` itself (so one restart is tracked_kmeans),
+// the others are drawn in order from a generator of its own, so that they share no stream with Rng(seed).
+inline std::uint64_t kmeans_restart_seed(std::uint64_t seed, int r) {
+  if (r == 0) return seed;
+  Rng g(seed ^ 0x6b6d65616e73ull);  // "kmeans"
+  std::uint64_t s = 0;
+  for (int i = 0; i < r; ++i) s = g.next_u64();
+  return s;
+}
+
+struct KmeansChoice {
+  int chosen = 0;                    // the restart kept
+  std::vector<std::uint64_t> seeds;  // of every restart
+  std::vector<double> deformation;   // of every restart (centre_deformation)
+};
+
+// Not the paper's (session 23): `restarts` tracked k-means solutions of the same clips from different
+// k-means++ draws (kmeans_restart_seed(seed, r)), and the one whose centres deform least (centre_deformation,
+// the first among equals) is returned: the unsupervised choice, as scikit-learn's n_init keeps the least
+// energy, but by rigidity, because the solutions' energies barely differ while their numbering of the parts
+// does (docs/QUALITY.md, "Sixteen k-means solutions, the most rigid kept"). The restarts run in parallel_for;
+// the result depends on the seed and the restart count only.
+inline std::vector<Tensor<float>> tracked_kmeans_best_of(const std::vector<Sequence>& seqs, int K, std::uint64_t seed,
+                                                         int restarts, KmeansChoice* choice = nullptr, int max_iters = 100) {
+  MARIONETTE_CHECK(restarts >= 1, "tracked_kmeans_best_of: needs at least one restart (got ", restarts, ")");
+  for (const Sequence& s : seqs) kmeans_detail::check_frames(s, K, max_iters);  // before the parallel region
+  std::vector<std::vector<Tensor<float>>> sol(static_cast<std::size_t>(restarts));
+  KmeansChoice c;
+  c.deformation.assign(std::size_t(restarts), 0.0);
+  for (int r = 0; r < restarts; ++r) c.seeds.push_back(kmeans_restart_seed(seed, r));
+  parallel_for(0, restarts, 1, [&](index_t b, index_t e) {
+    for (index_t r = b; r < e; ++r) {
+      sol[std::size_t(r)] = tracked_kmeans(seqs, K, c.seeds[std::size_t(r)], max_iters);
+      c.deformation[std::size_t(r)] = centre_deformation(sol[std::size_t(r)]);
+    }
+  });
+  for (int r = 1; r < restarts; ++r)
+    if (c.deformation[std::size_t(r)] < c.deformation[std::size_t(c.chosen)]) c.chosen = r;
+  std::vector<Tensor<float>> out = std::move(sol[std::size_t(c.chosen)]);
+  if (choice) *choice = std::move(c);
   return out;
 }
 

@@ -148,6 +148,10 @@ struct Stage1Options {
   // by default since session 22 (train-skeleton --no-kmeans-targets: the paper's losses); this struct's
   // default stays the paper's losses, and the caller fills ground_truth (tracked_kmeans(data, K, seed)).
   bool kmeans_targets = false;
+  // How many tracked k-means solutions the caller drew for those targets, keeping the least deforming one
+  // (tracked_kmeans_best_of; train-skeleton --kmeans-restarts, 16 since session 23). Not used here: recorded
+  // in the identity (when kmeans_targets and > 1) so that a run is not resumed on other targets.
+  int kmeans_restarts = 1;
   // Not in the paper: > 0 adds model::window_consistency_loss with this weight. Each of the `batch` clips
   // then comes with a partner: the same sequence's window shifted by 1 to T-1 frames (either way, drawn
   // with the clip), normalized on its own, so a step runs 2 * batch clips; every other loss sees all of them.
@@ -246,6 +250,7 @@ struct Stage1Options {
             {"seed", seed}};
     if (consistency > 0) j["consistency"] = consistency;  // absent when off, so older runs keep their identity
     if (kmeans_targets) j["targets"] = "kmeans";          // likewise
+    if (kmeans_targets && kmeans_restarts > 1) j["kmeans_restarts"] = kmeans_restarts;  // likewise
     if (winograd) j["winograd"] = true;                   // likewise
     if (winograd && winograd_min_extent > 0) j["winograd_min_extent"] = winograd_min_extent;
     return j;
@@ -433,13 +438,19 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
         // (a GT-supervised run has no "targets" key either, and --no-kmeans-targets does not continue it).
         const bool paper_losses_run =
             opt.kmeans_targets && keyed && !w.contains("targets") && !w.value("supervise_gt", false);
+        // Runs of session 22 trained on a single k-means solution: "targets" but no "kmeans_restarts".
+        const bool one_kmeans_run = opt.kmeans_targets && opt.kmeans_restarts > 1 && keyed &&
+                                    w.value("targets", "") == "kmeans" && !w.contains("kmeans_restarts");
         return "it was trained with different options (" + was + "); use another --out" +
                (direct_run ? " (it was trained with the direct conv kernels, the default before session 16: "
                              "train-skeleton --no-winograd / Stage1Options::winograd = false continues it)"
                            : "") +
                (paper_losses_run ? " (it was trained without k-means targets, the fast configuration's default "
                                    "before session 22: train-skeleton --no-kmeans-targets continues it)"
-                                 : "");
+                                 : "") +
+               (one_kmeans_run ? " (its k-means targets are one solution, the default before session 23: "
+                                 "train-skeleton --kmeans-restarts 1 continues it)"
+                               : "");
       }
       return "";
     };
