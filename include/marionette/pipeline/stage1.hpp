@@ -229,6 +229,7 @@ struct Stage1Options {
                      consistency, " must be finite and >= 0");
     MARIONETTE_CHECK(winograd_min_extent >= 0, "Stage1Options: winograd_min_extent ", winograd_min_extent,
                      " must be >= 0");
+    MARIONETTE_CHECK(kmeans_restarts >= 1, "Stage1Options: kmeans_restarts ", kmeans_restarts, " must be >= 1");
   }
   json to_json() const {
     json j = {{"stage", 1},
