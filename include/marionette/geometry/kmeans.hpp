@@ -226,7 +226,6 @@ inline std::vector<Tensor<float>> tracked_kmeans(const std::vector<Sequence>& se
   return out;
 }
 
-
 // How much a solution's centres change their configuration over the frames (not the paper's; session 23): the
 // mean, over every pair of centres, of the coefficient of variation of their distance (its standard deviation
 // over the frames of every clip, over its mean). A body is rigid parts that turn at joints, so centres that
