@@ -284,3 +284,107 @@ TEST_CASE("tracked_kmeans_best_of: the least deforming of the restarts, the same
   expect_error([&] { tracked_kmeans_best_of(seqs, 4, 0, 0); }, {"at least one restart"});
   expect_error([&] { tracked_kmeans_best_of(seqs, 700, 0, 4); }, {"rods", "fewer than the 700"});
 }
+
+namespace {
+
+// An L of three clusters (n points each, cubes of side 0.2 at (0,0,0), (1,0,0), (0,1.5,0)) that turns about z
+// by `turn` rad and moves by `shift` per frame, the points drawn anew each frame: cluster c of frame t is
+// R(t * turn) base_c + t * shift.
+Sequence moving_l(int T, double turn, const double shift[3], std::uint64_t seed, int n = 60) {
+  Rng rng(seed);
+  Sequence s;
+  s.source = "L";
+  const double base[3][3] = {{0, 0, 0}, {1, 0, 0}, {0, 1.5, 0}};
+  for (int t = 0; t < T; ++t) {
+    const double a = turn * t, c = std::cos(a), sn = std::sin(a);
+    Points P(3 * n, 3);
+    for (int k = 0; k < 3; ++k)
+      for (int i = 0; i < n; ++i) {
+        const double x = base[k][0] + rng.uniform(-0.1, 0.1), y = base[k][1] + rng.uniform(-0.1, 0.1),
+                     z = base[k][2] + rng.uniform(-0.1, 0.1);
+        P(k * n + i, 0) = float(c * x - sn * y + t * shift[0]);
+        P(k * n + i, 1) = float(sn * x + c * y + t * shift[1]);
+        P(k * n + i, 2) = float(z + t * shift[2]);
+      }
+    s.frames.push_back(P);
+  }
+  return s;
+}
+
+}  // namespace
+
+TEST_CASE("frame_motion: ICP finds the rigid motion from one frame's points to the next's") {
+  const double shift[3] = {0.2, -0.1, 0.05};
+  const Sequence s = moving_l(4, 0.1, shift, 2, 400);
+  const std::vector<RigidMotion> m = kmeans_detail::frame_motion(s), conv = kmeans_detail::frame_motion(s, 1000);
+  REQUIRE(m.size() == 4);
+  CHECK((m[0].R - Eigen::Matrix3d::Identity()).norm() == 0);
+  CHECK(m[0].t.norm() == 0);
+  for (int t = 1; t < 4; ++t) {
+    INFO("frame " << t);
+    // Frame t - 1's turn is (t - 1) * 0.1, so x -> R(0.1) x + (t * shift - R(0.1) (t - 1) * shift).
+    const Eigen::Matrix3d R = Eigen::AngleAxisd(0.1, Eigen::Vector3d::UnitZ()).toRotationMatrix();
+    const Eigen::Vector3d d(shift[0], shift[1], shift[2]);
+    const Eigen::Vector3d tt = double(t) * d - R * (double(t - 1) * d);
+    // The points are drawn anew each frame, so the fit is as good as the sampling (0.2-wide cubes of 400
+    // points; the identity is 0.14 and 0.2 off): run until the matches repeat, within 0.02; the default ten
+    // rounds stop short of that, within 0.04.
+    CHECK((conv[std::size_t(t)].R - R).norm() < 0.02);
+    CHECK((conv[std::size_t(t)].t - tt).norm() < 0.02);
+    CHECK((m[std::size_t(t)].R - R).norm() < 0.04);
+    CHECK((m[std::size_t(t)].t - tt).norm() < 0.04);
+  }
+  // The same points moved exactly: run until its matches repeat, ICP lands on the motion itself.
+  Sequence exact;
+  exact.frames = {s.frames[0], s.frames[0]};
+  const Eigen::Matrix3d R = Eigen::AngleAxisd(0.08, Eigen::Vector3d(1, 2, 3).normalized()).toRotationMatrix();
+  const Eigen::Vector3d tt(0.1, 0.05, -0.07);
+  for (index_t i = 0; i < exact.frames[1].rows(); ++i) {
+    const Eigen::Vector3d y = R * Eigen::Vector3d(s.frames[0](i, 0), s.frames[0](i, 1), s.frames[0](i, 2)) + tt;
+    for (int d = 0; d < 3; ++d) exact.frames[1](i, d) = float(y[d]);
+  }
+  const RigidMotion e = kmeans_detail::frame_motion(exact, 1000)[1];
+  CHECK((e.R - R).norm() < 1e-5);
+  CHECK((e.t - tt).norm() < 1e-5);
+}
+
+TEST_CASE("tracked_kmeans, KmeansMotion::rigid: clusters that move by more than their spacing keep their centres") {
+  // The L moves 0.8 along x per frame (its clusters are 1 apart) and turns 0.15 rad: started where the
+  // clusters were, a centre is nearer the neighbouring cluster than its own, and the labels slide; moved with
+  // the body first, each centre stays on its cluster.
+  const double shift[3] = {0.8, 0.1, 0}, zero[3] = {0, 0, 0};
+  const Sequence s = moving_l(12, 0.15, shift, 4);
+  const std::vector<Sequence> seqs{s};
+  for (std::uint64_t seed : {0u, 1u, 2u}) {
+    INFO("seed " << seed);
+    const Tensor<float> rigid = tracked_kmeans(s, 3, seed);  // the default
+    const Tensor<float> still = tracked_kmeans(s, 3, seed, 100, KmeansMotion::none);
+    CHECK(std::equal(rigid.begin(), rigid.end(), tracked_kmeans(s, 3, seed, 100, KmeansMotion::rigid).begin()));
+    CHECK(std::equal(rigid.begin(), rigid.end(), tracked_kmeans(seqs, 3, seed)[0].begin()));
+    bool slid = false;
+    for (int k = 0; k < 3; ++k) {
+      const int own = label_of(rigid, 0, k, s.frames[0], 60, zero);
+      CHECK(own == label_of(still, 0, k, s.frames[0], 60, zero));  // frame 0 is the same k-means
+      for (int t = 1; t < 12; ++t) {
+        INFO("centre " << k << ", frame " << t);
+        CHECK(label_of(rigid, t, k, s.frames[std::size_t(t)], 60, zero) == own);
+        for (int d = 0; d < 3; ++d)
+          CHECK(std::abs(rigid[(t * 3 + k) * 3 + d] - cluster_mean(s.frames[std::size_t(t)], own, 60, d)) < 1e-5);
+        for (int d = 0; d < 3; ++d)  // off its cluster: empty, or on two
+          slid |= std::abs(still[(t * 3 + k) * 3 + d] - cluster_mean(s.frames[std::size_t(t)], own, 60, d)) > 0.1;
+      }
+    }
+    CHECK(slid);  // without the motion they do not keep them (what the test is about)
+    // tracked_kmeans_best_of tracks every restart the same way.
+    KmeansChoice why;
+    const std::vector<Tensor<float>> best = tracked_kmeans_best_of(seqs, 3, seed, 4, &why);
+    const Tensor<float> kept = tracked_kmeans(s, 3, why.seeds[std::size_t(why.chosen)]);
+    CHECK(std::equal(kept.begin(), kept.end(), best[0].begin()));
+    const std::vector<Tensor<float>> best_still = tracked_kmeans_best_of(seqs, 3, seed, 4, &why, 100, KmeansMotion::none);
+    const Tensor<float> kept_still = tracked_kmeans(s, 3, why.seeds[std::size_t(why.chosen)], 100, KmeansMotion::none);
+    CHECK(std::equal(kept_still.begin(), kept_still.end(), best_still[0].begin()));
+  }
+  CHECK(kmeans_motion_from_name("rigid") == KmeansMotion::rigid);
+  CHECK(std::string(kmeans_motion_name(KmeansMotion::none)) == "none");
+  expect_error([&] { kmeans_motion_from_name("affine"); }, {"'affine'", "rigid or none"});
+}

@@ -146,6 +146,15 @@ TEST_CASE("Stage1Options: supervise_gt moves w_vol to the joint MSE and turns L_
   pipeline::Stage1Options s16 = s;
   s16.kmeans_restarts = 16;
   CHECK(pipeline::stage1_identity(s16) == pipeline::stage1_identity(s));
+  // So is how they were tracked, when with the body's rigid motion (session 24); "none" leaves it as it was.
+  CHECK_FALSE(k16.to_json().contains("kmeans_motion"));
+  pipeline::Stage1Options kr = k16;
+  kr.kmeans_motion = "rigid";
+  CHECK(kr.to_json().at("kmeans_motion") == "rigid");
+  CHECK(pipeline::stage1_identity(kr) != pipeline::stage1_identity(k16));
+  pipeline::Stage1Options sr = s;
+  sr.kmeans_motion = "rigid";
+  CHECK(pipeline::stage1_identity(sr) == pipeline::stage1_identity(s));
   // Session 19's MSE alone is two overrides away.
   k = tiny_supervised(c);
   k.kmeans_targets = true;

@@ -19,7 +19,9 @@ MSE to the centres, the GT-supervised variant's loss, but with no ground truth u
 `train-skeleton --kmeans-targets` does the same in one step with geometry/kmeans.hpp's C++ k-means.
 `marionette kmeans --data DATA --k K --out OUT` writes the C++ centres as this script does (another k-means
 solution: its own seeded generator), and takes several clips of one body, numbered alike; since session 23 it
-and train-skeleton keep the least deforming of 16 solutions (`--restarts 1`: one, as this script computes).
+and train-skeleton keep the least deforming of 16 solutions (`--restarts 1`: one, as this script computes), and
+since session 24 they move each frame's starting centres with the body's rigid motion first (`--motion none`:
+where they were, as this script starts them).
 """
 import shutil
 import argparse

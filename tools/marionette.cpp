@@ -184,7 +184,10 @@ struct TrainArgs {
   // --kmeans-targets / --no-kmeans-targets; neither: on for the fast configuration, off for paper (session 22)
   bool kmeans_on = false, kmeans_off = false;
   pipeline::Stage1Options opt;
-  TrainArgs() { opt.kmeans_restarts = 16; }  // the least deforming of 16 k-means solutions (session 23)
+  TrainArgs() {
+    opt.kmeans_restarts = 16;      // the least deforming of 16 k-means solutions (session 23)
+    opt.kmeans_motion = "rigid";  // each tracked with the body's rigid motion (session 24)
+  }
 };
 
 // Which of the tracked k-means solutions was kept (tracked_kmeans_best_of), on stderr.
@@ -253,7 +256,8 @@ pipeline::Stage1Result run_train(TrainArgs a) {
                  a.opt.steps, a.opt.batch, a.opt.clip_len, a.out.c_str());
     if (a.opt.kmeans_targets) {  // K centres, seeded by --seed, stand in for the joints; numbered alike in every sequence
       KmeansChoice why;
-      for (Tensor<float>& c : tracked_kmeans_best_of(seqs, probe.detector.keypoints, a.opt.seed, a.opt.kmeans_restarts, &why))
+      for (Tensor<float>& c : tracked_kmeans_best_of(seqs, probe.detector.keypoints, a.opt.seed, a.opt.kmeans_restarts,
+                                                        &why, 100, kmeans_motion_from_name(a.opt.kmeans_motion)))
         a.opt.ground_truth.push_back(GroundTruth{std::move(c), {}, {}});
       print_kmeans_choice("train-skeleton", why);
     }
@@ -327,13 +331,15 @@ struct KmeansArgs {
   std::string out;
   int k = 0, restarts = 16;
   std::uint64_t seed = 0;
+  std::string motion = "rigid";
 };
 
 void run_kmeans(const KmeansArgs& a) {
   std::vector<Sequence> seqs;
   for (const auto& p : a.data) seqs.push_back(load_data(p));
   KmeansChoice why;
-  const std::vector<Tensor<float>> cs = tracked_kmeans_best_of(seqs, a.k, a.seed, a.restarts, &why);
+  const std::vector<Tensor<float>> cs = tracked_kmeans_best_of(seqs, a.k, a.seed, a.restarts, &why, 100,
+                                                                 kmeans_motion_from_name(a.motion));
   print_kmeans_choice("kmeans", why);
   for (std::size_t i = 0; i < cs.size(); ++i) {
     const std::string dir = seqs.size() == 1 ? a.out : a.out + "/clip_" + std::to_string(i);
@@ -478,6 +484,12 @@ int main(int argc, char** argv) {
                     "centres deform least over the frames (the mean coefficient of variation of their pairwise "
                     "distances; docs/QUALITY.md, session 23); 1: the single solution of sessions 19-22")
       ->capture_default_str()->check(CLI::PositiveNumber);
+  train->add_option("--kmeans-motion", ta.opt.kmeans_motion,
+                    "not the paper's: rigid: each frame's k-means starts from the last frame's centres moved by the "
+                    "rigid motion (ICP) taking the last frame's points onto this one's, so that centres keep their "
+                    "parts when the body walks, turns or waves (docs/QUALITY.md, session 24); none: from the last "
+                    "frame's centres where they are (sessions 19-23)")
+      ->capture_default_str()->check(CLI::IsMember({"rigid", "none"}));
   train->add_flag("--no-kmeans-targets", ta.kmeans_off,
                   "the paper's losses only (the fast configuration's training before session 22; every table of "
                   "docs/QUALITY.md before it)");
@@ -519,6 +531,9 @@ int main(int argc, char** argv) {
   km->add_option("--restarts", ma.restarts, "solutions drawn (restart 0 from --seed); the least deforming is written, as "
                  "train-skeleton --kmeans-restarts keeps; 1: the single solution of sessions 19-22")
       ->capture_default_str()->check(CLI::PositiveNumber);
+  km->add_option("--motion", ma.motion, "rigid: each frame starts from the last frame's centres moved with the body's "
+                 "rigid motion (ICP), as train-skeleton --kmeans-motion; none: where they are (sessions 19-23)")
+      ->capture_default_str()->check(CLI::IsMember({"rigid", "none"}));
   km->add_option("--out", ma.out, "output folder (keypoints.npy, for eval --pred)")->required();
 
   std::string ep, eg, ej;

@@ -6,12 +6,21 @@
 //   std::vector<Tensor<float>> cs = tracked_kmeans(seqs, 24, 0);  // several clips of one body, numbered alike
 //   KmeansChoice why;
 //   cs = tracked_kmeans_best_of(seqs, 24, 0, /*restarts=*/16, &why);   // the least deforming of 16 solutions
+//   c = tracked_kmeans(seq, 24, 0, 100, KmeansMotion::none);  // centres not moved with the body (sessions 19-23)
 //
 // Frame 0 starts from k-means++ (Arthur and Vassilvitskii 2007: each next centre drawn with probability
 // proportional to the squared distance to the nearest one drawn so far), with the seeded Rng; every frame
 // then runs Lloyd iterations (assign each point to its nearest centre, move each centre to the mean of its
 // points) until no point changes centre or max_iters. A centre that loses all its points stays where it is.
 // Sums are in double precision and in point order, so the result depends on the seed only.
+//
+// KmeansMotion::rigid (the default since session 24; not the paper's): before a frame's Lloyd iterations the
+// last frame's centres are moved by the rigid motion that takes the last frame's points onto this frame's
+// (ICP, point to point, from the identity: frame_motion below). A body that walks, turns or waves moves by
+// about a part's width from one frame to the next (the hand's wave: 1.2 cm median against 2.0 cm between
+// neighbouring joints), and centres started where the parts were are then taken by the neighbouring part;
+// moved with the body first, each needs only its own part's motion relative to the whole. KmeansMotion::none
+// starts from the last frame's centres where they are (sessions 19-23).
 //
 // Not the paper's: train-skeleton --kmeans-targets uses the centres as the targets of the GT-supervised
 // variant's loss (no ground truth used), and tools/kmeans_keypoints.py is the same floor in numpy for
@@ -25,13 +34,31 @@
 #include <string>
 #include <vector>
 
+#include <Eigen/Dense>
+
 #include "../core/error.hpp"
 #include "../core/parallel.hpp"
 #include "../core/rng.hpp"
 #include "../core/tensor.hpp"
 #include "../io/sequence.hpp"
+#include "knn.hpp"
 
 namespace marionette {
+
+// How a frame's k-means starts from the last frame's centres (see the top of this file).
+enum class KmeansMotion { none, rigid };
+
+inline const char* kmeans_motion_name(KmeansMotion m) { return m == KmeansMotion::rigid ? "rigid" : "none"; }
+inline KmeansMotion kmeans_motion_from_name(const std::string& s) {
+  MARIONETTE_CHECK(s == "rigid" || s == "none", "k-means motion '", s, "': expected rigid or none");
+  return s == "rigid" ? KmeansMotion::rigid : KmeansMotion::none;
+}
+
+// A rigid motion x -> R x + t.
+struct RigidMotion {
+  Eigen::Matrix3d R = Eigen::Matrix3d::Identity();
+  Eigen::Vector3d t = Eigen::Vector3d::Zero();
+};
 
 namespace kmeans_detail {
 
@@ -109,6 +136,23 @@ inline void lloyd(const Points& P, std::vector<double>& c, int K, int max_iters)
   }
 }
 
+// argmin over rotations R and translations t of sum_i |R a_i + t - b_i|^2 (Kabsch 1976, det R = +1).
+inline RigidMotion fit_rigid(const std::vector<Eigen::Vector3d>& a, const std::vector<Eigen::Vector3d>& b) {
+  Eigen::Vector3d ma = Eigen::Vector3d::Zero(), mb = Eigen::Vector3d::Zero();
+  for (std::size_t i = 0; i < a.size(); ++i) ma += a[i], mb += b[i];
+  ma /= double(std::max<std::size_t>(a.size(), 1));
+  mb /= double(std::max<std::size_t>(b.size(), 1));
+  Eigen::Matrix3d H = Eigen::Matrix3d::Zero();
+  for (std::size_t i = 0; i < a.size(); ++i) H += (a[i] - ma) * (b[i] - mb).transpose();
+  Eigen::JacobiSVD<Eigen::Matrix3d> svd(H, Eigen::ComputeFullU | Eigen::ComputeFullV);
+  Eigen::Matrix3d D = Eigen::Matrix3d::Identity();
+  if ((svd.matrixV() * svd.matrixU().transpose()).determinant() < 0) D(2, 2) = -1;
+  RigidMotion m;
+  m.R = svd.matrixV() * D * svd.matrixU().transpose();
+  m.t = mb - m.R * ma;
+  return m;
+}
+
 inline void check_frames(const Sequence& seq, int K, int max_iters) {
   const std::string who = seq.source.empty() ? std::string("tracked_kmeans") : seq.source;
   MARIONETTE_CHECK(!seq.frames.empty(), who, ": k-means needs at least one frame");
@@ -119,11 +163,22 @@ inline void check_frames(const Sequence& seq, int K, int max_iters) {
 }
 
 // Tracks seq from the centres c of frame t0: Lloyd's iterations in frame t0, then each later frame from the
-// one before it, then each earlier frame (t0 - 1 down to 0) from the one after it.
-inline Tensor<float> track_from(const Sequence& seq, std::vector<double> c, index_t t0, int K, int max_iters) {
+// one before it, then each earlier frame (t0 - 1 down to 0) from the one after it. motion: empty, or
+// frame_motion(seq) (motion[t] takes frame t - 1 onto frame t; its inverse is used going back).
+inline Tensor<float> track_from(const Sequence& seq, std::vector<double> c, index_t t0, int K, int max_iters,
+                                const std::vector<RigidMotion>& motion = {}) {
   const index_t T = index_t(seq.frames.size());
   Tensor<float> out({T, index_t(K), 3});
+  auto move = [&](const RigidMotion& m, bool inverse) {
+    for (int k = 0; k < K; ++k) {
+      const Eigen::Vector3d x(c[std::size_t(k) * 3], c[std::size_t(k) * 3 + 1], c[std::size_t(k) * 3 + 2]);
+      const Eigen::Vector3d y = inverse ? Eigen::Vector3d(m.R.transpose() * (x - m.t)) : Eigen::Vector3d(m.R * x + m.t);
+      for (int d = 0; d < 3; ++d) c[std::size_t(k) * 3 + d] = y[d];
+    }
+  };
   auto step = [&](index_t t) {
+    if (!motion.empty() && t > t0) move(motion[std::size_t(t)], false);
+    if (!motion.empty() && t < t0) move(motion[std::size_t(t + 1)], true);
     lloyd(seq.frames[std::size_t(t)], c, K, max_iters);
     for (int k = 0; k < K; ++k)
       for (int d = 0; d < 3; ++d) out[(t * K + k) * 3 + d] = float(c[std::size_t(k) * 3 + d]);
@@ -140,6 +195,51 @@ inline void mean_of(const Points& P, double m[3]) {
   for (index_t i = 0; i < P.rows(); ++i)
     for (int d = 0; d < 3; ++d) m[d] += double(P(i, d));
   for (int d = 0; d < 3; ++d) m[d] /= double(std::max<index_t>(P.rows(), 1));
+}
+
+// motion[t], t >= 1: the rigid motion taking frame t - 1's points onto frame t's, by ICP (Besl and McKay
+// 1992, point to point): from the identity, rounds of matching each of at most 1024 evenly spaced points of
+// frame t - 1, moved by the current estimate, to its nearest point of frame t (a KD-tree) and refitting
+// (fit_rigid), `rounds` of them or until the matches repeat (then so would the fit). motion[0] is the
+// identity. It does not depend on the centres, so tracked_kmeans_best_of computes it once for all restarts.
+// Ten rounds, not convergence: a body is not rigid, and ICP run until the matches repeat also fits the limbs'
+// own motion into the whole body's; the centres then tracked worse on the hand's grasp and count and the
+// humanoid's jump (SC of the kept solutions 0.749 / 0.697 / 0.898 at 10 rounds, 0.695 / 0.679 / 0.811 run to
+// convergence; its walk and dance a little better converged, 0.898 / 0.923 against 0.887 / 0.900;
+// docs/QUALITY.md, session 24).
+inline std::vector<RigidMotion> frame_motion(const Sequence& seq, int rounds = 10) {
+  const std::size_t T = seq.frames.size();
+  std::vector<RigidMotion> motion(T);
+  parallel_for(1, index_t(T), 1, [&](index_t b, index_t e) {
+    for (index_t t = b; t < e; ++t) {
+      const Points& from = seq.frames[std::size_t(t - 1)];
+      const Points& to = seq.frames[std::size_t(t)];
+      Tensor<float> dst({index_t(to.rows()), 3});
+      std::copy(to.data(), to.data() + to.size(), dst.data());
+      const KdTree3<float> tree(dst);
+      const index_t step = std::max<index_t>(1, (index_t(from.rows()) + 1023) / 1024);
+      std::vector<Eigen::Vector3d> a, b2;
+      for (index_t i = 0; i < index_t(from.rows()); i += step) a.emplace_back(from(i, 0), from(i, 1), from(i, 2));
+      b2.resize(a.size());
+      std::vector<index_t> match(a.size(), -1);
+      RigidMotion m;
+      for (int it = 0; it < rounds; ++it) {
+        bool changed = false;
+        for (std::size_t i = 0; i < a.size(); ++i) {
+          const Eigen::Vector3d y = m.R * a[i] + m.t;
+          const float q[3] = {float(y[0]), float(y[1]), float(y[2])};
+          const index_t j = tree.nearest(q).index;
+          changed |= j != match[i];
+          match[i] = j;
+          b2[i] = Eigen::Vector3d(to(j, 0), to(j, 1), to(j, 2));
+        }
+        if (!changed) break;
+        m = fit_rigid(a, b2);
+      }
+      motion[std::size_t(t)] = m;
+    }
+  });
+  return motion;
 }
 
 // The k-means energy of every step-th point of P, moved by -m, against the centres c: the mean squared
@@ -165,10 +265,13 @@ inline double energy(const Points& P, const double m[3], index_t step, const dou
 }  // namespace kmeans_detail
 
 // (T, K, 3) centres per frame, in the sequence's coordinates. Every frame needs at least K points.
-inline Tensor<float> tracked_kmeans(const Sequence& seq, int K, std::uint64_t seed, int max_iters = 100) {
+inline Tensor<float> tracked_kmeans(const Sequence& seq, int K, std::uint64_t seed, int max_iters = 100,
+                                    KmeansMotion motion = KmeansMotion::rigid) {
   kmeans_detail::check_frames(seq, K, max_iters);
   Rng rng(seed);
-  return kmeans_detail::track_from(seq, kmeans_detail::kmeans_pp(seq.frames[0], K, rng), 0, K, max_iters);
+  return kmeans_detail::track_from(seq, kmeans_detail::kmeans_pp(seq.frames[0], K, rng), 0, K, max_iters,
+                                   motion == KmeansMotion::rigid ? kmeans_detail::frame_motion(seq)
+                                                                 : std::vector<RigidMotion>{});
 }
 
 // Several sequences of one body, their centres numbered alike. The first is tracked as above. A later one is
@@ -181,17 +284,18 @@ inline Tensor<float> tracked_kmeans(const Sequence& seq, int K, std::uint64_t se
 // (the energy is not rotated); it gets the nearest pose's centres and Lloyd's iterations move them, so the
 // numbering is carried as far as the poses allow. The search looks at most at 32 frames of the new clip, 512
 // of the old ones and 500 points of a frame, evenly spaced, so its cost does not grow with the data.
-inline std::vector<Tensor<float>> tracked_kmeans(const std::vector<Sequence>& seqs, int K, std::uint64_t seed,
-                                                 int max_iters = 100) {
-  using namespace kmeans_detail;
-  for (const Sequence& s : seqs) check_frames(s, K, max_iters);
+// (kmeans_detail::track_clips takes each clip's frame_motion, or empty ones, computed by the caller.)
+namespace kmeans_detail {
+inline std::vector<Tensor<float>> track_clips(const std::vector<Sequence>& seqs, int K, std::uint64_t seed, int max_iters,
+                                              const std::vector<std::vector<RigidMotion>>& motions) {
   Rng rng(seed);
   std::vector<Tensor<float>> out;
   std::vector<std::vector<double>> seen;  // every tracked frame's centres, moved by minus its points' mean
-  for (const Sequence& s : seqs) {
+  for (std::size_t i = 0; i < seqs.size(); ++i) {
+    const Sequence& s = seqs[i];
     const index_t T = index_t(s.frames.size());
     if (seen.empty()) {
-      out.push_back(track_from(s, kmeans_pp(s.frames[0], K, rng), 0, K, max_iters));
+      out.push_back(track_from(s, kmeans_pp(s.frames[0], K, rng), 0, K, max_iters, motions[i]));
     } else {
       const index_t F = index_t(seen.size()), new_step = (T + 31) / 32, old_step = (F + 511) / 512;
       double best = std::numeric_limits<double>::infinity();
@@ -211,7 +315,7 @@ inline std::vector<Tensor<float>> tracked_kmeans(const std::vector<Sequence>& se
       std::vector<double> c = seen[std::size_t(f0)];
       for (int k = 0; k < K; ++k)
         for (int d = 0; d < 3; ++d) c[std::size_t(k) * 3 + d] += m[d];
-      out.push_back(track_from(s, std::move(c), t0, K, max_iters));
+      out.push_back(track_from(s, std::move(c), t0, K, max_iters, motions[i]));
     }
     const Tensor<float>& o = out.back();
     for (index_t t = 0; t < T; ++t) {
@@ -224,6 +328,20 @@ inline std::vector<Tensor<float>> tracked_kmeans(const std::vector<Sequence>& se
     }
   }
   return out;
+}
+
+inline std::vector<std::vector<RigidMotion>> clip_motions(const std::vector<Sequence>& seqs, KmeansMotion motion) {
+  std::vector<std::vector<RigidMotion>> m(seqs.size());
+  if (motion == KmeansMotion::rigid)
+    for (std::size_t i = 0; i < seqs.size(); ++i) m[i] = frame_motion(seqs[i]);
+  return m;
+}
+}  // namespace kmeans_detail
+
+inline std::vector<Tensor<float>> tracked_kmeans(const std::vector<Sequence>& seqs, int K, std::uint64_t seed,
+                                                 int max_iters = 100, KmeansMotion motion = KmeansMotion::rigid) {
+  for (const Sequence& s : seqs) kmeans_detail::check_frames(s, K, max_iters);
+  return kmeans_detail::track_clips(seqs, K, seed, max_iters, kmeans_detail::clip_motions(seqs, motion));
 }
 
 // How much a solution's centres change their configuration over the frames (not the paper's; session 23): the
@@ -285,16 +403,18 @@ struct KmeansChoice {
 // does (docs/QUALITY.md, "Sixteen k-means solutions, the most rigid kept"). The restarts run in parallel_for;
 // the result depends on the seed and the restart count only.
 inline std::vector<Tensor<float>> tracked_kmeans_best_of(const std::vector<Sequence>& seqs, int K, std::uint64_t seed,
-                                                         int restarts, KmeansChoice* choice = nullptr, int max_iters = 100) {
+                                                         int restarts, KmeansChoice* choice = nullptr, int max_iters = 100,
+                                                         KmeansMotion motion = KmeansMotion::rigid) {
   MARIONETTE_CHECK(restarts >= 1, "tracked_kmeans_best_of: needs at least one restart (got ", restarts, ")");
   for (const Sequence& s : seqs) kmeans_detail::check_frames(s, K, max_iters);  // before the parallel region
+  const std::vector<std::vector<RigidMotion>> motions = kmeans_detail::clip_motions(seqs, motion);  // shared
   std::vector<std::vector<Tensor<float>>> sol(static_cast<std::size_t>(restarts));
   KmeansChoice c;
   c.deformation.assign(std::size_t(restarts), 0.0);
   for (int r = 0; r < restarts; ++r) c.seeds.push_back(kmeans_restart_seed(seed, r));
   parallel_for(0, restarts, 1, [&](index_t b, index_t e) {
     for (index_t r = b; r < e; ++r) {
-      sol[std::size_t(r)] = tracked_kmeans(seqs, K, c.seeds[std::size_t(r)], max_iters);
+      sol[std::size_t(r)] = kmeans_detail::track_clips(seqs, K, c.seeds[std::size_t(r)], max_iters, motions);
       c.deformation[std::size_t(r)] = centre_deformation(sol[std::size_t(r)]);
     }
   });

@@ -62,7 +62,7 @@ class OrderedKnnResult {
   using DistanceType = T;
   explicit OrderedKnnResult(std::size_t capacity) : cap_(capacity) { items_.reserve(capacity); }
   std::size_t size() const { return items_.size(); }
-  bool full() const { return items_.size() == cap_; }
+  bool full() const { return !items_.empty() && items_.size() >= cap_; }  // never with capacity 0: nothing to compare
   bool addPoint(T dist, std::uint32_t index) {
     Neighbor<T> nb{index_t(index), dist};
     auto less = [](const Neighbor<T>& a, const Neighbor<T>& b) {

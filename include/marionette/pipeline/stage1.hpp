@@ -152,6 +152,10 @@ struct Stage1Options {
   // (tracked_kmeans_best_of; train-skeleton --kmeans-restarts, 16 since session 23). Not used here: recorded
   // in the identity (when kmeans_targets and > 1) so that a run is not resumed on other targets.
   int kmeans_restarts = 1;
+  // How those solutions were tracked from frame to frame: "none" (sessions 19-23) or "rigid" (KmeansMotion in
+  // geometry/kmeans.hpp: each frame's centres first moved with the body's rigid motion; train-skeleton's default
+  // since session 24). Not used here either: recorded in the identity when kmeans_targets and "rigid".
+  std::string kmeans_motion = "none";
   // Not in the paper: > 0 adds model::window_consistency_loss with this weight. Each of the `batch` clips
   // then comes with a partner: the same sequence's window shifted by 1 to T-1 frames (either way, drawn
   // with the clip), normalized on its own, so a step runs 2 * batch clips; every other loss sees all of them.
@@ -230,6 +234,8 @@ struct Stage1Options {
     MARIONETTE_CHECK(winograd_min_extent >= 0, "Stage1Options: winograd_min_extent ", winograd_min_extent,
                      " must be >= 0");
     MARIONETTE_CHECK(kmeans_restarts >= 1, "Stage1Options: kmeans_restarts ", kmeans_restarts, " must be >= 1");
+    MARIONETTE_CHECK(kmeans_motion == "none" || kmeans_motion == "rigid", "Stage1Options: kmeans_motion '", kmeans_motion,
+                     "' must be none or rigid");
   }
   json to_json() const {
     json j = {{"stage", 1},
@@ -252,6 +258,7 @@ struct Stage1Options {
     if (consistency > 0) j["consistency"] = consistency;  // absent when off, so older runs keep their identity
     if (kmeans_targets) j["targets"] = "kmeans";          // likewise
     if (kmeans_targets && kmeans_restarts > 1) j["kmeans_restarts"] = kmeans_restarts;  // likewise
+    if (kmeans_targets && kmeans_motion != "none") j["kmeans_motion"] = kmeans_motion;  // likewise
     if (winograd) j["winograd"] = true;                   // likewise
     if (winograd && winograd_min_extent > 0) j["winograd_min_extent"] = winograd_min_extent;
     return j;
@@ -442,6 +449,9 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
         // Runs of session 22 trained on a single k-means solution: "targets" but no "kmeans_restarts".
         const bool one_kmeans_run = opt.kmeans_targets && opt.kmeans_restarts > 1 && keyed &&
                                     w.value("targets", "") == "kmeans" && !w.contains("kmeans_restarts");
+        // Runs of sessions 19-23 tracked their k-means targets without the body's motion: no "kmeans_motion".
+        const bool still_kmeans_run = opt.kmeans_targets && opt.kmeans_motion != "none" && keyed &&
+                                      w.value("targets", "") == "kmeans" && !w.contains("kmeans_motion");
         return "it was trained with different options (" + was + "); use another --out" +
                (direct_run ? " (it was trained with the direct conv kernels, the default before session 16: "
                              "train-skeleton --no-winograd / Stage1Options::winograd = false continues it)"
@@ -451,7 +461,10 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
                                  : "") +
                (one_kmeans_run ? " (its k-means targets are one solution, the default before session 23: "
                                  "train-skeleton --kmeans-restarts 1 continues it)"
-                               : "");
+                               : "") +
+               (still_kmeans_run ? " (its k-means targets were tracked without the body's motion, the default "
+                                   "before session 24: train-skeleton --kmeans-motion none continues it)"
+                                 : "");
       }
       return "";
     };
