@@ -388,3 +388,37 @@ TEST_CASE("tracked_kmeans, KmeansMotion::rigid: clusters that move by more than 
   CHECK(std::string(kmeans_motion_name(KmeansMotion::none)) == "none");
   expect_error([&] { kmeans_motion_from_name("affine"); }, {"'affine'", "rigid or none"});
 }
+
+TEST_CASE("track_from, KmeansMotion::rigid: tracked back from the last frame, the centres follow the clusters too") {
+  // The backward pass (frames before t0, each from the one after it by the inverse motion) on an L that moves
+  // 0.3 along x and turns 0.15 rad a frame (at 0.8, the test above, ICP from the identity lands in a wrong
+  // minimum on this clip's first pair of frames, and Lloyd's iterations recover from it going forward), started
+  // from the forward run's last frame: the same clusters, on their means, in every frame. Given each motion's
+  // inverse instead (so that going back moves the centres the wrong way), they are lost.
+  const double shift[3] = {0.3, 0.1, 0}, zero[3] = {0, 0, 0};
+  const Sequence s = moving_l(12, 0.15, shift, 4);
+  const std::vector<RigidMotion> m = kmeans_detail::frame_motion(s);
+  std::vector<RigidMotion> wrong = m;
+  for (RigidMotion& w : wrong) {
+    w.R = w.R.transpose().eval();
+    w.t = -(w.R * w.t);
+  }
+  const Tensor<float> fwd = tracked_kmeans(s, 3, 0);
+  std::vector<double> last(9);
+  for (int i = 0; i < 9; ++i) last[std::size_t(i)] = fwd[11 * 9 + i];
+  const Tensor<float> back = kmeans_detail::track_from(s, last, 11, 3, 100, m);
+  const Tensor<float> lost = kmeans_detail::track_from(s, last, 11, 3, 100, wrong);
+  bool slid = false;
+  for (int k = 0; k < 3; ++k) {
+    const int own = label_of(fwd, 0, k, s.frames[0], 60, zero);
+    for (int t = 0; t < 12; ++t) {
+      INFO("centre " << k << ", frame " << t);
+      CHECK(label_of(back, t, k, s.frames[std::size_t(t)], 60, zero) == own);
+      for (int d = 0; d < 3; ++d) {
+        CHECK(std::abs(back[(t * 3 + k) * 3 + d] - fwd[(t * 3 + k) * 3 + d]) < 1e-5);
+        slid |= std::abs(lost[(t * 3 + k) * 3 + d] - fwd[(t * 3 + k) * 3 + d]) > 0.1;
+      }
+    }
+  }
+  CHECK(slid);
+}

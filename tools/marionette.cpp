@@ -475,7 +475,8 @@ int main(int argc, char** argv) {
                   "weight; every --data must be a synth folder with gt_joints.npy; K = J unless --keypoints");
   train->add_flag("--kmeans-targets", ta.kmeans_on,
                   "not the paper's, the fast configuration's default: beside L_vol, the MSE of keypoint k to centre k "
-                  "of a k-means of each frame's points started from the last frame's centres (weight w_vol; seeded "
+                  "of a k-means of each frame's points started from the last frame's centres (moved with the body: "
+                  "--kmeans-motion; weight w_vol; seeded "
                   "by --seed; no ground truth used; several --data clips are numbered alike, each later one bridged "
                   "at its frame most like one seen); higher SC than the paper's losses on every body "
                   "(docs/QUALITY.md, sessions 19-22); with --config paper, adds it to the paper's losses");

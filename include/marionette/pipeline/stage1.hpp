@@ -146,7 +146,9 @@ struct Stage1Options {
   // paired runs, the joint distance lower in all 8; docs/QUALITY.md); weight_overrides vol=0 and
   // vol_reverse=0 give session 19's MSE alone. The `marionette` tool turns it on for the fast configuration
   // by default since session 22 (train-skeleton --no-kmeans-targets: the paper's losses); this struct's
-  // default stays the paper's losses, and the caller fills ground_truth (tracked_kmeans(data, K, seed)).
+  // default stays the paper's losses, and the caller fills ground_truth with centres drawn as the two fields
+  // below say: tracked_kmeans_best_of(data, K, seed, kmeans_restarts, nullptr, 100,
+  // kmeans_motion_from_name(kmeans_motion)), as the `marionette` tool does.
   bool kmeans_targets = false;
   // How many tracked k-means solutions the caller drew for those targets, keeping the least deforming one
   // (tracked_kmeans_best_of; train-skeleton --kmeans-restarts, 16 since session 23). Not used here: recorded
@@ -154,7 +156,9 @@ struct Stage1Options {
   int kmeans_restarts = 1;
   // How those solutions were tracked from frame to frame: "none" (sessions 19-23) or "rigid" (KmeansMotion in
   // geometry/kmeans.hpp: each frame's centres first moved with the body's rigid motion; train-skeleton's default
-  // since session 24). Not used here either: recorded in the identity when kmeans_targets and "rigid".
+  // since session 24). Not used here either: recorded in the identity when kmeans_targets and "rigid". Its
+  // default stays "none" so that a library caller's run of before keeps its identity; geometry/kmeans.hpp's
+  // own default is rigid, so a caller who draws the centres with it sets "rigid" here.
   std::string kmeans_motion = "none";
   // Not in the paper: > 0 adds model::window_consistency_loss with this weight. Each of the `batch` clips
   // then comes with a partner: the same sequence's window shifted by 1 to T-1 frames (either way, drawn
