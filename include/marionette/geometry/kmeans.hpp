@@ -42,6 +42,7 @@
 #include "../core/tensor.hpp"
 #include "../io/sequence.hpp"
 #include "knn.hpp"
+#include "skinning.hpp"
 
 namespace marionette {
 
@@ -136,19 +137,17 @@ inline void lloyd(const Points& P, std::vector<double>& c, int K, int max_iters)
   }
 }
 
-// argmin over rotations R and translations t of sum_i |R a_i + t - b_i|^2 (Kabsch 1976, det R = +1).
+// argmin over rotations R and translations t of sum_i |R a_i + t - b_i|^2: both sets moved to their means,
+// then skinning.hpp's kabsch_rotation (det R = +1), and t takes a's mean onto b's.
 inline RigidMotion fit_rigid(const std::vector<Eigen::Vector3d>& a, const std::vector<Eigen::Vector3d>& b) {
   Eigen::Vector3d ma = Eigen::Vector3d::Zero(), mb = Eigen::Vector3d::Zero();
   for (std::size_t i = 0; i < a.size(); ++i) ma += a[i], mb += b[i];
   ma /= double(std::max<std::size_t>(a.size(), 1));
   mb /= double(std::max<std::size_t>(b.size(), 1));
-  Eigen::Matrix3d H = Eigen::Matrix3d::Zero();
-  for (std::size_t i = 0; i < a.size(); ++i) H += (a[i] - ma) * (b[i] - mb).transpose();
-  Eigen::JacobiSVD<Eigen::Matrix3d> svd(H, Eigen::ComputeFullU | Eigen::ComputeFullV);
-  Eigen::Matrix3d D = Eigen::Matrix3d::Identity();
-  if ((svd.matrixV() * svd.matrixU().transpose()).determinant() < 0) D(2, 2) = -1;
+  std::vector<Eigen::Vector3d> ac(a.size()), bc(b.size());
+  for (std::size_t i = 0; i < a.size(); ++i) ac[i] = a[i] - ma, bc[i] = b[i] - mb;
   RigidMotion m;
-  m.R = svd.matrixV() * D * svd.matrixU().transpose();
+  m.R = kabsch_rotation(ac, bc);
   m.t = mb - m.R * ma;
   return m;
 }
