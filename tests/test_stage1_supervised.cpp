@@ -127,11 +127,13 @@ TEST_CASE("Stage1Options: supervise_gt moves w_vol to the joint MSE and turns L_
   CHECK(e.weights.vol_reverse == 0.5);
   CHECK(e.weights.joint == 3.0);
   CHECK(e.weights.vol == 1.0);
-  // The k-means targets (not the paper's) take the same MSE weight but keep L_vol and its reverse.
+  // The k-means targets (not the paper's) keep L_vol and its reverse, and their MSE weighs 40 in the fast
+  // configuration (session 25), w_vol with the paper's.
   pipeline::Stage1Options k = tiny_supervised(c);
   k.kmeans_targets = true;
   k.resolve();
-  CHECK(k.weights.joint == 10);
+  CHECK(k.weights.joint == pipeline::Stage1Options::kFastKmeansWeight);
+  CHECK(k.weights.joint == 40);
   CHECK(k.weights.vol == 10);
   CHECK(k.weights.vol_reverse == 1);
   CHECK(k.to_json().at("targets") == "kmeans");
@@ -155,10 +157,16 @@ TEST_CASE("Stage1Options: supervise_gt moves w_vol to the joint MSE and turns L_
   pipeline::Stage1Options sr = s;
   sr.kmeans_motion = "rigid";
   CHECK(pipeline::stage1_identity(sr) == pipeline::stage1_identity(s));
-  // Session 19's MSE alone is two overrides away.
+  pipeline::Stage1Options kp = tiny_supervised(c);
+  kp.kmeans_targets = true;
+  kp.detector = model::DetectorConfig::paper();
+  kp.resolve();
+  CHECK(kp.weights.joint == kp.weights.vol);
+  CHECK(kp.weights.joint == 10);  // panda's w_vol
+  // Session 19's MSE alone is two overrides away (at session 19's weight, a third).
   k = tiny_supervised(c);
   k.kmeans_targets = true;
-  k.weight_overrides = {{"vol", 0.0}, {"vol_reverse", 0.0}};
+  k.weight_overrides = {{"vol", 0.0}, {"vol_reverse", 0.0}, {"joint", 10.0}};
   k.resolve();
   CHECK(k.weights.joint == 10);
   CHECK(k.weights.vol == 0);

@@ -476,7 +476,8 @@ int main(int argc, char** argv) {
   train->add_flag("--kmeans-targets", ta.kmeans_on,
                   "not the paper's, the fast configuration's default: beside L_vol, the MSE of keypoint k to centre k "
                   "of a k-means of each frame's points started from the last frame's centres (moved with the body: "
-                  "--kmeans-motion; weight w_vol; seeded "
+                  "--kmeans-motion; weight 40 in the fast configuration (10 before session 25), w_vol with --config "
+                  "paper, --weight joint=W; seeded "
                   "by --seed; no ground truth used; several --data clips are numbered alike, each later one bridged "
                   "at its frame most like one seen); higher SC than the paper's losses on every body "
                   "(docs/QUALITY.md, sessions 19-22); with --config paper, adds it to the paper's losses");

@@ -141,7 +141,8 @@ struct Stage1Options {
   bool supervise_gt = false;
   std::vector<GroundTruth> ground_truth;  // data, not an option: not in to_json
   // Not the paper's: the ground_truth above holds tracked k-means centres (train-skeleton --kmeans-targets,
-  // geometry/kmeans.hpp), not joints, and supervise_gt is set with it. The MSE to them gets w_vol as above,
+  // geometry/kmeans.hpp), not joints, and supervise_gt is set with it. The MSE to them gets w_vol as above
+  // with --config paper and kFastKmeansWeight (40) in the fast configuration (session 25; w_vol = 10 before),
   // but L_vol and its reverse keep their weights too (session 20: higher SC than the MSE alone in 6 of 8
   // paired runs, the joint distance lower in all 8; docs/QUALITY.md); weight_overrides vol=0 and
   // vol_reverse=0 give session 19's MSE alone. The `marionette` tool turns it on for the fast configuration
@@ -178,6 +179,13 @@ struct Stage1Options {
   int winograd_min_extent = 32;
 
   static constexpr double kFastVolWeight = 10;  // L_vol's weight in the fast configuration, every preset
+  // The MSE to the k-means targets in the fast configuration (session 25; w_vol = 10 before). At 10 the
+  // reconstruction outweighs it (BCE 0.024 x 100 against MSE 0.01-0.04 x 10 at the end of a humanoid run) and
+  // the detector misses its own targets where the parts look alike: on the humanoid's walk a foot keypoint
+  // sat on the other foot for half of every stride, 0.24 from its target in the mean, and SC fell 0.06-0.09
+  // under the targets'. At 40 it keeps to them (0.04), SC rose on 8 of 9 paired runs, and the last steps' BCE
+  // stayed within its clip-to-clip spread (docs/QUALITY.md, session 25). The paper's configuration keeps w_vol.
+  static constexpr double kFastKmeansWeight = 40;
 
   // Applies the preset's K, sigma_g and weights to the detector config and the weights, and the configuration's
   // defaults to the LR steps and vol_reverse.
@@ -196,7 +204,7 @@ struct Stage1Options {
     if (first_decay < 0) first_decay = paper ? 0.3 : 0.9;
     if (second_decay < 0) second_decay = paper ? 0.7 : 0.97;
     if (supervise_gt) {  // paper Table 2, "supervised": w_vol moves from L_vol to the MSE to the GT joints
-      weights.joint = weights.vol;
+      weights.joint = kmeans_targets && !paper ? kFastKmeansWeight : weights.vol;
       if (!kmeans_targets) {  // the k-means targets keep L_vol beside the MSE (kmeans_targets above)
         weights.vol = 0;
         if (vol_reverse < 0) weights.vol_reverse = 0;
@@ -456,6 +464,12 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
         // Runs of sessions 19-23 tracked their k-means targets without the body's motion: no "kmeans_motion".
         const bool still_kmeans_run = opt.kmeans_targets && opt.kmeans_motion != "none" && keyed &&
                                       w.value("targets", "") == "kmeans" && !w.contains("kmeans_motion");
+        // Fast runs of sessions 22-24 weighed the MSE to their k-means targets by w_vol = 10.
+        const json ww = keyed ? w.value("weights", json::array()) : json::array();
+        const bool light_kmeans_run = opt.kmeans_targets && !opt.detector.is_paper() &&
+                                      opt.weights.joint == Stage1Options::kFastKmeansWeight &&
+                                      keyed && w.value("targets", "") == "kmeans" && ww.is_array() && ww.size() == 10 &&
+                                      ww[9].is_number() && ww[9].get<double>() == Stage1Options::kFastVolWeight;
         return "it was trained with different options (" + was + "); use another --out" +
                (direct_run ? " (it was trained with the direct conv kernels, the default before session 16: "
                              "train-skeleton --no-winograd / Stage1Options::winograd = false continues it)"
@@ -468,6 +482,9 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
                                : "") +
                (still_kmeans_run ? " (its k-means targets were tracked without the body's motion, the default "
                                    "before session 24: train-skeleton --kmeans-motion none continues it)"
+                                 : "") +
+               (light_kmeans_run ? " (the MSE to its k-means targets weighed 10, the default before session 25: "
+                                   "train-skeleton --weight joint=10 continues it)"
                                  : "");
       }
       return "";
