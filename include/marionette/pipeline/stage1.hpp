@@ -182,9 +182,10 @@ struct Stage1Options {
   // The MSE to the k-means targets in the fast configuration (session 25; w_vol = 10 before). At 10 the
   // reconstruction outweighs it (BCE 0.024 x 100 against MSE 0.01-0.04 x 10 at the end of a humanoid run) and
   // the detector misses its own targets where the parts look alike: on the humanoid's walk a foot keypoint
-  // sat on the other foot for half of every stride, 0.24 from its target in the mean, and SC fell 0.06-0.09
-  // under the targets'. At 40 it keeps to them (0.04), SC rose in 9 of 10 paired runs, and the last steps' BCE
-  // stayed within its clip-to-clip spread (docs/QUALITY.md, session 25). The paper's configuration keeps w_vol.
+  // sat on the other foot for half of every stride, 0.24 from its target in the mean, and SC fell 0.08-0.09
+  // under the targets' on two seeds of three. At 40 it keeps to them (0.04), SC rose in 9 of 10 paired runs,
+  // and the last steps' BCE stayed within its clip-to-clip spread (docs/QUALITY.md, session 25). The paper's
+  // configuration keeps w_vol.
   static constexpr double kFastKmeansWeight = 40;
 
   // Applies the preset's K, sigma_g and weights to the detector config and the weights, and the configuration's
