@@ -465,7 +465,8 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
         // Runs of sessions 19-23 tracked their k-means targets without the body's motion: no "kmeans_motion".
         const bool still_kmeans_run = opt.kmeans_targets && opt.kmeans_motion != "none" && keyed &&
                                       w.value("targets", "") == "kmeans" && !w.contains("kmeans_motion");
-        // Fast runs of sessions 22-24 weighed the MSE to their k-means targets by w_vol = 10.
+        // Fast runs of sessions 22-24 weighed the MSE to their k-means targets by w_vol = 10 (weights[9]: joint
+        // is the last of to_json's ten weights).
         const json ww = keyed ? w.value("weights", json::array()) : json::array();
         const bool light_kmeans_run = opt.kmeans_targets && !opt.detector.is_paper() &&
                                       opt.weights.joint == Stage1Options::kFastKmeansWeight &&
