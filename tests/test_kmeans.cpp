@@ -422,3 +422,94 @@ TEST_CASE("track_from, KmeansMotion::rigid: tracked back from the last frame, th
   }
   CHECK(slid);
 }
+
+namespace {
+
+// Centres (T, K, 3) of a body that turns about z by `turn` rad a frame (about the origin) and moves by (0.1, 0,
+// 0) a frame, plus noise of +-noise on every coordinate; the exact motion of each frame from the one before.
+Tensor<float> turning_centres(int T, int K, double turn, double noise, std::uint64_t seed,
+                              std::vector<RigidMotion>* motion, std::vector<Eigen::Vector3d>* exact = nullptr) {
+  Rng rng(seed);
+  std::vector<Eigen::Vector3d> base;
+  for (int k = 0; k < K; ++k) base.emplace_back(rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(-1, 1));
+  Tensor<float> c({T, index_t(K), 3});
+  motion->assign(std::size_t(T), RigidMotion{});
+  const Eigen::Vector3d shift(0.1, 0, 0);
+  if (exact) exact->clear();
+  for (int t = 0; t < T; ++t) {
+    const Eigen::Matrix3d R = Eigen::AngleAxisd(turn * t, Eigen::Vector3d::UnitZ()).toRotationMatrix();
+    if (t > 0) {  // x_t = R(turn) (x_{t-1} - (t-1) shift) + t shift
+      (*motion)[std::size_t(t)].R = Eigen::AngleAxisd(turn, Eigen::Vector3d::UnitZ()).toRotationMatrix();
+      (*motion)[std::size_t(t)].t = t * shift - (*motion)[std::size_t(t)].R * ((t - 1) * shift);
+    }
+    for (int k = 0; k < K; ++k) {
+      const Eigen::Vector3d x = R * base[std::size_t(k)] + t * shift;
+      if (exact) exact->push_back(x);
+      for (int d = 0; d < 3; ++d) c[(t * K + k) * 3 + d] = float(x[d] + rng.uniform(-noise, noise));
+    }
+  }
+  return c;
+}
+
+double rms_to(const Tensor<float>& c, const std::vector<Eigen::Vector3d>& exact, index_t t_lo, index_t t_hi) {
+  const index_t K = c.dim(1);
+  double s = 0;
+  for (index_t t = t_lo; t < t_hi; ++t)
+    for (index_t k = 0; k < K; ++k)
+      for (int d = 0; d < 3; ++d) {
+        const double e = double(c[(t * K + k) * 3 + d]) - exact[std::size_t(t * K + k)][d];
+        s += e * e;
+      }
+  return std::sqrt(s / double((t_hi - t_lo) * K * 3));
+}
+
+}  // namespace
+
+TEST_CASE("smooth_centres: carried with the body, a rigid motion passes unchanged and the noise is averaged out") {
+  std::vector<RigidMotion> motion;
+  std::vector<Eigen::Vector3d> exact;
+  // Noise-free, turning 0.3 rad a frame: carried by the exact motion every neighbour lands on the frame's own
+  // centres, at the clip's ends too; a plain average (no motion) cuts the turn's corners and lags the shift at
+  // the ends, by far more.
+  const Tensor<float> clean = turning_centres(12, 5, 0.3, 0.0, 1, &motion, &exact);
+  const Tensor<float> carried = smooth_centres(clean, motion, 1.5), plain = smooth_centres(clean, {}, 1.5);
+  CHECK(rms_to(carried, exact, 0, 12) < 1e-5);
+  CHECK(rms_to(plain, exact, 0, 12) > 0.05);
+  // sigma 0 and a single frame: unchanged.
+  const Tensor<float> same = smooth_centres(clean, motion, 0.0);
+  CHECK(std::equal(same.begin(), same.end(), clean.begin()));
+  Tensor<float> one({1, 5, 3});
+  std::copy(clean.begin(), clean.begin() + 15, one.begin());
+  const Tensor<float> one_s = smooth_centres(one, {}, 2.0);
+  CHECK(std::equal(one_s.begin(), one_s.end(), one.begin()));
+
+  // Uniform noise of +-0.05 (rms 0.0289) on the same turning body: sigma 1 takes 7 frames with weights
+  // exp(-d^2 / 2), which leave sqrt(sum w^2) / sum w = 0.531 of independent noise in the clip's middle.
+  const Tensor<float> noisy = turning_centres(40, 6, 0.2, 0.05, 2, &motion, &exact);
+  const double raw = rms_to(noisy, exact, 3, 37), smoothed = rms_to(smooth_centres(noisy, motion, 1.0), exact, 3, 37);
+  INFO("rms raw " << raw << ", smoothed " << smoothed);
+  CHECK(raw == doctest::Approx(0.0289).epsilon(0.05));
+  CHECK(smoothed == doctest::Approx(0.531 * raw).epsilon(0.1));
+  // Another sigma, another reduction: sigma 2 averages more frames.
+  CHECK(rms_to(smooth_centres(noisy, motion, 2.0), exact, 6, 34) < 0.8 * smoothed);
+
+  expect_error([&] { smooth_centres(noisy, motion, -1.0); }, {"sigma", "must be finite and >= 0"});
+  expect_error([&] { smooth_centres(noisy, std::vector<RigidMotion>(3), 1.0); }, {"3 motions for 40 frames"});
+  expect_error([&] { smooth_centres(Tensor<float>({4, 3}), {}, 1.0); }, {"(T, K, 3)"});
+}
+
+TEST_CASE("tracked_kmeans_best_of, smooth > 0: the kept solution, then smooth_centres with the clip's motion") {
+  const double shift[3] = {0.3, 0.1, 0};
+  const std::vector<Sequence> seqs{moving_l(10, 0.2, shift, 4)};
+  for (KmeansMotion m : {KmeansMotion::rigid, KmeansMotion::none}) {
+    KmeansChoice why, why_s;
+    const std::vector<Tensor<float>> raw = tracked_kmeans_best_of(seqs, 3, 7, 4, &why, 100, m);
+    const std::vector<Tensor<float>> sm = tracked_kmeans_best_of(seqs, 3, 7, 4, &why_s, 100, m, 1.0);
+    CHECK(why.chosen == why_s.chosen);  // chosen on the centres as tracked
+    const std::vector<RigidMotion> motion =
+        m == KmeansMotion::rigid ? kmeans_detail::frame_motion(seqs[0]) : std::vector<RigidMotion>{};
+    const Tensor<float> want = smooth_centres(raw[0], motion, 1.0);
+    CHECK(std::equal(want.begin(), want.end(), sm[0].begin()));
+    CHECK(!std::equal(raw[0].begin(), raw[0].end(), sm[0].begin()));
+  }
+}

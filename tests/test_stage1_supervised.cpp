@@ -157,6 +157,15 @@ TEST_CASE("Stage1Options: supervise_gt moves w_vol to the joint MSE and turns L_
   pipeline::Stage1Options sr = s;
   sr.kmeans_motion = "rigid";
   CHECK(pipeline::stage1_identity(sr) == pipeline::stage1_identity(s));
+  // And whether they were averaged over the frames (session 26); 0 (as tracked) leaves it as it was.
+  CHECK_FALSE(kr.to_json().contains("kmeans_smooth"));
+  pipeline::Stage1Options ks = kr;
+  ks.kmeans_smooth = 1;
+  CHECK(ks.to_json().at("kmeans_smooth") == 1.0);
+  CHECK(pipeline::stage1_identity(ks) != pipeline::stage1_identity(kr));
+  pipeline::Stage1Options ss = s;
+  ss.kmeans_smooth = 1;
+  CHECK(pipeline::stage1_identity(ss) == pipeline::stage1_identity(s));
   pipeline::Stage1Options kp = tiny_supervised(c);
   kp.kmeans_targets = true;
   kp.detector = model::DetectorConfig::paper();

@@ -187,6 +187,7 @@ struct TrainArgs {
   TrainArgs() {
     opt.kmeans_restarts = 16;      // the least deforming of 16 k-means solutions (session 23)
     opt.kmeans_motion = "rigid";  // each tracked with the body's rigid motion (session 24)
+    opt.kmeans_smooth = 1;        // then averaged over the frames, sigma 1 frame (session 26)
   }
 };
 
@@ -257,7 +258,8 @@ pipeline::Stage1Result run_train(TrainArgs a) {
     if (a.opt.kmeans_targets) {  // K centres, seeded by --seed, stand in for the joints; numbered alike in every sequence
       KmeansChoice why;
       for (Tensor<float>& c : tracked_kmeans_best_of(seqs, probe.detector.keypoints, a.opt.seed, a.opt.kmeans_restarts,
-                                                        &why, 100, kmeans_motion_from_name(a.opt.kmeans_motion)))
+                                                        &why, 100, kmeans_motion_from_name(a.opt.kmeans_motion),
+                                                        a.opt.kmeans_smooth))
         a.opt.ground_truth.push_back(GroundTruth{std::move(c), {}, {}});
       print_kmeans_choice("train-skeleton", why);
     }
@@ -332,6 +334,7 @@ struct KmeansArgs {
   int k = 0, restarts = 16;
   std::uint64_t seed = 0;
   std::string motion = "rigid";
+  double smooth = 1;
 };
 
 void run_kmeans(const KmeansArgs& a) {
@@ -339,7 +342,7 @@ void run_kmeans(const KmeansArgs& a) {
   for (const auto& p : a.data) seqs.push_back(load_data(p));
   KmeansChoice why;
   const std::vector<Tensor<float>> cs = tracked_kmeans_best_of(seqs, a.k, a.seed, a.restarts, &why, 100,
-                                                                 kmeans_motion_from_name(a.motion));
+                                                                 kmeans_motion_from_name(a.motion), a.smooth);
   print_kmeans_choice("kmeans", why);
   for (std::size_t i = 0; i < cs.size(); ++i) {
     const std::string dir = seqs.size() == 1 ? a.out : a.out + "/clip_" + std::to_string(i);
@@ -492,6 +495,12 @@ int main(int argc, char** argv) {
                     "parts when the body walks, turns or waves (docs/QUALITY.md, session 24); none: from the last "
                     "frame's centres where they are (sessions 19-23)")
       ->capture_default_str()->check(CLI::IsMember({"rigid", "none"}));
+  train->add_option("--kmeans-smooth", ta.opt.kmeans_smooth,
+                    "not the paper's: average the kept centres over the frames with Gaussian weights of this sigma "
+                    "(in frames), each neighbour carried with the body's rigid motion, so that the sampling noise of "
+                    "single frames does not decide which centre is nearest a joint (docs/QUALITY.md, session 26); "
+                    "0: as tracked (sessions 19-25)")
+      ->capture_default_str()->check(CLI::NonNegativeNumber);
   train->add_flag("--no-kmeans-targets", ta.kmeans_off,
                   "the paper's losses only (the fast configuration's training before session 22; every table of "
                   "docs/QUALITY.md before it)");
@@ -536,6 +545,9 @@ int main(int argc, char** argv) {
   km->add_option("--motion", ma.motion, "rigid: each frame starts from the last frame's centres moved with the body's "
                  "rigid motion (ICP), as train-skeleton --kmeans-motion; none: where they are (sessions 19-23)")
       ->capture_default_str()->check(CLI::IsMember({"rigid", "none"}));
+  km->add_option("--smooth", ma.smooth, "sigma in frames of the average over the frames of the kept centres, as "
+                 "train-skeleton --kmeans-smooth; 0: as tracked (sessions 19-25)")
+      ->capture_default_str()->check(CLI::NonNegativeNumber);
   km->add_option("--out", ma.out, "output folder (keypoints.npy, for eval --pred)")->required();
 
   std::string ep, eg, ej;

@@ -379,6 +379,64 @@ inline double centre_deformation(const std::vector<Tensor<float>>& cs) {
   return pairs ? sum / double(pairs) : 0.0;
 }
 
+// Not the paper's (session 26): the centres c (T, K, 3) of one clip averaged over the frames around each, with
+// Gaussian weights exp(-d^2 / (2 sigma^2)) over the frames d = -ceil(3 sigma) .. ceil(3 sigma) away (fewer at
+// the clip's ends, the weights renormalized), each neighbour's centres first carried into frame t by the
+// body's rigid motion between the two frames (motion as track_from's: motion[t] takes frame t - 1 onto frame
+// t; empty: no motion, a plain moving average). A frame's k-means centre moves with the random sample of
+// points of that frame (3000 per frame on the built-in bodies: 107 per centre on the hand), and where two
+// centres are about as near a joint that noise decides from frame to frame which is the nearer; averaged over
+// the frames the centres of the kept solutions scored higher as keypoints on each of the eleven built-in and
+// motion-capture clips measured (sigma 1, five seeds each: 0.859 -> 0.871 in the mean, docs/QUALITY.md,
+// session 26). Carried with the body so that a body that travels or turns fast is not blurred: on the hand's
+// wave a plain average with sigma 2 scored 0.727 in a numpy prototype, carried 0.795. sigma = 0 returns c
+// unchanged.
+inline Tensor<float> smooth_centres(const Tensor<float>& c, const std::vector<RigidMotion>& motion, double sigma) {
+  MARIONETTE_CHECK(c.rank() == 3 && c.dim(2) == 3, "smooth_centres: needs (T, K, 3) centres");
+  MARIONETTE_CHECK(std::isfinite(sigma) && sigma >= 0, "smooth_centres: sigma ", sigma, " must be finite and >= 0");
+  const index_t T = c.dim(0), K = c.dim(1);
+  MARIONETTE_CHECK(motion.empty() || index_t(motion.size()) == T, "smooth_centres: ", motion.size(),
+                   " motions for ", T, " frames");
+  if (sigma == 0 || T < 2) return c;
+  const index_t r = std::min<index_t>(T - 1, index_t(std::ceil(3 * sigma)));
+  Tensor<float> out({T, K, 3});
+  parallel_for(0, T, 1, [&](index_t b, index_t e) {
+    std::vector<Eigen::Vector3d> acc(static_cast<std::size_t>(K));
+    for (index_t t = b; t < e; ++t) {
+      std::fill(acc.begin(), acc.end(), Eigen::Vector3d::Zero());
+      double wsum = 0;
+      for (int dir = -1; dir <= 1; dir += 2) {  // walk away from t both ways, carrying the motion along
+        RigidMotion m;                          // takes frame s onto frame t
+        for (index_t d = dir < 0 ? 0 : 1; d <= r; ++d) {
+          const index_t s = t + dir * d;
+          if (s < 0 || s >= T) break;
+          if (d > 0 && !motion.empty()) {
+            // dir > 0: frame s = (s - 1) + 1, so x_s = R_s x_{s-1} + t_s and x_t = m(x_{s-1}) = m(R_s^T (x_s - t_s)).
+            // dir < 0: x_{s+1} = R_{s+1} x_s + t_{s+1}, so m becomes m o motion[s + 1].
+            const RigidMotion& a = motion[std::size_t(dir > 0 ? s : s + 1)];
+            if (dir > 0) {
+              m.t = m.t - m.R * a.R.transpose() * a.t;
+              m.R = m.R * a.R.transpose();
+            } else {
+              m.t = m.R * a.t + m.t;
+              m.R = m.R * a.R;
+            }
+          }
+          const double w = std::exp(-0.5 * double(d * d) / (sigma * sigma));
+          wsum += w;
+          for (index_t k = 0; k < K; ++k) {
+            const Eigen::Vector3d x(c[(s * K + k) * 3], c[(s * K + k) * 3 + 1], c[(s * K + k) * 3 + 2]);
+            acc[std::size_t(k)] += w * (m.R * x + m.t);
+          }
+        }
+      }
+      for (index_t k = 0; k < K; ++k)
+        for (int d = 0; d < 3; ++d) out[(t * K + k) * 3 + d] = float(acc[std::size_t(k)][d] / wsum);
+    }
+  });
+  return out;
+}
+
 // The seed of restart r of tracked_kmeans_best_of: r = 0 is `seed` itself (so one restart is tracked_kmeans),
 // the others are drawn in order from a generator of its own, so that they share no stream with Rng(seed).
 inline std::uint64_t kmeans_restart_seed(std::uint64_t seed, int r) {
@@ -400,10 +458,11 @@ struct KmeansChoice {
 // the first among equals) is returned: the unsupervised choice, as scikit-learn's n_init keeps the least
 // energy, but by rigidity, because the solutions' energies barely differ while their numbering of the parts
 // does (docs/QUALITY.md, "Sixteen k-means solutions, the most rigid kept"). The restarts run in parallel_for;
-// the result depends on the seed and the restart count only.
+// the result depends on the seed and the restart count only. smooth > 0: the kept centres are then averaged
+// over the frames (smooth_centres with that sigma, in frames, and the clip's motion; session 26).
 inline std::vector<Tensor<float>> tracked_kmeans_best_of(const std::vector<Sequence>& seqs, int K, std::uint64_t seed,
                                                          int restarts, KmeansChoice* choice = nullptr, int max_iters = 100,
-                                                         KmeansMotion motion = KmeansMotion::rigid) {
+                                                         KmeansMotion motion = KmeansMotion::rigid, double smooth = 0) {
   MARIONETTE_CHECK(restarts >= 1, "tracked_kmeans_best_of: needs at least one restart (got ", restarts, ")");
   for (const Sequence& s : seqs) kmeans_detail::check_frames(s, K, max_iters);  // before the parallel region
   const std::vector<std::vector<RigidMotion>> motions = kmeans_detail::clip_motions(seqs, motion);  // shared
@@ -420,6 +479,8 @@ inline std::vector<Tensor<float>> tracked_kmeans_best_of(const std::vector<Seque
   for (int r = 1; r < restarts; ++r)
     if (c.deformation[std::size_t(r)] < c.deformation[std::size_t(c.chosen)]) c.chosen = r;
   std::vector<Tensor<float>> out = std::move(sol[std::size_t(c.chosen)]);
+  if (smooth > 0)  // after the choice: the deformation is scored on the centres as tracked
+    for (std::size_t i = 0; i < out.size(); ++i) out[i] = smooth_centres(out[i], motions[i], smooth);
   if (choice) *choice = std::move(c);
   return out;
 }

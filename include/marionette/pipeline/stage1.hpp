@@ -149,7 +149,7 @@ struct Stage1Options {
   // by default since session 22 (train-skeleton --no-kmeans-targets: the paper's losses); this struct's
   // default stays the paper's losses, and the caller fills ground_truth with centres drawn as the two fields
   // below say: tracked_kmeans_best_of(data, K, seed, kmeans_restarts, nullptr, 100,
-  // kmeans_motion_from_name(kmeans_motion)), as the `marionette` tool does.
+  // kmeans_motion_from_name(kmeans_motion), kmeans_smooth), as the `marionette` tool does.
   bool kmeans_targets = false;
   // How many tracked k-means solutions the caller drew for those targets, keeping the least deforming one
   // (tracked_kmeans_best_of; train-skeleton --kmeans-restarts, 16 since session 23). Not used here: recorded
@@ -161,6 +161,10 @@ struct Stage1Options {
   // default stays "none" so that a library caller's run of before keeps its identity; geometry/kmeans.hpp's
   // own default is rigid, so a caller who draws the centres with it sets "rigid" here.
   std::string kmeans_motion = "none";
+  // Whether the kept solution's centres were then averaged over the frames (smooth_centres in
+  // geometry/kmeans.hpp, this sigma in frames; 0: not, sessions 19-25; train-skeleton's default 1 since session
+  // 26). Not used here either: recorded in the identity when kmeans_targets and > 0.
+  double kmeans_smooth = 0;
   // Not in the paper: > 0 adds model::window_consistency_loss with this weight. Each of the `batch` clips
   // then comes with a partner: the same sequence's window shifted by 1 to T-1 frames (either way, drawn
   // with the clip), normalized on its own, so a step runs 2 * batch clips; every other loss sees all of them.
@@ -249,6 +253,8 @@ struct Stage1Options {
     MARIONETTE_CHECK(kmeans_restarts >= 1, "Stage1Options: kmeans_restarts ", kmeans_restarts, " must be >= 1");
     MARIONETTE_CHECK(kmeans_motion == "none" || kmeans_motion == "rigid", "Stage1Options: kmeans_motion '", kmeans_motion,
                      "' must be none or rigid");
+    MARIONETTE_CHECK(std::isfinite(kmeans_smooth) && kmeans_smooth >= 0, "Stage1Options: kmeans_smooth ", kmeans_smooth,
+                     " must be finite and >= 0");
   }
   json to_json() const {
     json j = {{"stage", 1},
@@ -272,6 +278,7 @@ struct Stage1Options {
     if (kmeans_targets) j["targets"] = "kmeans";          // likewise
     if (kmeans_targets && kmeans_restarts > 1) j["kmeans_restarts"] = kmeans_restarts;  // likewise
     if (kmeans_targets && kmeans_motion != "none") j["kmeans_motion"] = kmeans_motion;  // likewise
+    if (kmeans_targets && kmeans_smooth > 0) j["kmeans_smooth"] = kmeans_smooth;          // likewise
     if (winograd) j["winograd"] = true;                   // likewise
     if (winograd && winograd_min_extent > 0) j["winograd_min_extent"] = winograd_min_extent;
     return j;
@@ -465,6 +472,9 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
         // Runs of sessions 19-23 tracked their k-means targets without the body's motion: no "kmeans_motion".
         const bool still_kmeans_run = opt.kmeans_targets && opt.kmeans_motion != "none" && keyed &&
                                       w.value("targets", "") == "kmeans" && !w.contains("kmeans_motion");
+        // Runs of sessions 19-25 trained on k-means centres as tracked, not averaged over the frames.
+        const bool raw_kmeans_run = opt.kmeans_targets && opt.kmeans_smooth > 0 && keyed &&
+                                    w.value("targets", "") == "kmeans" && !w.contains("kmeans_smooth");
         // Fast runs of sessions 22-24 weighed the MSE to their k-means targets by w_vol = 10 (weights[9]: joint
         // is the last of to_json's ten weights).
         const json ww = keyed ? w.value("weights", json::array()) : json::array();
@@ -487,7 +497,10 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
                                  : "") +
                (light_kmeans_run ? " (the MSE to its k-means targets weighed 10, the default before session 25: "
                                    "train-skeleton --weight joint=10 continues it)"
-                                 : "");
+                                 : "") +
+               (raw_kmeans_run ? " (its k-means targets were not averaged over the frames, the default before "
+                                 "session 26: train-skeleton --kmeans-smooth 0 continues it)"
+                               : "");
       }
       return "";
     };
