@@ -138,34 +138,27 @@ TEST_CASE("Stage1Options: supervise_gt moves w_vol to the joint MSE and turns L_
   CHECK(k.weights.vol_reverse == 1);
   CHECK(k.to_json().at("targets") == "kmeans");
   CHECK(pipeline::stage1_identity(k) != pipeline::stage1_identity(s));
-  // How many k-means solutions the targets were chosen from is in the identity, but one (sessions 19-22)
-  // leaves it as it was, and without the k-means targets the count says nothing.
-  CHECK_FALSE(k.to_json().contains("kmeans_restarts"));
-  pipeline::Stage1Options k16 = k;
-  k16.kmeans_restarts = 16;
-  CHECK(k16.to_json().at("kmeans_restarts") == 16);
-  CHECK(pipeline::stage1_identity(k16) != pipeline::stage1_identity(k));
-  pipeline::Stage1Options s16 = s;
-  s16.kmeans_restarts = 16;
-  CHECK(pipeline::stage1_identity(s16) == pipeline::stage1_identity(s));
-  // So is how they were tracked, when with the body's rigid motion (session 24); "none" leaves it as it was.
-  CHECK_FALSE(k16.to_json().contains("kmeans_motion"));
-  pipeline::Stage1Options kr = k16;
-  kr.kmeans_motion = "rigid";
-  CHECK(kr.to_json().at("kmeans_motion") == "rigid");
-  CHECK(pipeline::stage1_identity(kr) != pipeline::stage1_identity(k16));
-  pipeline::Stage1Options sr = s;
-  sr.kmeans_motion = "rigid";
-  CHECK(pipeline::stage1_identity(sr) == pipeline::stage1_identity(s));
-  // And whether they were averaged over the frames (session 26); 0 (as tracked) leaves it as it was.
-  CHECK_FALSE(kr.to_json().contains("kmeans_smooth"));
-  pipeline::Stage1Options ks = kr;
-  ks.kmeans_smooth = 1;
-  CHECK(ks.to_json().at("kmeans_smooth") == 1.0);
-  CHECK(pipeline::stage1_identity(ks) != pipeline::stage1_identity(kr));
-  pipeline::Stage1Options ss = s;
-  ss.kmeans_smooth = 1;
-  CHECK(pipeline::stage1_identity(ss) == pipeline::stage1_identity(s));
+  // How the k-means targets were drawn is in the identity when it is not sessions 19-22's way (one solution,
+  // tracked without the motion, not averaged), and without the k-means targets it says nothing. Each setting,
+  // applied to `with` (k-means targets, the settings before it) and to s (GT-supervised): with it the key and
+  // another identity, without targets the same identity. Returns `with` so changed.
+  auto recorded = [&](pipeline::Stage1Options with, const char* key, auto set, const nlohmann::json& value) {
+    INFO(key);
+    CHECK_FALSE(with.to_json().contains(key));
+    pipeline::Stage1Options changed = with, plain = s;
+    set(changed);
+    set(plain);
+    CHECK(changed.to_json().at(key) == value);
+    CHECK(pipeline::stage1_identity(changed) != pipeline::stage1_identity(with));
+    CHECK(pipeline::stage1_identity(plain) == pipeline::stage1_identity(s));
+    return changed;
+  };
+  // The count of solutions the least deforming was chosen from (session 23), the body's rigid motion (session
+  // 24), the average over the frames (session 26).
+  using O = pipeline::Stage1Options;
+  const O k16 = recorded(k, "kmeans_restarts", [](O& o) { o.kmeans_restarts = 16; }, 16);
+  const O kr = recorded(k16, "kmeans_motion", [](O& o) { o.kmeans_motion = "rigid"; }, "rigid");
+  recorded(kr, "kmeans_smooth", [](O& o) { o.kmeans_smooth = 1; }, 1.0);
   pipeline::Stage1Options kp = tiny_supervised(c);
   kp.kmeans_targets = true;
   kp.detector = model::DetectorConfig::paper();
