@@ -147,7 +147,7 @@ struct Stage1Options {
   // paired runs, the joint distance lower in all 8; docs/QUALITY.md); weight_overrides vol=0 and
   // vol_reverse=0 give session 19's MSE alone. The `marionette` tool turns it on for the fast configuration
   // by default since session 22 (train-skeleton --no-kmeans-targets: the paper's losses); this struct's
-  // default stays the paper's losses, and the caller fills ground_truth with centres drawn as the two fields
+  // default stays the paper's losses, and the caller fills ground_truth with centres drawn as the three fields
   // below say: tracked_kmeans_best_of(data, K, seed, kmeans_restarts, nullptr, 100,
   // kmeans_motion_from_name(kmeans_motion), kmeans_smooth), as the `marionette` tool does.
   bool kmeans_targets = false;
