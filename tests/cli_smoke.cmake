@@ -129,8 +129,8 @@ run(TRUE ${CLI} train-skeleton --data ${WORK}/data --weight joint=10 --steps 1 -
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --steps 2 --quiet --out ${WORK}/runkj10)
 expect_in("${last_output}" "--weight joint=10 continues it")
 expect_not_in("${last_output}" "--kmeans-motion none continues it")
-run(TRUE ${CLI} train-skeleton --data ${WORK}/data --weight joint=10 --steps 2 --quiet --out ${WORK}/runkj10)
 expect_not_in("${last_output}" "--kmeans-smooth 0 continues it")
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --weight joint=10 --steps 2 --quiet --out ${WORK}/runkj10)
 # Centres as tracked, not averaged over the frames (sessions 19-25): the default (sigma 1) does not continue that run.
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --kmeans-smooth 0 --steps 1 --quiet --out ${WORK}/runks0)
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --steps 2 --quiet --out ${WORK}/runks0)
