@@ -513,3 +513,47 @@ TEST_CASE("tracked_kmeans_best_of, smooth > 0: the kept solution, then smooth_ce
     CHECK(!std::equal(raw[0].begin(), raw[0].end(), sm[0].begin()));
   }
 }
+
+TEST_CASE("tracked_kmeans, frame_iters: the first frame until it settles, every later one at most that many steps") {
+  // Five centres on three moving clusters: two clusters are split, and their halves take several iterations
+  // a frame to settle, so one iteration a frame leaves them somewhere else than running to the end does.
+  const Sequence s = moving_clusters(8, 40, 3);
+  const std::vector<Sequence> seqs{s};
+  const int K = 5;
+  for (std::uint64_t seed : {0u, 1u, 2u}) {
+    INFO("seed " << seed);
+    for (KmeansMotion m : {KmeansMotion::none, KmeansMotion::rigid}) {
+      INFO("motion " << kmeans_motion_name(m));
+      const Tensor<float> one = tracked_kmeans(s, K, seed, 100, m, 1);
+      // By hand: k-means++ and Lloyd until nothing changes in frame 0, then (after the motion) one step a frame.
+      Rng rng(seed);
+      std::vector<double> c = kmeans_detail::kmeans_pp(s.frames[0], K, rng);
+      const std::vector<RigidMotion> motion =
+          m == KmeansMotion::rigid ? kmeans_detail::frame_motion(s) : std::vector<RigidMotion>{};
+      for (int t = 0; t < 8; ++t) {
+        if (t > 0 && !motion.empty())
+          for (int k = 0; k < K; ++k) {
+            const Eigen::Vector3d y = motion[std::size_t(t)].R * Eigen::Vector3d(c[k * 3], c[k * 3 + 1], c[k * 3 + 2]) +
+                                      motion[std::size_t(t)].t;
+            for (int d = 0; d < 3; ++d) c[std::size_t(k * 3 + d)] = y[d];
+          }
+        kmeans_detail::lloyd(s.frames[std::size_t(t)], c, K, t == 0 ? 100 : 1);
+        for (int i = 0; i < K * 3; ++i) CHECK(one[t * K * 3 + i] == float(c[std::size_t(i)]));
+      }
+      const Tensor<float> settled = tracked_kmeans(s, K, seed, 100, m);
+      // 0 and a cap no frame reaches are the same; 1 is not (what the case is about).
+      const Tensor<float> high = tracked_kmeans(s, K, seed, 100, m, 100);
+      CHECK(std::equal(settled.begin(), settled.end(), high.begin()));
+      CHECK(std::equal(settled.begin(), settled.begin() + K * 3, one.begin()));  // frame 0 alike
+      CHECK(!std::equal(settled.begin(), settled.end(), one.begin()));
+      // tracked_kmeans_best_of and the several-clip form pass it on.
+      CHECK(std::equal(one.begin(), one.end(), tracked_kmeans(seqs, K, seed, 100, m, 1)[0].begin()));
+      KmeansChoice why;
+      const std::vector<Tensor<float>> best = tracked_kmeans_best_of(seqs, K, seed, 3, &why, 100, m, 0, 1);
+      const Tensor<float> kept = tracked_kmeans(s, K, why.seeds[std::size_t(why.chosen)], 100, m, 1);
+      CHECK(std::equal(kept.begin(), kept.end(), best[0].begin()));
+    }
+  }
+  expect_error([&] { tracked_kmeans(s, 3, 0, 100, KmeansMotion::none, -1); }, {"frame_iters -1", ">= 0"});
+  expect_error([&] { tracked_kmeans_best_of(seqs, 3, 0, 2, nullptr, 100, KmeansMotion::none, 0, -3); }, {"frame_iters -3"});
+}

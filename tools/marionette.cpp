@@ -166,6 +166,15 @@ void run_import(const ImportArgs&) {
 }
 #endif
 
+// The tool's tracked k-means, shared by train-skeleton's targets and `marionette kmeans` so that both draw
+// the same centres (the library's own defaults keep the sessions before each of these).
+struct KmeansSettings {
+  int restarts = 16;            // the least deforming of 16 solutions (session 23)
+  std::string motion = "rigid";  // each tracked with the body's rigid motion (session 24)
+  double smooth = 1;             // then averaged over the frames, sigma 1 frame (session 26)
+  int frame_iters = 8;           // at most 8 Lloyd iterations in each frame after the first (session 27)
+};
+
 // ---- train-skeleton ---------------------------------------------------------------------------------
 struct TrainArgs {
   int keypoints = 0;         // > 0 overrides the preset
@@ -185,9 +194,11 @@ struct TrainArgs {
   bool kmeans_on = false, kmeans_off = false;
   pipeline::Stage1Options opt;
   TrainArgs() {
-    opt.kmeans_restarts = 16;      // the least deforming of 16 k-means solutions (session 23)
-    opt.kmeans_motion = "rigid";  // each tracked with the body's rigid motion (session 24)
-    opt.kmeans_smooth = 1;        // then averaged over the frames, sigma 1 frame (session 26)
+    const KmeansSettings d;  // the same centres as `marionette kmeans` draws by default
+    opt.kmeans_restarts = d.restarts;
+    opt.kmeans_motion = d.motion;
+    opt.kmeans_smooth = d.smooth;
+    opt.kmeans_frame_iters = d.frame_iters;
   }
 };
 
@@ -259,7 +270,7 @@ pipeline::Stage1Result run_train(TrainArgs a) {
       KmeansChoice why;
       for (Tensor<float>& c : tracked_kmeans_best_of(seqs, probe.detector.keypoints, a.opt.seed, a.opt.kmeans_restarts,
                                                         &why, 100, kmeans_motion_from_name(a.opt.kmeans_motion),
-                                                        a.opt.kmeans_smooth))
+                                                        a.opt.kmeans_smooth, a.opt.kmeans_frame_iters))
         a.opt.ground_truth.push_back(GroundTruth{std::move(c), {}, {}});
       print_kmeans_choice("train-skeleton", why);
     }
@@ -331,18 +342,18 @@ void run_skeleton(const SkeletonArgs& a) {
 struct KmeansArgs {
   std::vector<std::string> data;
   std::string out;
-  int k = 0, restarts = 16;
+  int k = 0;
   std::uint64_t seed = 0;
-  std::string motion = "rigid";
-  double smooth = 1;
+  KmeansSettings s;
 };
 
 void run_kmeans(const KmeansArgs& a) {
   std::vector<Sequence> seqs;
   for (const auto& p : a.data) seqs.push_back(load_data(p));
   KmeansChoice why;
-  const std::vector<Tensor<float>> cs = tracked_kmeans_best_of(seqs, a.k, a.seed, a.restarts, &why, 100,
-                                                                 kmeans_motion_from_name(a.motion), a.smooth);
+  const std::vector<Tensor<float>> cs = tracked_kmeans_best_of(seqs, a.k, a.seed, a.s.restarts, &why, 100,
+                                                                 kmeans_motion_from_name(a.s.motion), a.s.smooth,
+                                                                 a.s.frame_iters);
   print_kmeans_choice("kmeans", why);
   for (std::size_t i = 0; i < cs.size(); ++i) {
     const std::string dir = seqs.size() == 1 ? a.out : a.out + "/clip_" + std::to_string(i);
@@ -501,6 +512,12 @@ int main(int argc, char** argv) {
                     "single frames does not decide which centre is nearest a joint (docs/QUALITY.md, session 26); "
                     "0: as tracked (sessions 19-25)")
       ->capture_default_str()->check(CLI::NonNegativeNumber);
+  train->add_option("--kmeans-frame-iters", ta.opt.kmeans_frame_iters,
+                    "not the paper's: at most this many Lloyd iterations in each frame after the first, so that a "
+                    "centre follows its part's motion without being carried across to the next part as the "
+                    "iterations settle (docs/QUALITY.md, session 27); 0: until no point changes centre (sessions "
+                    "19-26)")
+      ->capture_default_str()->check(CLI::NonNegativeNumber);
   train->add_flag("--no-kmeans-targets", ta.kmeans_off,
                   "the paper's losses only (the fast configuration's training before session 22; every table of "
                   "docs/QUALITY.md before it)");
@@ -539,14 +556,17 @@ int main(int argc, char** argv) {
                  "alike, each written to OUT/clip_<i>")->required();
   km->add_option("--k", ma.k, "centres (the detector's K to compare with)")->required()->check(CLI::PositiveNumber);
   km->add_option("--seed", ma.seed, "seed of the first frame's k-means++")->capture_default_str();
-  km->add_option("--restarts", ma.restarts, "solutions drawn (restart 0 from --seed); the least deforming is written, as "
+  km->add_option("--restarts", ma.s.restarts, "solutions drawn (restart 0 from --seed); the least deforming is written, as "
                  "train-skeleton --kmeans-restarts keeps; 1: the single solution of sessions 19-22")
       ->capture_default_str()->check(CLI::PositiveNumber);
-  km->add_option("--motion", ma.motion, "rigid: each frame starts from the last frame's centres moved with the body's "
+  km->add_option("--motion", ma.s.motion, "rigid: each frame starts from the last frame's centres moved with the body's "
                  "rigid motion (ICP), as train-skeleton --kmeans-motion; none: where they are (sessions 19-23)")
       ->capture_default_str()->check(CLI::IsMember({"rigid", "none"}));
-  km->add_option("--smooth", ma.smooth, "sigma in frames of the average over the frames of the kept centres, as "
+  km->add_option("--smooth", ma.s.smooth, "sigma in frames of the average over the frames of the kept centres, as "
                  "train-skeleton --kmeans-smooth; 0: as tracked (sessions 19-25)")
+      ->capture_default_str()->check(CLI::NonNegativeNumber);
+  km->add_option("--frame-iters", ma.s.frame_iters, "at most this many Lloyd iterations in each frame after the first, "
+                 "as train-skeleton --kmeans-frame-iters; 0: until no point changes centre (sessions 19-26)")
       ->capture_default_str()->check(CLI::NonNegativeNumber);
   km->add_option("--out", ma.out, "output folder (keypoints.npy, for eval --pred)")->required();
 

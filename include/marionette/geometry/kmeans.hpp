@@ -22,6 +22,15 @@
 // moved with the body first, each needs only its own part's motion relative to the whole. KmeansMotion::none
 // starts from the last frame's centres where they are (sessions 19-23).
 //
+// frame_iters > 0 (session 27; not the paper's; the `marionette` tool's default is 8): every frame after the
+// first runs at most that many Lloyd iterations from the centres it was handed, the first frame max_iters.
+// Run until no point changes centre, the iterations of a frame can carry a centre across to the next part
+// (each moves the boundaries a little, and it takes many to move a centre off its part), so the numbering of
+// the parts drifts over the clip; a few iterations still follow a part's own motion (a Lloyd step moves a
+// centre to the mean of its points) but leave the partition where the last frame had it. The kept centres
+// scored higher as keypoints with 8 than until convergence: 0.876 -> 0.886 in the mean of eleven clips over
+// ten seeds (docs/QUALITY.md, session 27).
+//
 // Not the paper's: train-skeleton --kmeans-targets uses the centres as the targets of the GT-supervised
 // variant's loss (no ground truth used), and tools/kmeans_keypoints.py is the same floor in numpy for
 // `marionette eval` (docs/QUALITY.md, session 19). Restarted in every frame instead, the centres' numbering
@@ -152,6 +161,10 @@ inline RigidMotion fit_rigid(const std::vector<Eigen::Vector3d>& a, const std::v
   return m;
 }
 
+inline void check_iters(int frame_iters) {
+  MARIONETTE_CHECK(frame_iters >= 0, "tracked_kmeans: frame_iters ", frame_iters, " must be >= 0 (0: max_iters in every frame)");
+}
+
 inline void check_frames(const Sequence& seq, int K, int max_iters) {
   const std::string who = seq.source.empty() ? std::string("tracked_kmeans") : seq.source;
   MARIONETTE_CHECK(!seq.frames.empty(), who, ": k-means needs at least one frame");
@@ -163,9 +176,10 @@ inline void check_frames(const Sequence& seq, int K, int max_iters) {
 
 // Tracks seq from the centres c of frame t0: Lloyd's iterations in frame t0, then each later frame from the
 // one before it, then each earlier frame (t0 - 1 down to 0) from the one after it. motion: empty, or
-// frame_motion(seq) (motion[t] takes frame t - 1 onto frame t; its inverse is used going back).
+// frame_motion(seq) (motion[t] takes frame t - 1 onto frame t; its inverse is used going back). frame_iters
+// > 0: at most that many iterations in every frame but t0 (check_iters; 0: max_iters in every frame).
 inline Tensor<float> track_from(const Sequence& seq, std::vector<double> c, index_t t0, int K, int max_iters,
-                                const std::vector<RigidMotion>& motion = {}) {
+                                const std::vector<RigidMotion>& motion = {}, int frame_iters = 0) {
   const index_t T = index_t(seq.frames.size());
   Tensor<float> out({T, index_t(K), 3});
   auto move = [&](const RigidMotion& m, bool inverse) {
@@ -178,7 +192,7 @@ inline Tensor<float> track_from(const Sequence& seq, std::vector<double> c, inde
   auto step = [&](index_t t) {
     if (!motion.empty() && t > t0) move(motion[std::size_t(t)], false);
     if (!motion.empty() && t < t0) move(motion[std::size_t(t + 1)], true);
-    lloyd(seq.frames[std::size_t(t)], c, K, max_iters);
+    lloyd(seq.frames[std::size_t(t)], c, K, t == t0 || frame_iters <= 0 ? max_iters : std::min(frame_iters, max_iters));
     for (int k = 0; k < K; ++k)
       for (int d = 0; d < 3; ++d) out[(t * K + k) * 3 + d] = float(c[std::size_t(k) * 3 + d]);
   };
@@ -265,12 +279,14 @@ inline double energy(const Points& P, const double m[3], index_t step, const dou
 
 // (T, K, 3) centres per frame, in the sequence's coordinates. Every frame needs at least K points.
 inline Tensor<float> tracked_kmeans(const Sequence& seq, int K, std::uint64_t seed, int max_iters = 100,
-                                    KmeansMotion motion = KmeansMotion::rigid) {
+                                    KmeansMotion motion = KmeansMotion::rigid, int frame_iters = 0) {
   kmeans_detail::check_frames(seq, K, max_iters);
+  kmeans_detail::check_iters(frame_iters);
   Rng rng(seed);
   return kmeans_detail::track_from(seq, kmeans_detail::kmeans_pp(seq.frames[0], K, rng), 0, K, max_iters,
                                    motion == KmeansMotion::rigid ? kmeans_detail::frame_motion(seq)
-                                                                 : std::vector<RigidMotion>{});
+                                                                 : std::vector<RigidMotion>{},
+                                   frame_iters);
 }
 
 // Several sequences of one body, their centres numbered alike. The first is tracked as above. A later one is
@@ -286,7 +302,7 @@ inline Tensor<float> tracked_kmeans(const Sequence& seq, int K, std::uint64_t se
 // (kmeans_detail::track_clips takes each clip's frame_motion, or empty ones, computed by the caller.)
 namespace kmeans_detail {
 inline std::vector<Tensor<float>> track_clips(const std::vector<Sequence>& seqs, int K, std::uint64_t seed, int max_iters,
-                                              const std::vector<std::vector<RigidMotion>>& motions) {
+                                              const std::vector<std::vector<RigidMotion>>& motions, int frame_iters = 0) {
   Rng rng(seed);
   std::vector<Tensor<float>> out;
   std::vector<std::vector<double>> seen;  // every tracked frame's centres, moved by minus its points' mean
@@ -294,7 +310,7 @@ inline std::vector<Tensor<float>> track_clips(const std::vector<Sequence>& seqs,
     const Sequence& s = seqs[i];
     const index_t T = index_t(s.frames.size());
     if (seen.empty()) {
-      out.push_back(track_from(s, kmeans_pp(s.frames[0], K, rng), 0, K, max_iters, motions[i]));
+      out.push_back(track_from(s, kmeans_pp(s.frames[0], K, rng), 0, K, max_iters, motions[i], frame_iters));
     } else {
       const index_t F = index_t(seen.size()), new_step = (T + 31) / 32, old_step = (F + 511) / 512;
       double best = std::numeric_limits<double>::infinity();
@@ -314,7 +330,7 @@ inline std::vector<Tensor<float>> track_clips(const std::vector<Sequence>& seqs,
       std::vector<double> c = seen[std::size_t(f0)];
       for (int k = 0; k < K; ++k)
         for (int d = 0; d < 3; ++d) c[std::size_t(k) * 3 + d] += m[d];
-      out.push_back(track_from(s, std::move(c), t0, K, max_iters, motions[i]));
+      out.push_back(track_from(s, std::move(c), t0, K, max_iters, motions[i], frame_iters));
     }
     const Tensor<float>& o = out.back();
     for (index_t t = 0; t < T; ++t) {
@@ -338,9 +354,11 @@ inline std::vector<std::vector<RigidMotion>> clip_motions(const std::vector<Sequ
 }  // namespace kmeans_detail
 
 inline std::vector<Tensor<float>> tracked_kmeans(const std::vector<Sequence>& seqs, int K, std::uint64_t seed,
-                                                 int max_iters = 100, KmeansMotion motion = KmeansMotion::rigid) {
+                                                 int max_iters = 100, KmeansMotion motion = KmeansMotion::rigid,
+                                                 int frame_iters = 0) {
   for (const Sequence& s : seqs) kmeans_detail::check_frames(s, K, max_iters);
-  return kmeans_detail::track_clips(seqs, K, seed, max_iters, kmeans_detail::clip_motions(seqs, motion));
+  kmeans_detail::check_iters(frame_iters);
+  return kmeans_detail::track_clips(seqs, K, seed, max_iters, kmeans_detail::clip_motions(seqs, motion), frame_iters);
 }
 
 // How much a solution's centres change their configuration over the frames (not the paper's; session 23): the
@@ -459,12 +477,15 @@ struct KmeansChoice {
 // energy, but by rigidity, because the solutions' energies barely differ while their numbering of the parts
 // does (docs/QUALITY.md, "Sixteen k-means solutions, the most rigid kept"). The restarts run in parallel_for;
 // the result depends on the seed and the restart count only. smooth > 0: the kept centres are then averaged
-// over the frames (smooth_centres with that sigma, in frames, and the clip's motion; session 26).
+// over the frames (smooth_centres with that sigma, in frames, and the clip's motion; session 26). frame_iters
+// as tracked_kmeans (session 27).
 inline std::vector<Tensor<float>> tracked_kmeans_best_of(const std::vector<Sequence>& seqs, int K, std::uint64_t seed,
                                                          int restarts, KmeansChoice* choice = nullptr, int max_iters = 100,
-                                                         KmeansMotion motion = KmeansMotion::rigid, double smooth = 0) {
+                                                         KmeansMotion motion = KmeansMotion::rigid, double smooth = 0,
+                                                         int frame_iters = 0) {
   MARIONETTE_CHECK(restarts >= 1, "tracked_kmeans_best_of: needs at least one restart (got ", restarts, ")");
   for (const Sequence& s : seqs) kmeans_detail::check_frames(s, K, max_iters);  // before the parallel region
+  kmeans_detail::check_iters(frame_iters);
   const std::vector<std::vector<RigidMotion>> motions = kmeans_detail::clip_motions(seqs, motion);  // shared
   std::vector<std::vector<Tensor<float>>> sol(static_cast<std::size_t>(restarts));
   KmeansChoice c;
@@ -472,7 +493,7 @@ inline std::vector<Tensor<float>> tracked_kmeans_best_of(const std::vector<Seque
   for (int r = 0; r < restarts; ++r) c.seeds.push_back(kmeans_restart_seed(seed, r));
   parallel_for(0, restarts, 1, [&](index_t b, index_t e) {
     for (index_t r = b; r < e; ++r) {
-      sol[std::size_t(r)] = kmeans_detail::track_clips(seqs, K, c.seeds[std::size_t(r)], max_iters, motions);
+      sol[std::size_t(r)] = kmeans_detail::track_clips(seqs, K, c.seeds[std::size_t(r)], max_iters, motions, frame_iters);
       c.deformation[std::size_t(r)] = centre_deformation(sol[std::size_t(r)]);
     }
   });

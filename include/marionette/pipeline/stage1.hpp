@@ -147,9 +147,9 @@ struct Stage1Options {
   // paired runs, the joint distance lower in all 8; docs/QUALITY.md); weight_overrides vol=0 and
   // vol_reverse=0 give session 19's MSE alone. The `marionette` tool turns it on for the fast configuration
   // by default since session 22 (train-skeleton --no-kmeans-targets: the paper's losses); this struct's
-  // default stays the paper's losses, and the caller fills ground_truth with centres drawn as the three fields
+  // default stays the paper's losses, and the caller fills ground_truth with centres drawn as the four fields
   // below say: tracked_kmeans_best_of(data, K, seed, kmeans_restarts, nullptr, 100,
-  // kmeans_motion_from_name(kmeans_motion), kmeans_smooth), as the `marionette` tool does.
+  // kmeans_motion_from_name(kmeans_motion), kmeans_smooth, kmeans_frame_iters), as the `marionette` tool does.
   bool kmeans_targets = false;
   // How many tracked k-means solutions the caller drew for those targets, keeping the least deforming one
   // (tracked_kmeans_best_of; train-skeleton --kmeans-restarts, 16 since session 23). Not used here: recorded
@@ -165,6 +165,10 @@ struct Stage1Options {
   // geometry/kmeans.hpp, this sigma in frames; 0: not, sessions 19-25; train-skeleton's default 1 since session
   // 26). Not used here either: recorded in the identity when kmeans_targets and > 0.
   double kmeans_smooth = 0;
+  // At most how many Lloyd iterations each frame after the first ran (tracked_kmeans' frame_iters; 0: until no
+  // point changed centre, sessions 19-26; train-skeleton's default 8 since session 27). Not used here either:
+  // recorded in the identity when kmeans_targets and > 0.
+  int kmeans_frame_iters = 0;
   // Not in the paper: > 0 adds model::window_consistency_loss with this weight. Each of the `batch` clips
   // then comes with a partner: the same sequence's window shifted by 1 to T-1 frames (either way, drawn
   // with the clip), normalized on its own, so a step runs 2 * batch clips; every other loss sees all of them.
@@ -253,6 +257,8 @@ struct Stage1Options {
     MARIONETTE_CHECK(kmeans_restarts >= 1, "Stage1Options: kmeans_restarts ", kmeans_restarts, " must be >= 1");
     MARIONETTE_CHECK(kmeans_motion == "none" || kmeans_motion == "rigid", "Stage1Options: kmeans_motion '", kmeans_motion,
                      "' must be none or rigid");
+    MARIONETTE_CHECK(kmeans_frame_iters >= 0, "Stage1Options: kmeans_frame_iters ", kmeans_frame_iters,
+                     " must be >= 0 (0: until the centres settle)");
     MARIONETTE_CHECK(std::isfinite(kmeans_smooth) && kmeans_smooth >= 0, "Stage1Options: kmeans_smooth ", kmeans_smooth,
                      " must be finite and >= 0");
   }
@@ -279,6 +285,7 @@ struct Stage1Options {
     if (kmeans_targets && kmeans_restarts > 1) j["kmeans_restarts"] = kmeans_restarts;  // likewise
     if (kmeans_targets && kmeans_motion != "none") j["kmeans_motion"] = kmeans_motion;  // likewise
     if (kmeans_targets && kmeans_smooth > 0) j["kmeans_smooth"] = kmeans_smooth;          // likewise
+    if (kmeans_targets && kmeans_frame_iters > 0) j["kmeans_frame_iters"] = kmeans_frame_iters;  // likewise
     if (winograd) j["winograd"] = true;                   // likewise
     if (winograd && winograd_min_extent > 0) j["winograd_min_extent"] = winograd_min_extent;
     return j;
@@ -466,15 +473,31 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
         // (a GT-supervised run has no "targets" key either, and --no-kmeans-targets does not continue it).
         const bool paper_losses_run =
             opt.kmeans_targets && keyed && !w.contains("targets") && !w.value("supervise_gt", false);
-        // Runs of session 22 trained on a single k-means solution: "targets" but no "kmeans_restarts".
-        const bool one_kmeans_run = opt.kmeans_targets && opt.kmeans_restarts > 1 && keyed &&
-                                    w.value("targets", "") == "kmeans" && !w.contains("kmeans_restarts");
-        // Runs of sessions 19-23 tracked their k-means targets without the body's motion: no "kmeans_motion".
-        const bool still_kmeans_run = opt.kmeans_targets && opt.kmeans_motion != "none" && keyed &&
-                                      w.value("targets", "") == "kmeans" && !w.contains("kmeans_motion");
-        // Runs of sessions 19-25 trained on k-means centres as tracked, not averaged over the frames.
-        const bool raw_kmeans_run = opt.kmeans_targets && opt.kmeans_smooth > 0 && keyed &&
-                                    w.value("targets", "") == "kmeans" && !w.contains("kmeans_smooth");
+        // The k-means settings that entered the identity one session at a time: a k-means run from before a
+        // setting's session has no key for it, and the flag named here draws its targets again.
+        struct AddedKey {
+          const char* key;
+          bool set;  // these options record it
+          const char* hint;
+        };
+        const AddedKey added[] = {
+            {"kmeans_restarts", opt.kmeans_restarts > 1,
+             "its k-means targets are one solution, the default before session 23: train-skeleton --kmeans-restarts 1 "
+             "continues it"},
+            {"kmeans_motion", opt.kmeans_motion != "none",
+             "its k-means targets were tracked without the body's motion, the default before session 24: "
+             "train-skeleton --kmeans-motion none continues it"},
+            {"kmeans_smooth", opt.kmeans_smooth > 0,
+             "its k-means targets were not averaged over the frames, the default before session 26: train-skeleton "
+             "--kmeans-smooth 0 continues it"},
+            {"kmeans_frame_iters", opt.kmeans_frame_iters > 0,
+             "its k-means centres were iterated until they settled in every frame, the default before session 27: "
+             "train-skeleton --kmeans-frame-iters 0 continues it"},
+        };
+        const bool kmeans_run = opt.kmeans_targets && keyed && w.value("targets", "") == "kmeans";
+        std::string added_hints;
+        for (const AddedKey& a : added)
+          if (kmeans_run && a.set && !w.contains(a.key)) added_hints += std::string(" (") + a.hint + ")";
         // Fast runs of sessions 22-24 weighed the MSE to their k-means targets by w_vol = 10 (weights[9]: joint
         // is the last of to_json's ten weights).
         const json ww = keyed ? w.value("weights", json::array()) : json::array();
@@ -489,18 +512,10 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
                (paper_losses_run ? " (it was trained without k-means targets, the fast configuration's default "
                                    "before session 22: train-skeleton --no-kmeans-targets continues it)"
                                  : "") +
-               (one_kmeans_run ? " (its k-means targets are one solution, the default before session 23: "
-                                 "train-skeleton --kmeans-restarts 1 continues it)"
-                               : "") +
-               (still_kmeans_run ? " (its k-means targets were tracked without the body's motion, the default "
-                                   "before session 24: train-skeleton --kmeans-motion none continues it)"
-                                 : "") +
+               added_hints +
                (light_kmeans_run ? " (the MSE to its k-means targets weighed 10, the default before session 25: "
                                    "train-skeleton --weight joint=10 continues it)"
-                                 : "") +
-               (raw_kmeans_run ? " (its k-means targets were not averaged over the frames, the default before "
-                                 "session 26: train-skeleton --kmeans-smooth 0 continues it)"
-                               : "");
+                                 : "");
       }
       return "";
     };
