@@ -117,13 +117,25 @@ expect_not_in("${last_output}" "kept solution")
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --steps 2 --quiet --out ${WORK}/runkr1)
 expect_in("${last_output}" "--kmeans-restarts 1 continues it")
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --kmeans-restarts 0 --steps 1 --out ${WORK}/badkr)
-# Centres tracked without the body's motion (sessions 19-23): the default (rigid) does not continue that run.
+# Centres tracked without the body's motion (sessions 19-23): rigid (the default of every preset but panda)
+# does not continue that run.
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --kmeans-motion none --steps 1 --quiet --out ${WORK}/runkmn)
-run(FALSE ${CLI} train-skeleton --data ${WORK}/data --steps 2 --quiet --out ${WORK}/runkmn)
+run(FALSE ${CLI} train-skeleton --data ${WORK}/data --kmeans-motion rigid --steps 2 --quiet --out ${WORK}/runkmn)
 expect_in("${last_output}" "--kmeans-motion none continues it")
 expect_not_in("${last_output}" "--kmeans-restarts 1 continues it")
 expect_not_in("${last_output}" "--weight joint=10 continues it")
-run(TRUE ${CLI} train-skeleton --data ${WORK}/data --kmeans-motion none --steps 2 --quiet --out ${WORK}/runkmn)
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --steps 2 --quiet --out ${WORK}/runkmn)  # panda's default: none
+# And the other way: tracked with the rigid motion (panda's default in sessions 24-26), continued only with it.
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --kmeans-motion rigid --steps 1 --quiet --out ${WORK}/runkmr)
+expect_in("${last_output}" "kept solution")
+run(FALSE ${CLI} train-skeleton --data ${WORK}/data --steps 2 --quiet --out ${WORK}/runkmr)
+expect_in("${last_output}" "--kmeans-motion rigid continues it")
+expect_not_in("${last_output}" "--kmeans-motion none continues it")
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --kmeans-motion rigid --steps 2 --quiet --out ${WORK}/runkmr)
+# Every other preset tracks with the rigid motion by default.
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --preset aist --kmeans-motion none --steps 1 --quiet --out ${WORK}/runkma)
+run(FALSE ${CLI} train-skeleton --data ${WORK}/data --preset aist --steps 2 --quiet --out ${WORK}/runkma)
+expect_in("${last_output}" "--kmeans-motion none continues it")
 # The MSE to the k-means targets weighed 10 (sessions 22-24): the default (40) does not continue that run.
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --weight joint=10 --steps 1 --quiet --out ${WORK}/runkj10)
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --steps 2 --quiet --out ${WORK}/runkj10)

@@ -173,6 +173,10 @@ struct KmeansSettings {
   std::string motion = "rigid";  // each tracked with the body's rigid motion (session 24)
   double smooth = 1;             // then averaged over the frames, sigma 1 frame (session 26)
   int frame_iters = 8;           // at most 8 Lloyd iterations in each frame after the first (session 27)
+  // train-skeleton's motion when --kmeans-motion is not given: none for the panda preset, a robot arm whose base
+  // stands still (or nearly: the built-in arm's platform drifts 9 cm over 80 frames), whose centres the
+  // whole-body motion moves off the still base (docs/QUALITY.md, session 27); rigid for every other body.
+  static std::string motion_for_preset(const std::string& preset) { return preset == "panda" ? "none" : "rigid"; }
 };
 
 // ---- train-skeleton ---------------------------------------------------------------------------------
@@ -192,11 +196,11 @@ struct TrainArgs {
   std::string preset = "panda", config = "fast", out;
   // --kmeans-targets / --no-kmeans-targets; neither: on for the fast configuration, off for paper (session 22)
   bool kmeans_on = false, kmeans_off = false;
+  std::string kmeans_motion;  // --kmeans-motion; empty: KmeansSettings::motion_for_preset(preset)
   pipeline::Stage1Options opt;
   TrainArgs() {
     const KmeansSettings d;  // the same centres as `marionette kmeans` draws by default
     opt.kmeans_restarts = d.restarts;
-    opt.kmeans_motion = d.motion;
     opt.kmeans_smooth = d.smooth;
     opt.kmeans_frame_iters = d.frame_iters;
   }
@@ -213,6 +217,7 @@ void print_kmeans_choice(const char* who, const KmeansChoice& c) {
 pipeline::Stage1Result run_train(TrainArgs a) {
   a.opt.detector = a.config == "paper" ? model::DetectorConfig::paper() : model::DetectorConfig::fast();
   a.opt.preset = a.preset;
+  a.opt.kmeans_motion = a.kmeans_motion.empty() ? KmeansSettings::motion_for_preset(a.preset) : a.kmeans_motion;
   if (a.grid > 0) a.opt.detector.grid = a.grid;
   if (!a.decoder_widths.empty()) {
     a.opt.detector.dec_adjust = a.decoder_widths[0];
@@ -500,12 +505,13 @@ int main(int argc, char** argv) {
                     "centres deform least over the frames (the mean coefficient of variation of their pairwise "
                     "distances; docs/QUALITY.md, session 23); 1: the single solution of sessions 19-22")
       ->capture_default_str()->check(CLI::PositiveNumber);
-  train->add_option("--kmeans-motion", ta.opt.kmeans_motion,
+  train->add_option("--kmeans-motion", ta.kmeans_motion,
                     "not the paper's: rigid: each frame's k-means starts from the last frame's centres moved by the "
                     "rigid motion (ICP) taking the last frame's points onto this one's, so that centres keep their "
                     "parts when the body walks, turns or waves (docs/QUALITY.md, session 24); none: from the last "
-                    "frame's centres where they are (sessions 19-23)")
-      ->capture_default_str()->check(CLI::IsMember({"rigid", "none"}));
+                    "frame's centres where they are (sessions 19-23), for a body on a still base. Default: none "
+                    "with --preset panda (a robot arm; since session 27), rigid with every other preset")
+      ->check(CLI::IsMember({"rigid", "none"}));
   train->add_option("--kmeans-smooth", ta.opt.kmeans_smooth,
                     "not the paper's: average the kept centres over the frames with Gaussian weights of this sigma "
                     "(in frames), each neighbour carried with the body's rigid motion, so that the sampling noise of "

@@ -498,6 +498,11 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
         std::string added_hints;
         for (const AddedKey& a : added)
           if (kmeans_run && a.set && !w.contains(a.key)) added_hints += std::string(" (") + a.hint + ")";
+        // The other way round: tracked with the body's motion, now without it (the `marionette` tool's panda
+        // preset, since session 27).
+        if (kmeans_run && opt.kmeans_motion == "none" && w.value("kmeans_motion", "") == "rigid")
+          added_hints += " (its k-means targets were tracked with the body's rigid motion, the panda preset's default "
+                         "before session 27: train-skeleton --kmeans-motion rigid continues it)";
         // Fast runs of sessions 22-24 weighed the MSE to their k-means targets by w_vol = 10 (weights[9]: joint
         // is the last of to_json's ten weights).
         const json ww = keyed ? w.value("weights", json::array()) : json::array();
