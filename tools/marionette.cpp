@@ -174,7 +174,7 @@ struct KmeansSettings {
   double smooth = 1;             // then averaged over the frames, sigma 1 frame (session 26)
   int frame_iters = 8;           // at most 8 Lloyd iterations in each frame after the first (session 27)
   // train-skeleton's motion when --kmeans-motion is not given: none for the panda preset, a robot arm whose base
-  // stands still (or nearly: the built-in arm's platform drifts 9 cm over 80 frames), whose centres the
+  // stands still (or nearly: the built-in arm's platform drifts up to 10 cm over 80 frames), whose centres the
   // whole-body motion moves off the still base (docs/QUALITY.md, session 27); rigid for every other body.
   static std::string motion_for_preset(const std::string& preset) { return preset == "panda" ? "none" : "rigid"; }
 };
