@@ -1,0 +1,120 @@
+// Shrinking-ball medial points (geometry/medial.hpp): the points of a capsule's surface land on its axis, a
+// sphere's near its centre, two touching capsules' on their own axes; order and count are kept, the result
+// does not depend on the thread count, and bad options are named.
+#include <marionette/core/parallel.hpp>
+#include <marionette/core/rng.hpp>
+#include <marionette/data/synth/body.hpp>
+#include <marionette/geometry/medial.hpp>
+
+#include "testing.hpp"
+
+using namespace marionette;
+using mt_test::expect_error;
+using synth::Capsule;
+
+namespace {
+
+// The fraction of the medial points within tol of the segment a-b.
+double fraction_near(const Points& M, const Eigen::Vector3d& a, const Eigen::Vector3d& b, double tol) {
+  int n = 0;
+  for (index_t i = 0; i < M.rows(); ++i)
+    n += synth::point_segment_distance(M.row(i).cast<double>().transpose(), a, b) < tol;
+  return double(n) / double(M.rows());
+}
+
+}  // namespace
+
+TEST_CASE("medial_points: a capsule's surface points land on its axis") {
+  Rng rng(3);
+  const Eigen::Vector3d a(0, 0, 0), b(0.8, 0.1, 0.05);
+  const double r = 0.1;
+  const Points P = synth::sample_capsule_union({Capsule{a, b, r}}, 3000, rng);
+  const Points M = medial_points(P);
+  REQUIRE(M.rows() == P.rows());
+  // the surface itself is r from the axis; every medial point is within half of that, most within a fifth
+  // (0.832 here: the estimated normals are a few degrees off, so the balls stop a little short; with p's
+  // near neighbours allowed to bound them, 0.43)
+  CHECK(fraction_near(P, a, b, 0.5 * r) == 0.0);
+  CHECK(fraction_near(M, a, b, 0.5 * r) > 0.99);
+  CHECK(fraction_near(M, a, b, 0.2 * r) > 0.75);
+  // each point moves about r, inwards (towards the axis)
+  double moved = 0;
+  for (index_t i = 0; i < P.rows(); ++i) moved += (M.row(i) - P.row(i)).norm();
+  CHECK(moved / double(P.rows()) == doctest::Approx(r).epsilon(0.15));
+}
+
+TEST_CASE("medial_points: a sphere's points land near its centre") {
+  Rng rng(5);
+  const Eigen::Vector3d c(1, -2, 0.5);
+  const Points P = synth::sample_capsule_union({Capsule{c, c, 0.3}}, 2000, rng);
+  MedialOptions o;
+  o.max_radius = 1;  // a ball as large as the frame: the sphere's own radius is half its extent
+  const Points M = medial_points(P, o);
+  int near = 0, half = 0;
+  for (index_t i = 0; i < M.rows(); ++i) {
+    const double d = (M.row(i).cast<double>().transpose() - c).norm();
+    near += d < 0.06, half += d < 0.15;
+  }
+  // the medial axis of a sphere is its centre: every point within half the radius of it, most within a fifth
+  // (0.70 here)
+  CHECK(double(half) / double(M.rows()) > 0.99);
+  CHECK(double(near) / double(M.rows()) > 0.6);
+}
+
+TEST_CASE("medial_points: two touching capsules keep their points on their own axes") {
+  // two parallel fingers of radius 0.1 whose axes are 0.2 apart: their surfaces touch along a line, so on the
+  // surface the two are one blob; on the medial axis each finger is a line 0.2 from the other's. Most points
+  // (0.82 here) land within half a radius of their own finger's axis. Not those near the contact, where the
+  // neighbourhood that gives the normal spans both fingers: of the points within 0.03 of the plane between the
+  // axes, a third land nearer their own axis than the other's.
+  Rng rng(7);
+  const Eigen::Vector3d a0(0, 0, 0), b0(1, 0, 0), a1(0, 0.2, 0), b1(1, 0.2, 0);
+  const Points P = synth::sample_capsule_union({Capsule{a0, b0, 0.1}, Capsule{a1, b1, 0.1}}, 4000, rng);
+  const Points M = medial_points(P);
+  int own = 0;
+  for (index_t i = 0; i < P.rows(); ++i) {
+    const bool first = synth::point_segment_distance(P.row(i).cast<double>().transpose(), a0, b0) <
+                       synth::point_segment_distance(P.row(i).cast<double>().transpose(), a1, b1);
+    const Eigen::Vector3d m = M.row(i).cast<double>().transpose();
+    const double d_own = synth::point_segment_distance(m, first ? a0 : a1, first ? b0 : b1);
+    const double d_other = synth::point_segment_distance(m, first ? a1 : a0, first ? b1 : b0);
+    own += d_own < 0.05 && d_own < d_other;
+  }
+  CHECK(double(own) / double(P.rows()) > 0.75);
+}
+
+TEST_CASE("medial_points: order, small frames, threads, sequences and bad options") {
+  Rng rng(11);
+  const Points P = synth::sample_capsule_union({Capsule{Eigen::Vector3d(0, 0, 0), Eigen::Vector3d(0, 0.5, 0), 0.05}}, 701, rng);
+  const Points M = medial_points(P);
+  // the same with one thread: the points are independent, parallel_for only splits them
+  const int threads = num_threads();
+  set_num_threads(1);
+  const Points M1 = medial_points(P);
+  set_num_threads(threads);
+  CHECK((M1 - M).cwiseAbs().maxCoeff() == 0.0f);
+  // point i of the output is point i's medial point: a reversed input gives the reversed output
+  const Points R = P.colwise().reverse();
+  const Points MR = medial_points(R);
+  CHECK((MR.colwise().reverse() - M).cwiseAbs().maxCoeff() < 1e-6f);
+  // normal_k (16) points or fewer: returned as they are
+  const Points two = P.topRows(16);
+  CHECK((medial_points(two) - two).cwiseAbs().maxCoeff() == 0.0f);
+  CHECK(medial_points(Points(0, 3)).rows() == 0);
+  // a sequence: frame by frame, timing and source kept
+  Sequence s;
+  s.frames = {P, two};
+  s.frame_time = 0.1;
+  s.source = "clip.npy";
+  const Sequence ms = medial_sequence(s);
+  REQUIRE(ms.frames.size() == 2);
+  CHECK((ms.frames[0] - M).cwiseAbs().maxCoeff() == 0.0f);
+  CHECK(ms.frame_time == 0.1);
+  CHECK(ms.source == "clip.npy");
+  MedialOptions bad;
+  bad.normal_k = 2;
+  expect_error([&] { medial_points(P, bad); }, {"medial_points", "normal_k >= 3"});
+  bad = MedialOptions{};
+  bad.max_radius = 0;
+  expect_error([&] { medial_points(P, bad); }, {"max_radius > 0"});
+}
