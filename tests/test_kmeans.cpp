@@ -169,6 +169,9 @@ TEST_CASE("tracked_kmeans: too few points, no frames or no centres are refused w
   expect_error([&] { tracked_kmeans(s, 5, 0); }, {"clusters", "frame 2 has 4 points, fewer than the 5"});
   expect_error([&] { tracked_kmeans(s, 0, 0); }, {"clusters", "K >= 1"});
   expect_error([&] { tracked_kmeans(Sequence{}, 3, 0); }, {"at least one frame"});
+  KmeansTracking no_iters;
+  no_iters.max_iters = 0;
+  expect_error([&] { tracked_kmeans(s, 3, 0, no_iters); }, {"clusters", "max_iters >= 1 (got 3, 0)"});
 }
 
 TEST_CASE("centre_deformation: 0 for centres that move rigidly, the mean coefficient of variation otherwise") {
@@ -258,10 +261,10 @@ TEST_CASE("tracked_kmeans_best_of: the least deforming of the restarts, the same
     INFO("seed " << seed);
     KmeansChoice why;
     set_num_threads(1);
-    const std::vector<Tensor<float>> best = tracked_kmeans_best_of(seqs, 4, seed, 12, &why);
+    const std::vector<Tensor<float>> best = tracked_kmeans_best_of(seqs, 4, seed, 12, {}, &why);
     set_num_threads(2);
     KmeansChoice why2;
-    const std::vector<Tensor<float>> best2 = tracked_kmeans_best_of(seqs, 4, seed, 12, &why2);
+    const std::vector<Tensor<float>> best2 = tracked_kmeans_best_of(seqs, 4, seed, 12, {}, &why2);
     set_num_threads(threads);
     CHECK(std::equal(best[0].begin(), best[0].end(), best2[0].begin()));
     CHECK(why.chosen == why2.chosen);
@@ -355,11 +358,14 @@ TEST_CASE("tracked_kmeans, KmeansMotion::rigid: clusters that move by more than 
   const double shift[3] = {0.8, 0.1, 0}, zero[3] = {0, 0, 0};
   const Sequence s = moving_l(12, 0.15, shift, 4);
   const std::vector<Sequence> seqs{s};
+  KmeansTracking with_body, without;
+  with_body.motion = KmeansMotion::rigid;
+  without.motion = KmeansMotion::none;
   for (std::uint64_t seed : {0u, 1u, 2u}) {
     INFO("seed " << seed);
     const Tensor<float> rigid = tracked_kmeans(s, 3, seed);  // the default
-    const Tensor<float> still = tracked_kmeans(s, 3, seed, 100, KmeansMotion::none);
-    CHECK(std::equal(rigid.begin(), rigid.end(), tracked_kmeans(s, 3, seed, 100, KmeansMotion::rigid).begin()));
+    const Tensor<float> still = tracked_kmeans(s, 3, seed, without);
+    CHECK(std::equal(rigid.begin(), rigid.end(), tracked_kmeans(s, 3, seed, with_body).begin()));
     CHECK(std::equal(rigid.begin(), rigid.end(), tracked_kmeans(seqs, 3, seed)[0].begin()));
     bool slid = false;
     for (int k = 0; k < 3; ++k) {
@@ -377,11 +383,11 @@ TEST_CASE("tracked_kmeans, KmeansMotion::rigid: clusters that move by more than 
     CHECK(slid);  // without the motion they do not keep them (what the test is about)
     // tracked_kmeans_best_of tracks every restart the same way.
     KmeansChoice why;
-    const std::vector<Tensor<float>> best = tracked_kmeans_best_of(seqs, 3, seed, 4, &why);
+    const std::vector<Tensor<float>> best = tracked_kmeans_best_of(seqs, 3, seed, 4, {}, &why);
     const Tensor<float> kept = tracked_kmeans(s, 3, why.seeds[std::size_t(why.chosen)]);
     CHECK(std::equal(kept.begin(), kept.end(), best[0].begin()));
-    const std::vector<Tensor<float>> best_still = tracked_kmeans_best_of(seqs, 3, seed, 4, &why, 100, KmeansMotion::none);
-    const Tensor<float> kept_still = tracked_kmeans(s, 3, why.seeds[std::size_t(why.chosen)], 100, KmeansMotion::none);
+    const std::vector<Tensor<float>> best_still = tracked_kmeans_best_of(seqs, 3, seed, 4, without, &why);
+    const Tensor<float> kept_still = tracked_kmeans(s, 3, why.seeds[std::size_t(why.chosen)], without);
     CHECK(std::equal(kept_still.begin(), kept_still.end(), best_still[0].begin()));
   }
   CHECK(kmeans_motion_from_name("rigid") == KmeansMotion::rigid);
@@ -406,8 +412,8 @@ TEST_CASE("track_from, KmeansMotion::rigid: tracked back from the last frame, th
   const Tensor<float> fwd = tracked_kmeans(s, 3, 0);
   std::vector<double> last(9);
   for (int i = 0; i < 9; ++i) last[std::size_t(i)] = fwd[11 * 9 + i];
-  const Tensor<float> back = kmeans_detail::track_from(s, last, 11, 3, 100, m);
-  const Tensor<float> lost = kmeans_detail::track_from(s, last, 11, 3, 100, wrong);
+  const Tensor<float> back = kmeans_detail::track_from(s, last, 11, 3, m);
+  const Tensor<float> lost = kmeans_detail::track_from(s, last, 11, 3, wrong);
   bool slid = false;
   for (int k = 0; k < 3; ++k) {
     const int own = label_of(fwd, 0, k, s.frames[0], 60, zero);
@@ -498,19 +504,29 @@ TEST_CASE("smooth_centres: carried with the body, a rigid motion passes unchange
   expect_error([&] { smooth_centres(Tensor<float>({4, 3}), {}, 1.0); }, {"(T, K, 3)"});
 }
 
-TEST_CASE("tracked_kmeans_best_of, smooth > 0: the kept solution, then smooth_centres with the clip's motion") {
+TEST_CASE("tracked_kmeans_best_of, smooth > 0: the kept solution, then smooth_centres with the clip's motion; tracked_kmeans alike") {
   const double shift[3] = {0.3, 0.1, 0};
   const std::vector<Sequence> seqs{moving_l(10, 0.2, shift, 4)};
   for (KmeansMotion m : {KmeansMotion::rigid, KmeansMotion::none}) {
+    INFO("motion " << kmeans_motion_name(m));
+    KmeansTracking tracked, smoothed;
+    tracked.motion = smoothed.motion = m;
+    smoothed.smooth = 1.0;
     KmeansChoice why, why_s;
-    const std::vector<Tensor<float>> raw = tracked_kmeans_best_of(seqs, 3, 7, 4, &why, 100, m);
-    const std::vector<Tensor<float>> sm = tracked_kmeans_best_of(seqs, 3, 7, 4, &why_s, 100, m, 1.0);
+    const std::vector<Tensor<float>> raw = tracked_kmeans_best_of(seqs, 3, 7, 4, tracked, &why);
+    const std::vector<Tensor<float>> sm = tracked_kmeans_best_of(seqs, 3, 7, 4, smoothed, &why_s);
     CHECK(why.chosen == why_s.chosen);  // chosen on the centres as tracked
     const std::vector<RigidMotion> motion =
         m == KmeansMotion::rigid ? kmeans_detail::frame_motion(seqs[0]) : std::vector<RigidMotion>{};
     const Tensor<float> want = smooth_centres(raw[0], motion, 1.0);
     CHECK(std::equal(want.begin(), want.end(), sm[0].begin()));
     CHECK(!std::equal(raw[0].begin(), raw[0].end(), sm[0].begin()));
+    // tracked_kmeans smooths alike, so that one restart is tracked_kmeans with the same KmeansTracking.
+    const Tensor<float> single = tracked_kmeans(seqs[0], 3, 7, smoothed);
+    const Tensor<float> single_want = smooth_centres(tracked_kmeans(seqs[0], 3, 7, tracked), motion, 1.0);
+    CHECK(std::equal(single_want.begin(), single_want.end(), single.begin()));
+    CHECK(std::equal(single.begin(), single.end(), tracked_kmeans(seqs, 3, 7, smoothed)[0].begin()));
+    CHECK(std::equal(single.begin(), single.end(), tracked_kmeans_best_of(seqs, 3, 7, 1, smoothed)[0].begin()));
   }
 }
 
@@ -524,7 +540,11 @@ TEST_CASE("tracked_kmeans, frame_iters: the first frame until it settles, every 
     INFO("seed " << seed);
     for (KmeansMotion m : {KmeansMotion::none, KmeansMotion::rigid}) {
       INFO("motion " << kmeans_motion_name(m));
-      const Tensor<float> one = tracked_kmeans(s, K, seed, 100, m, 1);
+      KmeansTracking one_step, settle, capped_high;
+      one_step.motion = settle.motion = capped_high.motion = m;
+      one_step.frame_iters = 1;
+      capped_high.frame_iters = 100;
+      const Tensor<float> one = tracked_kmeans(s, K, seed, one_step);
       // By hand: k-means++ and Lloyd until nothing changes in frame 0, then (after the motion) one step a frame.
       Rng rng(seed);
       std::vector<double> c = kmeans_detail::kmeans_pp(s.frames[0], K, rng);
@@ -540,20 +560,25 @@ TEST_CASE("tracked_kmeans, frame_iters: the first frame until it settles, every 
         kmeans_detail::lloyd(s.frames[std::size_t(t)], c, K, t == 0 ? 100 : 1);
         for (int i = 0; i < K * 3; ++i) CHECK(one[t * K * 3 + i] == float(c[std::size_t(i)]));
       }
-      const Tensor<float> settled = tracked_kmeans(s, K, seed, 100, m);
+      const Tensor<float> settled = tracked_kmeans(s, K, seed, settle);
       // 0 and a cap no frame reaches are the same; 1 is not (what the case is about).
-      const Tensor<float> high = tracked_kmeans(s, K, seed, 100, m, 100);
+      const Tensor<float> high = tracked_kmeans(s, K, seed, capped_high);
       CHECK(std::equal(settled.begin(), settled.end(), high.begin()));
       CHECK(std::equal(settled.begin(), settled.begin() + K * 3, one.begin()));  // frame 0 alike
       CHECK(!std::equal(settled.begin(), settled.end(), one.begin()));
       // tracked_kmeans_best_of and the several-clip form pass it on.
-      CHECK(std::equal(one.begin(), one.end(), tracked_kmeans(seqs, K, seed, 100, m, 1)[0].begin()));
+      CHECK(std::equal(one.begin(), one.end(), tracked_kmeans(seqs, K, seed, one_step)[0].begin()));
       KmeansChoice why;
-      const std::vector<Tensor<float>> best = tracked_kmeans_best_of(seqs, K, seed, 3, &why, 100, m, 0, 1);
-      const Tensor<float> kept = tracked_kmeans(s, K, why.seeds[std::size_t(why.chosen)], 100, m, 1);
+      const std::vector<Tensor<float>> best = tracked_kmeans_best_of(seqs, K, seed, 3, one_step, &why);
+      const Tensor<float> kept = tracked_kmeans(s, K, why.seeds[std::size_t(why.chosen)], one_step);
       CHECK(std::equal(kept.begin(), kept.end(), best[0].begin()));
     }
   }
-  expect_error([&] { tracked_kmeans(s, 3, 0, 100, KmeansMotion::none, -1); }, {"frame_iters -1", ">= 0"});
-  expect_error([&] { tracked_kmeans_best_of(seqs, 3, 0, 2, nullptr, 100, KmeansMotion::none, 0, -3); }, {"frame_iters -3"});
+  KmeansTracking negative;
+  negative.motion = KmeansMotion::none;
+  negative.frame_iters = -1;
+  expect_error([&] { tracked_kmeans(s, 3, 0, negative); }, {"frame_iters -1", ">= 0"});
+  negative.frame_iters = -3;
+  expect_error([&] { tracked_kmeans_best_of(seqs, 3, 0, 2, negative); }, {"frame_iters -3"});
+  expect_error([&] { tracked_kmeans(seqs, 3, 0, negative); }, {"frame_iters -3"});
 }

@@ -166,8 +166,19 @@ void run_import(const ImportArgs&) {
 }
 #endif
 
-// The tool's tracked k-means, shared by train-skeleton's targets and `marionette kmeans` so that both draw
-// the same centres (the library's own defaults keep the sessions before each of these).
+// Which of the tracked k-means solutions was kept (tracked_kmeans_best_of), on stderr.
+void print_kmeans_choice(const char* who, const KmeansChoice& c) {
+  if (c.seeds.size() < 2) return;
+  const auto [lo, hi] = std::minmax_element(c.deformation.begin(), c.deformation.end());
+  std::fprintf(stderr, "%s: k-means: kept solution %d of %zu (seed %llu), the least deforming: %.4f (the others up to %.4f)\n",
+               who, c.chosen, c.seeds.size(), (unsigned long long)c.seeds[std::size_t(c.chosen)], *lo, *hi);
+}
+
+// The tool's tracked k-means, shared by train-skeleton's targets and `marionette kmeans`: the same settings
+// draw the same centres in both (the library's own defaults keep the sessions before each of these). Their
+// defaults differ in one place: train-skeleton's motion follows the preset (motion_for_preset: none for panda),
+// while `marionette kmeans` has no preset and tracks with the rigid motion unless --motion none, so on a panda
+// body the two draw different centres unless told the same motion.
 struct KmeansSettings {
   int restarts = 16;            // the least deforming of 16 solutions (session 23)
   std::string motion = "rigid";  // each tracked with the body's rigid motion (session 24)
@@ -175,8 +186,26 @@ struct KmeansSettings {
   int frame_iters = 8;           // at most 8 Lloyd iterations in each frame after the first (session 27)
   // train-skeleton's motion when --kmeans-motion is not given: none for the panda preset, a robot arm whose base
   // stands still (or nearly: the built-in arm's platform drifts up to 10 cm over 80 frames), whose centres the
-  // whole-body motion moves off the still base (docs/QUALITY.md, session 27); rigid for every other body.
-  static std::string motion_for_preset(const std::string& preset) { return preset == "panda" ? "none" : "rigid"; }
+  // whole-body motion moves off the still base (docs/QUALITY.md, session 27); the default above for every other
+  // body.
+  static std::string motion_for_preset(const std::string& preset) {
+    return preset == "panda" ? "none" : KmeansSettings{}.motion;
+  }
+  // The library's tracking for these (max_iters its default: 100 Lloyd iterations in the first frame).
+  KmeansTracking tracking() const {
+    KmeansTracking t;
+    t.motion = kmeans_motion_from_name(motion);
+    t.frame_iters = frame_iters;
+    t.smooth = smooth;
+    return t;
+  }
+  // K centres per frame of every clip, numbered alike, seeded by `seed`; which solution was kept goes to stderr.
+  std::vector<Tensor<float>> draw(const std::vector<Sequence>& seqs, int K, std::uint64_t seed, const char* who) const {
+    KmeansChoice why;
+    std::vector<Tensor<float>> cs = tracked_kmeans_best_of(seqs, K, seed, restarts, tracking(), &why);
+    print_kmeans_choice(who, why);
+    return cs;
+  }
 };
 
 // ---- train-skeleton ---------------------------------------------------------------------------------
@@ -196,28 +225,20 @@ struct TrainArgs {
   std::string preset = "panda", config = "fast", out;
   // --kmeans-targets / --no-kmeans-targets; neither: on for the fast configuration, off for paper (session 22)
   bool kmeans_on = false, kmeans_off = false;
+  KmeansSettings kmeans;      // --kmeans-restarts, --kmeans-smooth, --kmeans-frame-iters; run_train sets its motion:
   std::string kmeans_motion;  // --kmeans-motion; empty: KmeansSettings::motion_for_preset(preset)
   pipeline::Stage1Options opt;
-  TrainArgs() {
-    const KmeansSettings d;  // the same centres as `marionette kmeans` draws by default
-    opt.kmeans_restarts = d.restarts;
-    opt.kmeans_smooth = d.smooth;
-    opt.kmeans_frame_iters = d.frame_iters;
-  }
 };
-
-// Which of the tracked k-means solutions was kept (tracked_kmeans_best_of), on stderr.
-void print_kmeans_choice(const char* who, const KmeansChoice& c) {
-  if (c.seeds.size() < 2) return;
-  const auto [lo, hi] = std::minmax_element(c.deformation.begin(), c.deformation.end());
-  std::fprintf(stderr, "%s: k-means: kept solution %d of %zu (seed %llu), the least deforming: %.4f (the others up to %.4f)\n",
-               who, c.chosen, c.seeds.size(), (unsigned long long)c.seeds[std::size_t(c.chosen)], *lo, *hi);
-}
 
 pipeline::Stage1Result run_train(TrainArgs a) {
   a.opt.detector = a.config == "paper" ? model::DetectorConfig::paper() : model::DetectorConfig::fast();
   a.opt.preset = a.preset;
-  a.opt.kmeans_motion = a.kmeans_motion.empty() ? KmeansSettings::motion_for_preset(a.preset) : a.kmeans_motion;
+  a.kmeans.motion = a.kmeans_motion.empty() ? KmeansSettings::motion_for_preset(a.preset) : a.kmeans_motion;
+  // The run's identity records the targets' settings (Stage1Options::kmeans_*), so that it is not resumed on others.
+  a.opt.kmeans_restarts = a.kmeans.restarts;
+  a.opt.kmeans_motion = a.kmeans.motion;
+  a.opt.kmeans_smooth = a.kmeans.smooth;
+  a.opt.kmeans_frame_iters = a.kmeans.frame_iters;
   if (a.grid > 0) a.opt.detector.grid = a.grid;
   if (!a.decoder_widths.empty()) {
     a.opt.detector.dec_adjust = a.decoder_widths[0];
@@ -271,14 +292,9 @@ pipeline::Stage1Result run_train(TrainArgs a) {
                  a.opt.kmeans_targets ? ", on tracked k-means targets (not the paper's)"
                  : a.opt.supervise_gt ? ", GT-supervised (paper Table 2)" : "",
                  a.opt.steps, a.opt.batch, a.opt.clip_len, a.out.c_str());
-    if (a.opt.kmeans_targets) {  // K centres, seeded by --seed, stand in for the joints; numbered alike in every sequence
-      KmeansChoice why;
-      for (Tensor<float>& c : tracked_kmeans_best_of(seqs, probe.detector.keypoints, a.opt.seed, a.opt.kmeans_restarts,
-                                                        &why, 100, kmeans_motion_from_name(a.opt.kmeans_motion),
-                                                        a.opt.kmeans_smooth, a.opt.kmeans_frame_iters))
+    if (a.opt.kmeans_targets)  // K centres, seeded by --seed, stand in for the joints; numbered alike in every sequence
+      for (Tensor<float>& c : a.kmeans.draw(seqs, probe.detector.keypoints, a.opt.seed, "train-skeleton"))
         a.opt.ground_truth.push_back(GroundTruth{std::move(c), {}, {}});
-      print_kmeans_choice("train-skeleton", why);
-    }
   }
   auto r = pipeline::train_stage1(seqs, a.opt, a.out);
   std::fprintf(stderr, "train-skeleton: %lld steps%s in %.1f s, final loss %.4f, checkpoint %s\n", r.steps_done,
@@ -355,11 +371,7 @@ struct KmeansArgs {
 void run_kmeans(const KmeansArgs& a) {
   std::vector<Sequence> seqs;
   for (const auto& p : a.data) seqs.push_back(load_data(p));
-  KmeansChoice why;
-  const std::vector<Tensor<float>> cs = tracked_kmeans_best_of(seqs, a.k, a.seed, a.s.restarts, &why, 100,
-                                                                 kmeans_motion_from_name(a.s.motion), a.s.smooth,
-                                                                 a.s.frame_iters);
-  print_kmeans_choice("kmeans", why);
+  const std::vector<Tensor<float>> cs = a.s.draw(seqs, a.k, a.seed, "kmeans");
   for (std::size_t i = 0; i < cs.size(); ++i) {
     const std::string dir = seqs.size() == 1 ? a.out : a.out + "/clip_" + std::to_string(i);
     fs::create_directories(dir);
@@ -500,7 +512,7 @@ int main(int argc, char** argv) {
                   "by --seed; no ground truth used; several --data clips are numbered alike, each later one bridged "
                   "at its frame most like one seen); higher SC than the paper's losses on every body "
                   "(docs/QUALITY.md, sessions 19-22); with --config paper, adds it to the paper's losses");
-  train->add_option("--kmeans-restarts", ta.opt.kmeans_restarts,
+  train->add_option("--kmeans-restarts", ta.kmeans.restarts,
                     "not the paper's: draw this many tracked k-means solutions for the targets and keep the one whose "
                     "centres deform least over the frames (the mean coefficient of variation of their pairwise "
                     "distances; docs/QUALITY.md, session 23); 1: the single solution of sessions 19-22")
@@ -512,13 +524,13 @@ int main(int argc, char** argv) {
                     "frame's centres where they are (sessions 19-23), for a body on a still base. Default: none "
                     "with --preset panda (a robot arm; since session 27), rigid with every other preset")
       ->check(CLI::IsMember({"rigid", "none"}));
-  train->add_option("--kmeans-smooth", ta.opt.kmeans_smooth,
+  train->add_option("--kmeans-smooth", ta.kmeans.smooth,
                     "not the paper's: average the kept centres over the frames with Gaussian weights of this sigma "
                     "(in frames), each neighbour carried with the body's rigid motion, so that the sampling noise of "
                     "single frames does not decide which centre is nearest a joint (docs/QUALITY.md, session 26); "
                     "0: as tracked (sessions 19-25)")
       ->capture_default_str()->check(CLI::NonNegativeNumber);
-  train->add_option("--kmeans-frame-iters", ta.opt.kmeans_frame_iters,
+  train->add_option("--kmeans-frame-iters", ta.kmeans.frame_iters,
                     "not the paper's: at most this many Lloyd iterations in each frame after the first, so that a "
                     "centre follows its part's motion without being carried across to the next part as the "
                     "iterations settle (docs/QUALITY.md, session 27); 0: until no point changes centre (sessions "

@@ -5,14 +5,18 @@
 //   Tensor<float> c = tracked_kmeans(seq, 24, /*seed=*/0);   // (T, 24, 3), in the sequence's coordinates
 //   std::vector<Tensor<float>> cs = tracked_kmeans(seqs, 24, 0);  // several clips of one body, numbered alike
 //   KmeansChoice why;
-//   cs = tracked_kmeans_best_of(seqs, 24, 0, /*restarts=*/16, &why);   // the least deforming of 16 solutions
-//   c = tracked_kmeans(seq, 24, 0, 100, KmeansMotion::none);  // centres not moved with the body (sessions 19-23)
+//   cs = tracked_kmeans_best_of(seqs, 24, 0, /*restarts=*/16, {}, &why);  // the least deforming of 16 solutions
+//   KmeansTracking still;               // how the centres follow the points (see KmeansTracking below)
+//   still.motion = KmeansMotion::none;  // centres not moved with the body (sessions 19-23)
+//   c = tracked_kmeans(seq, 24, 0, still);
+//   cs = tracked_kmeans_best_of(seqs, 24, 0, 16, still, &why);  // every restart tracked so
 //
 // Frame 0 starts from k-means++ (Arthur and Vassilvitskii 2007: each next centre drawn with probability
 // proportional to the squared distance to the nearest one drawn so far), with the seeded Rng; every frame
 // then runs Lloyd iterations (assign each point to its nearest centre, move each centre to the mean of its
-// points) until no point changes centre or max_iters. A centre that loses all its points stays where it is.
-// Sums are in double precision and in point order, so the result depends on the seed only.
+// points) until no point changes centre or max_iters (a field of KmeansTracking, as are motion, frame_iters and
+// smooth below). A centre that loses all its points stays where it is. Sums are in double precision and in
+// point order, so the result depends on the seed (and the KmeansTracking) only.
 //
 // KmeansMotion::rigid (the default since session 24; not the paper's): before a frame's Lloyd iterations the
 // last frame's centres are moved by the rigid motion that takes the last frame's points onto this frame's
@@ -63,6 +67,27 @@ inline KmeansMotion kmeans_motion_from_name(const std::string& s) {
   MARIONETTE_CHECK(s == "rigid" || s == "none", "k-means motion '", s, "': expected rigid or none");
   return s == "rigid" ? KmeansMotion::rigid : KmeansMotion::none;
 }
+
+// How tracked_kmeans and tracked_kmeans_best_of follow the points from frame to frame, and what they do with
+// the centres after. One struct for all three functions, and every field means the same in each, so that
+// tracked_kmeans_best_of with one restart is tracked_kmeans with the same KmeansTracking. The defaults are the
+// library's and stay as they are, so that a caller's results of before do not change; the `marionette` tool
+// draws with its own (KmeansSettings in tools/marionette.cpp: frame_iters 8, smooth 1, and 16 restarts).
+// How many restarts is not here: it is tracked_kmeans_best_of's own argument, the one thing that function adds.
+struct KmeansTracking {
+  // At most this many Lloyd iterations in the first frame (>= 1), and in every frame when frame_iters = 0.
+  int max_iters = 100;
+  // How each frame's centres start from the last frame's: moved with the body (rigid, since session 24) or where
+  // they are (none, sessions 19-23); the top of this file.
+  KmeansMotion motion = KmeansMotion::rigid;
+  // > 0: at most this many in every frame after the first (and never more than max_iters; session 27, the top
+  // of this file); 0: max_iters in every frame. Must be >= 0.
+  int frame_iters = 0;
+  // > 0: the centres of each clip then averaged over the frames, smooth_centres with this sigma in frames and
+  // the clip's motion (session 26); by tracked_kmeans_best_of after it has chosen, its deformation scored on the
+  // centres as tracked. 0 (or less): as tracked.
+  double smooth = 0;
+};
 
 // A rigid motion x -> R x + t.
 struct RigidMotion {
@@ -174,12 +199,14 @@ inline void check_frames(const Sequence& seq, int K, int max_iters) {
                      K, " k-means centres");
 }
 
-// Tracks seq from the centres c of frame t0: Lloyd's iterations in frame t0, then each later frame from the
-// one before it, then each earlier frame (t0 - 1 down to 0) from the one after it. motion: empty, or
-// frame_motion(seq) (motion[t] takes frame t - 1 onto frame t; its inverse is used going back). frame_iters
-// > 0: at most that many iterations in every frame but t0 (check_iters; 0: max_iters in every frame).
-inline Tensor<float> track_from(const Sequence& seq, std::vector<double> c, index_t t0, int K, int max_iters,
-                                const std::vector<RigidMotion>& motion = {}, int frame_iters = 0) {
+// Tracks seq from the centres c of frame t0: Lloyd's iterations in frame t0 (at most tracking.max_iters), then
+// each later frame from the one before it, then each earlier frame (t0 - 1 down to 0) from the one after it,
+// each at most tracking.frame_iters when that is > 0 (checked by the caller: check_iters). motion: empty, or
+// frame_motion(seq) (motion[t] takes frame t - 1 onto frame t; its inverse is used going back), as the caller
+// chose by tracking.motion; tracking.smooth is the caller's to apply, too.
+inline Tensor<float> track_from(const Sequence& seq, std::vector<double> c, index_t t0, int K,
+                                const std::vector<RigidMotion>& motion, const KmeansTracking& tracking = {}) {
+  const int max_iters = tracking.max_iters, frame_iters = tracking.frame_iters;
   const index_t T = index_t(seq.frames.size());
   Tensor<float> out({T, index_t(K), 3});
   auto move = [&](const RigidMotion& m, bool inverse) {
@@ -277,126 +304,6 @@ inline double energy(const Points& P, const double m[3], index_t step, const dou
 
 }  // namespace kmeans_detail
 
-// (T, K, 3) centres per frame, in the sequence's coordinates. Every frame needs at least K points.
-inline Tensor<float> tracked_kmeans(const Sequence& seq, int K, std::uint64_t seed, int max_iters = 100,
-                                    KmeansMotion motion = KmeansMotion::rigid, int frame_iters = 0) {
-  kmeans_detail::check_frames(seq, K, max_iters);
-  kmeans_detail::check_iters(frame_iters);
-  Rng rng(seed);
-  return kmeans_detail::track_from(seq, kmeans_detail::kmeans_pp(seq.frames[0], K, rng), 0, K, max_iters,
-                                   motion == KmeansMotion::rigid ? kmeans_detail::frame_motion(seq)
-                                                                 : std::vector<RigidMotion>{},
-                                   frame_iters);
-}
-
-// Several sequences of one body, their centres numbered alike. The first is tracked as above. A later one is
-// bridged to the frames tracked before it at the pair of frames that look most alike: of its frames and the
-// frames already tracked (of any sequence before it), the pair whose k-means energy is least, the new frame's
-// points against the old frame's centres with both frames moved to their points' mean. The new sequence is
-// tracked from that frame, started from the old frame's centres moved with it, forward to its end and back to
-// its start. So centre k keeps its part in a clip wherever the clip passes through a pose the body took
-// before, wherever in the room it is. Not matched: a clip whose poses are all new, or that faces another way
-// (the energy is not rotated); it gets the nearest pose's centres and Lloyd's iterations move them, so the
-// numbering is carried as far as the poses allow. The search looks at most at 32 frames of the new clip, 512
-// of the old ones and 500 points of a frame, evenly spaced, so its cost does not grow with the data.
-// (kmeans_detail::track_clips takes each clip's frame_motion, or empty ones, computed by the caller.)
-namespace kmeans_detail {
-inline std::vector<Tensor<float>> track_clips(const std::vector<Sequence>& seqs, int K, std::uint64_t seed, int max_iters,
-                                              const std::vector<std::vector<RigidMotion>>& motions, int frame_iters = 0) {
-  Rng rng(seed);
-  std::vector<Tensor<float>> out;
-  std::vector<std::vector<double>> seen;  // every tracked frame's centres, moved by minus its points' mean
-  for (std::size_t i = 0; i < seqs.size(); ++i) {
-    const Sequence& s = seqs[i];
-    const index_t T = index_t(s.frames.size());
-    if (seen.empty()) {
-      out.push_back(track_from(s, kmeans_pp(s.frames[0], K, rng), 0, K, max_iters, motions[i], frame_iters));
-    } else {
-      const index_t F = index_t(seen.size()), new_step = (T + 31) / 32, old_step = (F + 511) / 512;
-      double best = std::numeric_limits<double>::infinity();
-      index_t t0 = 0, f0 = 0;
-      for (index_t t = 0; t < T; t += new_step) {
-        const Points& P = s.frames[std::size_t(t)];
-        double m[3];
-        mean_of(P, m);
-        const index_t pstep = std::max<index_t>(1, P.rows() / 500);
-        for (index_t f = 0; f < F; f += old_step) {
-          const double e = energy(P, m, pstep, seen[std::size_t(f)].data(), K);
-          if (e < best) best = e, t0 = t, f0 = f;  // the first among equals
-        }
-      }
-      double m[3];
-      mean_of(s.frames[std::size_t(t0)], m);
-      std::vector<double> c = seen[std::size_t(f0)];
-      for (int k = 0; k < K; ++k)
-        for (int d = 0; d < 3; ++d) c[std::size_t(k) * 3 + d] += m[d];
-      out.push_back(track_from(s, std::move(c), t0, K, max_iters, motions[i], frame_iters));
-    }
-    const Tensor<float>& o = out.back();
-    for (index_t t = 0; t < T; ++t) {
-      double m[3];
-      mean_of(s.frames[std::size_t(t)], m);
-      std::vector<double> cand(std::size_t(K) * 3);
-      for (int k = 0; k < K; ++k)
-        for (int d = 0; d < 3; ++d) cand[std::size_t(k) * 3 + d] = double(o[(t * K + k) * 3 + d]) - m[d];
-      seen.push_back(std::move(cand));
-    }
-  }
-  return out;
-}
-
-inline std::vector<std::vector<RigidMotion>> clip_motions(const std::vector<Sequence>& seqs, KmeansMotion motion) {
-  std::vector<std::vector<RigidMotion>> m(seqs.size());
-  if (motion == KmeansMotion::rigid)
-    for (std::size_t i = 0; i < seqs.size(); ++i) m[i] = frame_motion(seqs[i]);
-  return m;
-}
-}  // namespace kmeans_detail
-
-inline std::vector<Tensor<float>> tracked_kmeans(const std::vector<Sequence>& seqs, int K, std::uint64_t seed,
-                                                 int max_iters = 100, KmeansMotion motion = KmeansMotion::rigid,
-                                                 int frame_iters = 0) {
-  for (const Sequence& s : seqs) kmeans_detail::check_frames(s, K, max_iters);
-  kmeans_detail::check_iters(frame_iters);
-  return kmeans_detail::track_clips(seqs, K, seed, max_iters, kmeans_detail::clip_motions(seqs, motion), frame_iters);
-}
-
-// How much a solution's centres change their configuration over the frames (not the paper's; session 23): the
-// mean, over every pair of centres, of the coefficient of variation of their distance (its standard deviation
-// over the frames of every clip, over its mean). A body is rigid parts that turn at joints, so centres that
-// each stay on one part keep their distances but for the turning between the parts; a centre that slides over
-// a joint, or hands its points to another part, changes them. Pairs whose mean distance is 0 (two centres on
-// one point throughout) count 0. cs: (T, K, 3) per clip, as tracked_kmeans returns; K >= 2 (K = 1 gives 0).
-inline double centre_deformation(const std::vector<Tensor<float>>& cs) {
-  MARIONETTE_CHECK(!cs.empty() && cs[0].rank() == 3 && cs[0].dim(2) == 3, "centre_deformation: needs (T, K, 3) centres");
-  const index_t K = cs[0].dim(1);
-  std::vector<double> s1(std::size_t(K * K)), s2(std::size_t(K * K));
-  double frames = 0;
-  for (const Tensor<float>& c : cs) {
-    MARIONETTE_CHECK(c.rank() == 3 && c.dim(1) == K && c.dim(2) == 3, "centre_deformation: every clip needs (T, ", K, ", 3) centres");
-    for (index_t t = 0; t < c.dim(0); ++t, ++frames)
-      for (index_t a = 0; a < K; ++a)
-        for (index_t b = a + 1; b < K; ++b) {
-          double d2 = 0;
-          for (int d = 0; d < 3; ++d) {
-            const double x = double(c[(t * K + a) * 3 + d]) - double(c[(t * K + b) * 3 + d]);
-            d2 += x * x;
-          }
-          const double dist = std::sqrt(d2);
-          s1[std::size_t(a * K + b)] += dist;
-          s2[std::size_t(a * K + b)] += d2;
-        }
-  }
-  double sum = 0;
-  index_t pairs = 0;
-  for (index_t a = 0; a < K; ++a)
-    for (index_t b = a + 1; b < K; ++b, ++pairs) {
-      const double m = s1[std::size_t(a * K + b)] / frames, v = s2[std::size_t(a * K + b)] / frames - m * m;
-      if (m > 0) sum += std::sqrt(std::max(v, 0.0)) / m;
-    }
-  return pairs ? sum / double(pairs) : 0.0;
-}
-
 // Not the paper's (session 26): the centres c (T, K, 3) of one clip averaged over the frames around each, with
 // Gaussian weights exp(-d^2 / (2 sigma^2)) over the frames d = -ceil(3 sigma) .. ceil(3 sigma) away (fewer at
 // the clip's ends, the weights renormalized), each neighbour's centres first carried into frame t by the
@@ -455,6 +362,137 @@ inline Tensor<float> smooth_centres(const Tensor<float>& c, const std::vector<Ri
   return out;
 }
 
+// (T, K, 3) centres per frame, in the sequence's coordinates. Every frame needs at least K points.
+inline Tensor<float> tracked_kmeans(const Sequence& seq, int K, std::uint64_t seed, const KmeansTracking& tracking = {}) {
+  kmeans_detail::check_frames(seq, K, tracking.max_iters);
+  kmeans_detail::check_iters(tracking.frame_iters);
+  Rng rng(seed);
+  const std::vector<RigidMotion> motion =
+      tracking.motion == KmeansMotion::rigid ? kmeans_detail::frame_motion(seq) : std::vector<RigidMotion>{};
+  const Tensor<float> out =
+      kmeans_detail::track_from(seq, kmeans_detail::kmeans_pp(seq.frames[0], K, rng), 0, K, motion, tracking);
+  return tracking.smooth > 0 ? smooth_centres(out, motion, tracking.smooth) : out;
+}
+
+// Several sequences of one body, their centres numbered alike. The first is tracked as above. A later one is
+// bridged to the frames tracked before it at the pair of frames that look most alike: of its frames and the
+// frames already tracked (of any sequence before it), the pair whose k-means energy is least, the new frame's
+// points against the old frame's centres with both frames moved to their points' mean. The new sequence is
+// tracked from that frame, started from the old frame's centres moved with it, forward to its end and back to
+// its start. So centre k keeps its part in a clip wherever the clip passes through a pose the body took
+// before, wherever in the room it is. Not matched: a clip whose poses are all new, or that faces another way
+// (the energy is not rotated); it gets the nearest pose's centres and Lloyd's iterations move them, so the
+// numbering is carried as far as the poses allow. The search looks at most at 32 frames of the new clip, 512
+// of the old ones and 500 points of a frame, evenly spaced, so its cost does not grow with the data.
+// (kmeans_detail::track_clips takes each clip's frame_motion, or empty ones, computed by the caller from
+// tracking.motion: clip_motions; and leaves tracking.smooth to the caller: smooth_clips.)
+namespace kmeans_detail {
+inline std::vector<Tensor<float>> track_clips(const std::vector<Sequence>& seqs, int K, std::uint64_t seed,
+                                              const std::vector<std::vector<RigidMotion>>& motions,
+                                              const KmeansTracking& tracking = {}) {
+  Rng rng(seed);
+  std::vector<Tensor<float>> out;
+  std::vector<std::vector<double>> seen;  // every tracked frame's centres, moved by minus its points' mean
+  for (std::size_t i = 0; i < seqs.size(); ++i) {
+    const Sequence& s = seqs[i];
+    const index_t T = index_t(s.frames.size());
+    if (seen.empty()) {
+      out.push_back(track_from(s, kmeans_pp(s.frames[0], K, rng), 0, K, motions[i], tracking));
+    } else {
+      const index_t F = index_t(seen.size()), new_step = (T + 31) / 32, old_step = (F + 511) / 512;
+      double best = std::numeric_limits<double>::infinity();
+      index_t t0 = 0, f0 = 0;
+      for (index_t t = 0; t < T; t += new_step) {
+        const Points& P = s.frames[std::size_t(t)];
+        double m[3];
+        mean_of(P, m);
+        const index_t pstep = std::max<index_t>(1, P.rows() / 500);
+        for (index_t f = 0; f < F; f += old_step) {
+          const double e = energy(P, m, pstep, seen[std::size_t(f)].data(), K);
+          if (e < best) best = e, t0 = t, f0 = f;  // the first among equals
+        }
+      }
+      double m[3];
+      mean_of(s.frames[std::size_t(t0)], m);
+      std::vector<double> c = seen[std::size_t(f0)];
+      for (int k = 0; k < K; ++k)
+        for (int d = 0; d < 3; ++d) c[std::size_t(k) * 3 + d] += m[d];
+      out.push_back(track_from(s, std::move(c), t0, K, motions[i], tracking));
+    }
+    const Tensor<float>& o = out.back();
+    for (index_t t = 0; t < T; ++t) {
+      double m[3];
+      mean_of(s.frames[std::size_t(t)], m);
+      std::vector<double> cand(std::size_t(K) * 3);
+      for (int k = 0; k < K; ++k)
+        for (int d = 0; d < 3; ++d) cand[std::size_t(k) * 3 + d] = double(o[(t * K + k) * 3 + d]) - m[d];
+      seen.push_back(std::move(cand));
+    }
+  }
+  return out;
+}
+
+inline std::vector<std::vector<RigidMotion>> clip_motions(const std::vector<Sequence>& seqs, KmeansMotion motion) {
+  std::vector<std::vector<RigidMotion>> m(seqs.size());
+  if (motion == KmeansMotion::rigid)
+    for (std::size_t i = 0; i < seqs.size(); ++i) m[i] = frame_motion(seqs[i]);
+  return m;
+}
+
+// smooth > 0: each clip's centres averaged over its frames with its motion (smooth_centres); else as tracked.
+inline void smooth_clips(std::vector<Tensor<float>>& cs, const std::vector<std::vector<RigidMotion>>& motions,
+                         double smooth) {
+  if (smooth > 0)
+    for (std::size_t i = 0; i < cs.size(); ++i) cs[i] = smooth_centres(cs[i], motions[i], smooth);
+}
+}  // namespace kmeans_detail
+
+inline std::vector<Tensor<float>> tracked_kmeans(const std::vector<Sequence>& seqs, int K, std::uint64_t seed,
+                                                 const KmeansTracking& tracking = {}) {
+  for (const Sequence& s : seqs) kmeans_detail::check_frames(s, K, tracking.max_iters);
+  kmeans_detail::check_iters(tracking.frame_iters);
+  const std::vector<std::vector<RigidMotion>> motions = kmeans_detail::clip_motions(seqs, tracking.motion);
+  std::vector<Tensor<float>> out = kmeans_detail::track_clips(seqs, K, seed, motions, tracking);
+  kmeans_detail::smooth_clips(out, motions, tracking.smooth);
+  return out;
+}
+
+// How much a solution's centres change their configuration over the frames (not the paper's; session 23): the
+// mean, over every pair of centres, of the coefficient of variation of their distance (its standard deviation
+// over the frames of every clip, over its mean). A body is rigid parts that turn at joints, so centres that
+// each stay on one part keep their distances but for the turning between the parts; a centre that slides over
+// a joint, or hands its points to another part, changes them. Pairs whose mean distance is 0 (two centres on
+// one point throughout) count 0. cs: (T, K, 3) per clip, as tracked_kmeans returns; K >= 2 (K = 1 gives 0).
+inline double centre_deformation(const std::vector<Tensor<float>>& cs) {
+  MARIONETTE_CHECK(!cs.empty() && cs[0].rank() == 3 && cs[0].dim(2) == 3, "centre_deformation: needs (T, K, 3) centres");
+  const index_t K = cs[0].dim(1);
+  std::vector<double> s1(std::size_t(K * K)), s2(std::size_t(K * K));
+  double frames = 0;
+  for (const Tensor<float>& c : cs) {
+    MARIONETTE_CHECK(c.rank() == 3 && c.dim(1) == K && c.dim(2) == 3, "centre_deformation: every clip needs (T, ", K, ", 3) centres");
+    for (index_t t = 0; t < c.dim(0); ++t, ++frames)
+      for (index_t a = 0; a < K; ++a)
+        for (index_t b = a + 1; b < K; ++b) {
+          double d2 = 0;
+          for (int d = 0; d < 3; ++d) {
+            const double x = double(c[(t * K + a) * 3 + d]) - double(c[(t * K + b) * 3 + d]);
+            d2 += x * x;
+          }
+          const double dist = std::sqrt(d2);
+          s1[std::size_t(a * K + b)] += dist;
+          s2[std::size_t(a * K + b)] += d2;
+        }
+  }
+  double sum = 0;
+  index_t pairs = 0;
+  for (index_t a = 0; a < K; ++a)
+    for (index_t b = a + 1; b < K; ++b, ++pairs) {
+      const double m = s1[std::size_t(a * K + b)] / frames, v = s2[std::size_t(a * K + b)] / frames - m * m;
+      if (m > 0) sum += std::sqrt(std::max(v, 0.0)) / m;
+    }
+  return pairs ? sum / double(pairs) : 0.0;
+}
+
 // The seed of restart r of tracked_kmeans_best_of: r = 0 is `seed` itself (so one restart is tracked_kmeans),
 // the others are drawn in order from a generator of its own, so that they share no stream with Rng(seed).
 inline std::uint64_t kmeans_restart_seed(std::uint64_t seed, int r) {
@@ -476,32 +514,30 @@ struct KmeansChoice {
 // the first among equals) is returned: the unsupervised choice, as scikit-learn's n_init keeps the least
 // energy, but by rigidity, because the solutions' energies barely differ while their numbering of the parts
 // does (docs/QUALITY.md, "Sixteen k-means solutions, the most rigid kept"). The restarts run in parallel_for;
-// the result depends on the seed and the restart count only. smooth > 0: the kept centres are then averaged
-// over the frames (smooth_centres with that sigma, in frames, and the clip's motion; session 26). frame_iters
-// as tracked_kmeans (session 27).
+// the result depends on the seed, the restart count and the tracking only. Every restart is tracked as
+// `tracking` says, and tracking.smooth > 0 then averages the kept centres over the frames (after the choice: the
+// deformation is scored on the centres as tracked). choice: if given, which restart was kept and why.
 inline std::vector<Tensor<float>> tracked_kmeans_best_of(const std::vector<Sequence>& seqs, int K, std::uint64_t seed,
-                                                         int restarts, KmeansChoice* choice = nullptr, int max_iters = 100,
-                                                         KmeansMotion motion = KmeansMotion::rigid, double smooth = 0,
-                                                         int frame_iters = 0) {
+                                                         int restarts, const KmeansTracking& tracking = {},
+                                                         KmeansChoice* choice = nullptr) {
   MARIONETTE_CHECK(restarts >= 1, "tracked_kmeans_best_of: needs at least one restart (got ", restarts, ")");
-  for (const Sequence& s : seqs) kmeans_detail::check_frames(s, K, max_iters);  // before the parallel region
-  kmeans_detail::check_iters(frame_iters);
-  const std::vector<std::vector<RigidMotion>> motions = kmeans_detail::clip_motions(seqs, motion);  // shared
+  for (const Sequence& s : seqs) kmeans_detail::check_frames(s, K, tracking.max_iters);  // before the parallel region
+  kmeans_detail::check_iters(tracking.frame_iters);
+  const std::vector<std::vector<RigidMotion>> motions = kmeans_detail::clip_motions(seqs, tracking.motion);  // shared
   std::vector<std::vector<Tensor<float>>> sol(static_cast<std::size_t>(restarts));
   KmeansChoice c;
   c.deformation.assign(std::size_t(restarts), 0.0);
   for (int r = 0; r < restarts; ++r) c.seeds.push_back(kmeans_restart_seed(seed, r));
   parallel_for(0, restarts, 1, [&](index_t b, index_t e) {
     for (index_t r = b; r < e; ++r) {
-      sol[std::size_t(r)] = kmeans_detail::track_clips(seqs, K, c.seeds[std::size_t(r)], max_iters, motions, frame_iters);
+      sol[std::size_t(r)] = kmeans_detail::track_clips(seqs, K, c.seeds[std::size_t(r)], motions, tracking);
       c.deformation[std::size_t(r)] = centre_deformation(sol[std::size_t(r)]);
     }
   });
   for (int r = 1; r < restarts; ++r)
     if (c.deformation[std::size_t(r)] < c.deformation[std::size_t(c.chosen)]) c.chosen = r;
   std::vector<Tensor<float>> out = std::move(sol[std::size_t(c.chosen)]);
-  if (smooth > 0)  // after the choice: the deformation is scored on the centres as tracked
-    for (std::size_t i = 0; i < out.size(); ++i) out[i] = smooth_centres(out[i], motions[i], smooth);
+  kmeans_detail::smooth_clips(out, motions, tracking.smooth);
   if (choice) *choice = std::move(c);
   return out;
 }

@@ -148,8 +148,9 @@ struct Stage1Options {
   // vol_reverse=0 give session 19's MSE alone. The `marionette` tool turns it on for the fast configuration
   // by default since session 22 (train-skeleton --no-kmeans-targets: the paper's losses); this struct's
   // default stays the paper's losses, and the caller fills ground_truth with centres drawn as the four fields
-  // below say: tracked_kmeans_best_of(data, K, seed, kmeans_restarts, nullptr, 100,
-  // kmeans_motion_from_name(kmeans_motion), kmeans_smooth, kmeans_frame_iters), as the `marionette` tool does.
+  // below say: tracked_kmeans_best_of(data, K, seed, kmeans_restarts, tracking), where tracking is a
+  // KmeansTracking with motion = kmeans_motion_from_name(kmeans_motion), smooth = kmeans_smooth and
+  // frame_iters = kmeans_frame_iters (max_iters its default), as the `marionette` tool does.
   bool kmeans_targets = false;
   // How many tracked k-means solutions the caller drew for those targets, keeping the least deforming one
   // (tracked_kmeans_best_of; train-skeleton --kmeans-restarts, 16 since session 23). Not used here: recorded
@@ -157,15 +158,16 @@ struct Stage1Options {
   int kmeans_restarts = 1;
   // How those solutions were tracked from frame to frame: "none" (sessions 19-23) or "rigid" (KmeansMotion in
   // geometry/kmeans.hpp: each frame's centres first moved with the body's rigid motion; train-skeleton's default
-  // since session 24). Not used here either: recorded in the identity when kmeans_targets and "rigid". Its
-  // default stays "none" so that a library caller's run of before keeps its identity; geometry/kmeans.hpp's
-  // own default is rigid, so a caller who draws the centres with it sets "rigid" here.
+  // since session 24, for every preset but panda since session 27). Not used here either: recorded in the
+  // identity when kmeans_targets and "rigid". Its default stays "none" so that a library caller's run of before
+  // keeps its identity; geometry/kmeans.hpp's own default is rigid, so a caller who draws the centres with it
+  // sets "rigid" here.
   std::string kmeans_motion = "none";
   // Whether the kept solution's centres were then averaged over the frames (smooth_centres in
   // geometry/kmeans.hpp, this sigma in frames; 0: not, sessions 19-25; train-skeleton's default 1 since session
   // 26). Not used here either: recorded in the identity when kmeans_targets and > 0.
   double kmeans_smooth = 0;
-  // At most how many Lloyd iterations each frame after the first ran (tracked_kmeans' frame_iters; 0: until no
+  // At most how many Lloyd iterations each frame after the first ran (KmeansTracking::frame_iters; 0: until no
   // point changed centre, sessions 19-26; train-skeleton's default 8 since session 27). Not used here either:
   // recorded in the identity when kmeans_targets and > 0.
   int kmeans_frame_iters = 0;
