@@ -300,6 +300,7 @@ TEST_CASE("Stage1Options::resolve_and_check: refuses each bad option by name, gi
   refused([](O& o) { o.kmeans_smooth = -1; }, "kmeans_smooth -1");
   refused([](O& o) { o.kmeans_smooth = std::nan(""); }, "kmeans_smooth");
   refused([](O& o) { o.kmeans_frame_iters = -1; }, "kmeans_frame_iters -1");
+  refused([](O& o) { o.kmeans_points = "skin"; }, "kmeans_points 'skin'");
   refused([](O& o) { o.sigma_override = -1; }, "sigma_g -1");
   refused([](O& o) { o.detector.grid = 48; }, "grid");  // the detector's own check (DetectorConfig::validate)
   refused([](O& o) { o.weight_overrides = {{"sep", -1.0}}; }, "'sep' must be finite");  // resolve()'s

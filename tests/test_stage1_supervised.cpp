@@ -154,12 +154,14 @@ TEST_CASE("Stage1Options: supervise_gt moves w_vol to the joint MSE and turns L_
     return changed;
   };
   // The count of solutions the least deforming was chosen from (session 23), the body's rigid motion (session
-  // 24), the average over the frames (session 26), the Lloyd iterations per frame (session 27).
+  // 24), the average over the frames (session 26), the Lloyd iterations per frame (session 27), the points
+  // moved onto the medial axis (session 28).
   using O = pipeline::Stage1Options;
   const O k16 = recorded(k, "kmeans_restarts", [](O& o) { o.kmeans_restarts = 16; }, 16);
   const O kr = recorded(k16, "kmeans_motion", [](O& o) { o.kmeans_motion = "rigid"; }, "rigid");
   const O ks = recorded(kr, "kmeans_smooth", [](O& o) { o.kmeans_smooth = 1; }, 1.0);
-  recorded(ks, "kmeans_frame_iters", [](O& o) { o.kmeans_frame_iters = 8; }, 8);
+  const O kf = recorded(ks, "kmeans_frame_iters", [](O& o) { o.kmeans_frame_iters = 8; }, 8);
+  recorded(kf, "kmeans_points", [](O& o) { o.kmeans_points = "medial"; }, "medial");
   pipeline::Stage1Options kp = tiny_supervised(c);
   kp.kmeans_targets = true;
   kp.detector = model::DetectorConfig::paper();

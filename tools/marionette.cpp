@@ -13,6 +13,7 @@
 #include <CLI/CLI.hpp>
 #include <marionette/data/synth.hpp>
 #include <marionette/geometry/kmeans.hpp>
+#include <marionette/geometry/medial.hpp>
 #include <marionette/pipeline/evaluate.hpp>
 #include <marionette/pipeline/export.hpp>
 #include <marionette/pipeline/stage1.hpp>
@@ -184,6 +185,7 @@ struct KmeansSettings {
   std::string motion = "rigid";  // each tracked with the body's rigid motion (session 24)
   double smooth = 1;             // then averaged over the frames, sigma 1 frame (session 26)
   int frame_iters = 8;           // at most 8 Lloyd iterations in each frame after the first (session 27)
+  std::string points = "medial";  // of the points moved onto the medial axis (geometry/medial.hpp; session 28)
   // train-skeleton's motion when --kmeans-motion is not given: none for the panda preset, a robot arm whose base
   // stands still (or nearly: the built-in arm's platform drifts up to 10 cm over 80 frames), whose centres the
   // whole-body motion moves off the still base (docs/QUALITY.md, session 27); the default above for every other
@@ -201,8 +203,12 @@ struct KmeansSettings {
   }
   // K centres per frame of every clip, numbered alike, seeded by `seed`; which solution was kept goes to stderr.
   std::vector<Tensor<float>> draw(const std::vector<Sequence>& seqs, int K, std::uint64_t seed, const char* who) const {
+    std::vector<Sequence> medial;
+    if (points == "medial")
+      for (const Sequence& s : seqs) medial.push_back(medial_sequence(s));
     KmeansChoice why;
-    std::vector<Tensor<float>> cs = tracked_kmeans_best_of(seqs, K, seed, restarts, tracking(), &why);
+    std::vector<Tensor<float>> cs =
+        tracked_kmeans_best_of(points == "medial" ? medial : seqs, K, seed, restarts, tracking(), &why);
     print_kmeans_choice(who, why);
     return cs;
   }
@@ -225,8 +231,10 @@ struct TrainArgs {
   std::string preset = "panda", config = "fast", out;
   // --kmeans-targets / --no-kmeans-targets; neither: on for the fast configuration, off for paper (session 22)
   bool kmeans_on = false, kmeans_off = false;
-  KmeansSettings kmeans;      // --kmeans-restarts, --kmeans-smooth, --kmeans-frame-iters; run_train sets its motion:
-  std::string kmeans_motion;  // --kmeans-motion; empty: KmeansSettings::motion_for_preset(preset)
+  // --kmeans-restarts, --kmeans-smooth, --kmeans-frame-iters, --kmeans-points; run_train sets its motion from
+  // --kmeans-motion, or when that is empty from KmeansSettings::motion_for_preset(preset)
+  KmeansSettings kmeans;
+  std::string kmeans_motion;
   pipeline::Stage1Options opt;
 };
 
@@ -239,6 +247,7 @@ pipeline::Stage1Result run_train(TrainArgs a) {
   a.opt.kmeans_motion = a.kmeans.motion;
   a.opt.kmeans_smooth = a.kmeans.smooth;
   a.opt.kmeans_frame_iters = a.kmeans.frame_iters;
+  a.opt.kmeans_points = a.kmeans.points;
   if (a.grid > 0) a.opt.detector.grid = a.grid;
   if (!a.decoder_widths.empty()) {
     a.opt.detector.dec_adjust = a.decoder_widths[0];
@@ -536,6 +545,12 @@ int main(int argc, char** argv) {
                     "iterations settle (docs/QUALITY.md, session 27); 0: until no point changes centre (sessions "
                     "19-26)")
       ->capture_default_str()->check(CLI::NonNegativeNumber);
+  train->add_option("--kmeans-points", ta.kmeans.points,
+                    "not the paper's: medial: cluster each frame's points moved onto the body's medial axis "
+                    "(shrinking balls), so that a limb is a line along its bones, touching fingers are apart and "
+                    "the centres sit on the bones, where the joints are (docs/QUALITY.md, session 28); surface: "
+                    "the points themselves (sessions 19-27)")
+      ->capture_default_str()->check(CLI::IsMember({"medial", "surface"}));
   train->add_flag("--no-kmeans-targets", ta.kmeans_off,
                   "the paper's losses only (the fast configuration's training before session 22; every table of "
                   "docs/QUALITY.md before it)");
@@ -586,6 +601,9 @@ int main(int argc, char** argv) {
   km->add_option("--frame-iters", ma.s.frame_iters, "at most this many Lloyd iterations in each frame after the first, "
                  "as train-skeleton --kmeans-frame-iters; 0: until no point changes centre (sessions 19-26)")
       ->capture_default_str()->check(CLI::NonNegativeNumber);
+  km->add_option("--points", ma.s.points, "medial: of each frame's points moved onto the body's medial axis, as "
+                 "train-skeleton --kmeans-points; surface: of the points themselves (sessions 19-27)")
+      ->capture_default_str()->check(CLI::IsMember({"medial", "surface"}));
   km->add_option("--out", ma.out, "output folder (keypoints.npy, for eval --pred)")->required();
 
   std::string ep, eg, ej;

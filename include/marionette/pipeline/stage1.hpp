@@ -147,10 +147,11 @@ struct Stage1Options {
   // paired runs, the joint distance lower in all 8; docs/QUALITY.md); weight_overrides vol=0 and
   // vol_reverse=0 give session 19's MSE alone. The `marionette` tool turns it on for the fast configuration
   // by default since session 22 (train-skeleton --no-kmeans-targets: the paper's losses); this struct's
-  // default stays the paper's losses, and the caller fills ground_truth with centres drawn as the four fields
-  // below say: tracked_kmeans_best_of(data, K, seed, kmeans_restarts, tracking), where tracking is a
-  // KmeansTracking with motion = kmeans_motion_from_name(kmeans_motion), smooth = kmeans_smooth and
-  // frame_iters = kmeans_frame_iters (max_iters its default), as the `marionette` tool does.
+  // default stays the paper's losses, and the caller fills ground_truth with centres drawn as the five fields
+  // below say: tracked_kmeans_best_of(points, K, seed, kmeans_restarts, tracking), where points are the data,
+  // or medial_sequence of each clip when kmeans_points is "medial", and tracking is a KmeansTracking with
+  // motion = kmeans_motion_from_name(kmeans_motion), smooth = kmeans_smooth and frame_iters =
+  // kmeans_frame_iters (max_iters its default), as the `marionette` tool does.
   bool kmeans_targets = false;
   // How many tracked k-means solutions the caller drew for those targets, keeping the least deforming one
   // (tracked_kmeans_best_of; train-skeleton --kmeans-restarts, 16 since session 23). Not used here: recorded
@@ -171,6 +172,10 @@ struct Stage1Options {
   // point changed centre, sessions 19-26; train-skeleton's default 8 since session 27). Not used here either:
   // recorded in the identity when kmeans_targets and > 0.
   int kmeans_frame_iters = 0;
+  // Which points were clustered: "surface", the data's own (sessions 19-27), or "medial", each frame's points
+  // moved onto the body's medial axis first (geometry/medial.hpp; train-skeleton's default since session 28).
+  // Not used here either: recorded in the identity when kmeans_targets and "medial".
+  std::string kmeans_points = "surface";
   // Not in the paper: > 0 adds model::window_consistency_loss with this weight. Each of the `batch` clips
   // then comes with a partner: the same sequence's window shifted by 1 to T-1 frames (either way, drawn
   // with the clip), normalized on its own, so a step runs 2 * batch clips; every other loss sees all of them.
@@ -259,6 +264,8 @@ struct Stage1Options {
     MARIONETTE_CHECK(kmeans_restarts >= 1, "Stage1Options: kmeans_restarts ", kmeans_restarts, " must be >= 1");
     MARIONETTE_CHECK(kmeans_motion == "none" || kmeans_motion == "rigid", "Stage1Options: kmeans_motion '", kmeans_motion,
                      "' must be none or rigid");
+    MARIONETTE_CHECK(kmeans_points == "surface" || kmeans_points == "medial", "Stage1Options: kmeans_points '",
+                     kmeans_points, "' must be surface or medial");
     MARIONETTE_CHECK(kmeans_frame_iters >= 0, "Stage1Options: kmeans_frame_iters ", kmeans_frame_iters,
                      " must be >= 0 (0: until the centres settle)");
     MARIONETTE_CHECK(std::isfinite(kmeans_smooth) && kmeans_smooth >= 0, "Stage1Options: kmeans_smooth ", kmeans_smooth,
@@ -288,6 +295,7 @@ struct Stage1Options {
     if (kmeans_targets && kmeans_motion != "none") j["kmeans_motion"] = kmeans_motion;  // likewise
     if (kmeans_targets && kmeans_smooth > 0) j["kmeans_smooth"] = kmeans_smooth;          // likewise
     if (kmeans_targets && kmeans_frame_iters > 0) j["kmeans_frame_iters"] = kmeans_frame_iters;  // likewise
+    if (kmeans_targets && kmeans_points != "surface") j["kmeans_points"] = kmeans_points;          // likewise
     if (winograd) j["winograd"] = true;                   // likewise
     if (winograd && winograd_min_extent > 0) j["winograd_min_extent"] = winograd_min_extent;
     return j;
@@ -476,35 +484,37 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
         const bool paper_losses_run =
             opt.kmeans_targets && keyed && !w.contains("targets") && !w.value("supervise_gt", false);
         // The k-means settings that entered the identity one session at a time: a k-means run from before a
-        // setting's session has no key for it, and the flag named here draws its targets again.
-        struct AddedKey {
-          const char* key;
-          bool set;  // these options record it
+        // setting's session has no key for it, and the flag named here draws its targets again. One row the
+        // other way round: tracked with the body's motion, now without it (the `marionette` tool's panda preset,
+        // since session 27).
+        const bool kmeans_run = opt.kmeans_targets && keyed && w.value("targets", "") == "kmeans";
+        auto added = [&](const char* key, bool set) { return set && !w.contains(key); };
+        const struct {
+          bool applies;
           const char* hint;
-        };
-        const AddedKey added[] = {
-            {"kmeans_restarts", opt.kmeans_restarts > 1,
+        } kmeans_hints[] = {
+            {added("kmeans_restarts", opt.kmeans_restarts > 1),
              "its k-means targets are one solution, the default before session 23: train-skeleton --kmeans-restarts 1 "
              "continues it"},
-            {"kmeans_motion", opt.kmeans_motion != "none",
+            {added("kmeans_motion", opt.kmeans_motion != "none"),
              "its k-means targets were tracked without the body's motion, the default before session 24: "
              "train-skeleton --kmeans-motion none continues it"},
-            {"kmeans_smooth", opt.kmeans_smooth > 0,
+            {opt.kmeans_motion == "none" && kmeans_run && w.value("kmeans_motion", "") == "rigid",
+             "its k-means targets were tracked with the body's rigid motion, the panda preset's default before "
+             "session 27: train-skeleton --kmeans-motion rigid continues it"},
+            {added("kmeans_smooth", opt.kmeans_smooth > 0),
              "its k-means targets were not averaged over the frames, the default before session 26: train-skeleton "
              "--kmeans-smooth 0 continues it"},
-            {"kmeans_frame_iters", opt.kmeans_frame_iters > 0,
+            {added("kmeans_frame_iters", opt.kmeans_frame_iters > 0),
              "its k-means centres were iterated until they settled in every frame, the default before session 27: "
              "train-skeleton --kmeans-frame-iters 0 continues it"},
+            {added("kmeans_points", opt.kmeans_points != "surface"),
+             "its k-means targets are centres of the surface points, the default before session 28: train-skeleton "
+             "--kmeans-points surface continues it"},
         };
-        const bool kmeans_run = opt.kmeans_targets && keyed && w.value("targets", "") == "kmeans";
         std::string added_hints;
-        for (const AddedKey& a : added)
-          if (kmeans_run && a.set && !w.contains(a.key)) added_hints += std::string(" (") + a.hint + ")";
-        // The other way round: tracked with the body's motion, now without it (the `marionette` tool's panda
-        // preset, since session 27).
-        if (kmeans_run && opt.kmeans_motion == "none" && w.value("kmeans_motion", "") == "rigid")
-          added_hints += " (its k-means targets were tracked with the body's rigid motion, the panda preset's default "
-                         "before session 27: train-skeleton --kmeans-motion rigid continues it)";
+        for (const auto& h : kmeans_hints)
+          if (kmeans_run && h.applies) added_hints += std::string(" (") + h.hint + ")";
         // Fast runs of sessions 22-24 weighed the MSE to their k-means targets by w_vol = 10 (weights[9]: joint
         // is the last of to_json's ten weights).
         const json ww = keyed ? w.value("weights", json::array()) : json::array();
