@@ -1,6 +1,6 @@
 // Shrinking-ball medial points (geometry/medial.hpp): the points of a capsule's surface land on its axis, a
-// sphere's near its centre, two touching capsules' on their own axes; order and count are kept, the result
-// does not depend on the thread count, and bad options are named.
+// sphere's near its centre, two touching capsules' on their own axes, an open plane's stay; order and count are
+// kept, the result does not depend on the thread count, and bad options are named.
 #include <marionette/core/parallel.hpp>
 #include <marionette/core/rng.hpp>
 #include <marionette/data/synth/body.hpp>
@@ -81,6 +81,14 @@ TEST_CASE("medial_points: two touching capsules keep their points on their own a
     own += d_own < 0.05 && d_own < d_other;
   }
   CHECK(double(own) / double(P.rows()) > 0.75);
+}
+
+TEST_CASE("medial_points: an open surface (one side of a scan) stays where it is") {
+  // a flat square, as a depth camera sees a wall: no sample on an opposite side bounds any ball
+  Rng rng(13);
+  Points P(900, 3);
+  for (index_t i = 0; i < P.rows(); ++i) P.row(i) << float(rng.uniform(0, 1)), float(rng.uniform(0, 1)), 0.0f;
+  CHECK((medial_points(P) - P).cwiseAbs().maxCoeff() == 0.0f);
 }
 
 TEST_CASE("medial_points: order, small frames, threads, sequences and bad options") {

@@ -20,7 +20,8 @@
 // until no sample is nearer the centre than p and q (r stops changing) or `iters` steps. Samples among p's
 // normal_k nearest are not taken for q (the ball would stop at the first one the normal's error tilts it
 // into; Ma et al. guard against noise with a separation angle instead). The medial point
-// is p + r n. The normal is the direction of least variance of p's `normal_k` nearest samples (principal
+// is p + r n. A point whose ball never shrank is tried the other way along the normal, and if that ball does
+// not shrink either (no sample on an opposite side: an open or one-sided scan) stays where it is. The normal is the direction of least variance of p's `normal_k` nearest samples (principal
 // component analysis, as Hoppe et al. 1992), turned to point to the mean of its `inward_k` nearest ones,
 // which for a closed surface sampled across a part's cross-section lies inside it.
 //
@@ -89,24 +90,39 @@ inline Points medial_points(const Points& P, const MedialOptions& o = {}) {
       // the nearest ones would stop it short of the axis (a capsule's points came 77% of the way in the
       // median, 90% with them left out; docs/QUALITY.md, session 28).
       const float near_sq = nb[nk - 1].dist_sq;
-      double r = r_max;
-      for (int it = 0; it < o.iters; ++it) {
-        const Eigen::Vector3d c = p + r * n;
-        const float q[3] = {float(c[0]), float(c[1]), float(c[2])};
-        index_t j = -1;
-        for (const Neighbor<float>& cand : tree.knn(q, o.candidates))
-          if ((P.row(cand.index) - P.row(i)).squaredNorm() > near_sq) {
-            j = cand.index;
-            break;
-          }
-        if (j < 0) break;  // every candidate is one of p's near neighbours: keep the ball
-        const Eigen::Vector3d pq = P.row(j).cast<double>().transpose() - p;
-        const double den = 2 * n.dot(pq);
-        const double rn = den > 1e-12 ? std::min(pq.squaredNorm() / den, r) : r;
-        if (rn == r) break;  // no sample beyond p's neighbours nearer the centre than q: the ball is empty
-        r = rn;
+      auto shrink = [&](const Eigen::Vector3d& dir) {
+        double r = r_max;
+        for (int it = 0; it < o.iters; ++it) {
+          const Eigen::Vector3d c = p + r * dir;
+          const float q[3] = {float(c[0]), float(c[1]), float(c[2])};
+          index_t j = -1;
+          for (const Neighbor<float>& cand : tree.knn(q, o.candidates))
+            if ((P.row(cand.index) - P.row(i)).squaredNorm() > near_sq) {
+              j = cand.index;
+              break;
+            }
+          if (j < 0) break;  // every candidate is one of p's near neighbours: keep the ball
+          const Eigen::Vector3d pq = P.row(j).cast<double>().transpose() - p;
+          const double den = 2 * dir.dot(pq);
+          const double rn = den > 1e-12 ? std::min(pq.squaredNorm() / den, r) : r;
+          if (rn == r) break;  // no sample beyond p's neighbours nearer the centre than q: the ball is empty
+          r = rn;
+        }
+        return r;
+      };
+      // A ball that never shrank found no side opposite p. Where the surface is closed, the neighbours' mean
+      // pointed the wrong way (0.1-0.3% of the built-in bodies' points, most on the hand), and the other way
+      // finds it; where neither does (an open or one-sided scan: a depth camera's view, a plane) there is no
+      // medial point to move to, and the point stays where it is.
+      double r = shrink(n);
+      if (r == r_max) {
+        n = -n;
+        r = shrink(n);
       }
-      out.row(i) = (p + r * n).cast<float>().transpose();
+      if (r < r_max)
+        out.row(i) = (p + r * n).cast<float>().transpose();
+      else
+        out.row(i) = P.row(i);
     }
   });
   return out;
