@@ -581,4 +581,10 @@ TEST_CASE("tracked_kmeans, frame_iters: the first frame until it settles, every 
   negative.frame_iters = -3;
   expect_error([&] { tracked_kmeans_best_of(seqs, 3, 0, 2, negative); }, {"frame_iters -3"});
   expect_error([&] { tracked_kmeans(seqs, 3, 0, negative); }, {"frame_iters -3"});
+  KmeansTracking bad_smooth;
+  bad_smooth.smooth = -0.5;
+  expect_error([&] { tracked_kmeans(s, 3, 0, bad_smooth); }, {"smooth -0.5", ">= 0"});
+  bad_smooth.smooth = std::nan("");
+  expect_error([&] { tracked_kmeans_best_of(seqs, 3, 0, 2, bad_smooth); }, {"smooth", "finite"});
+  expect_error([&] { tracked_kmeans(seqs, 3, 0, bad_smooth); }, {"smooth", "finite"});
 }

@@ -85,7 +85,7 @@ struct KmeansTracking {
   int frame_iters = 0;
   // > 0: the centres of each clip then averaged over the frames, smooth_centres with this sigma in frames and
   // the clip's motion (session 26); by tracked_kmeans_best_of after it has chosen, its deformation scored on the
-  // centres as tracked. 0 (or less): as tracked.
+  // centres as tracked. 0: as tracked. Must be finite and >= 0.
   double smooth = 0;
 };
 
@@ -186,8 +186,11 @@ inline RigidMotion fit_rigid(const std::vector<Eigen::Vector3d>& a, const std::v
   return m;
 }
 
-inline void check_iters(int frame_iters) {
-  MARIONETTE_CHECK(frame_iters >= 0, "tracked_kmeans: frame_iters ", frame_iters, " must be >= 0 (0: max_iters in every frame)");
+inline void check_tracking(const KmeansTracking& t) {
+  MARIONETTE_CHECK(t.frame_iters >= 0, "tracked_kmeans: frame_iters ", t.frame_iters,
+                   " must be >= 0 (0: max_iters in every frame)");
+  MARIONETTE_CHECK(std::isfinite(t.smooth) && t.smooth >= 0, "tracked_kmeans: smooth ", t.smooth,
+                   " must be finite and >= 0 (0: the centres as tracked)");
 }
 
 inline void check_frames(const Sequence& seq, int K, int max_iters) {
@@ -201,7 +204,7 @@ inline void check_frames(const Sequence& seq, int K, int max_iters) {
 
 // Tracks seq from the centres c of frame t0: Lloyd's iterations in frame t0 (at most tracking.max_iters), then
 // each later frame from the one before it, then each earlier frame (t0 - 1 down to 0) from the one after it,
-// each at most tracking.frame_iters when that is > 0 (checked by the caller: check_iters). motion: empty, or
+// each at most tracking.frame_iters when that is > 0 (checked by the caller: check_tracking). motion: empty, or
 // frame_motion(seq) (motion[t] takes frame t - 1 onto frame t; its inverse is used going back), as the caller
 // chose by tracking.motion; tracking.smooth is the caller's to apply, too.
 inline Tensor<float> track_from(const Sequence& seq, std::vector<double> c, index_t t0, int K,
@@ -365,7 +368,7 @@ inline Tensor<float> smooth_centres(const Tensor<float>& c, const std::vector<Ri
 // (T, K, 3) centres per frame, in the sequence's coordinates. Every frame needs at least K points.
 inline Tensor<float> tracked_kmeans(const Sequence& seq, int K, std::uint64_t seed, const KmeansTracking& tracking = {}) {
   kmeans_detail::check_frames(seq, K, tracking.max_iters);
-  kmeans_detail::check_iters(tracking.frame_iters);
+  kmeans_detail::check_tracking(tracking);
   Rng rng(seed);
   const std::vector<RigidMotion> motion =
       tracking.motion == KmeansMotion::rigid ? kmeans_detail::frame_motion(seq) : std::vector<RigidMotion>{};
@@ -450,7 +453,7 @@ inline void smooth_clips(std::vector<Tensor<float>>& cs, const std::vector<std::
 inline std::vector<Tensor<float>> tracked_kmeans(const std::vector<Sequence>& seqs, int K, std::uint64_t seed,
                                                  const KmeansTracking& tracking = {}) {
   for (const Sequence& s : seqs) kmeans_detail::check_frames(s, K, tracking.max_iters);
-  kmeans_detail::check_iters(tracking.frame_iters);
+  kmeans_detail::check_tracking(tracking);
   const std::vector<std::vector<RigidMotion>> motions = kmeans_detail::clip_motions(seqs, tracking.motion);
   std::vector<Tensor<float>> out = kmeans_detail::track_clips(seqs, K, seed, motions, tracking);
   kmeans_detail::smooth_clips(out, motions, tracking.smooth);
@@ -522,7 +525,7 @@ inline std::vector<Tensor<float>> tracked_kmeans_best_of(const std::vector<Seque
                                                          KmeansChoice* choice = nullptr) {
   MARIONETTE_CHECK(restarts >= 1, "tracked_kmeans_best_of: needs at least one restart (got ", restarts, ")");
   for (const Sequence& s : seqs) kmeans_detail::check_frames(s, K, tracking.max_iters);  // before the parallel region
-  kmeans_detail::check_iters(tracking.frame_iters);
+  kmeans_detail::check_tracking(tracking);
   const std::vector<std::vector<RigidMotion>> motions = kmeans_detail::clip_motions(seqs, tracking.motion);  // shared
   std::vector<std::vector<Tensor<float>>> sol(static_cast<std::size_t>(restarts));
   KmeansChoice c;
