@@ -204,8 +204,12 @@ struct KmeansSettings {
   // K centres per frame of every clip, numbered alike, seeded by `seed`; which solution was kept goes to stderr.
   std::vector<Tensor<float>> draw(const std::vector<Sequence>& seqs, int K, std::uint64_t seed, const char* who) const {
     std::vector<Sequence> medial;
-    if (points == "medial")
+    if (points == "medial") {  // 3 s of one core for 80 frames of 3000 points, 44 s for BCN's 100 of 20,000
+      std::size_t frames = 0;
+      for (const Sequence& s : seqs) frames += s.frames.size();
+      std::fprintf(stderr, "%s: k-means: moving the points of %zu frame(s) onto the medial axis\n", who, frames);
       for (const Sequence& s : seqs) medial.push_back(medial_sequence(s));
+    }
     KmeansChoice why;
     std::vector<Tensor<float>> cs =
         tracked_kmeans_best_of(points == "medial" ? medial : seqs, K, seed, restarts, tracking(), &why);
