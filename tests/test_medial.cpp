@@ -6,6 +6,9 @@
 #include <marionette/data/synth/body.hpp>
 #include <marionette/geometry/medial.hpp>
 
+#include <cmath>
+#include <limits>
+
 #include "testing.hpp"
 
 using namespace marionette;
@@ -31,25 +34,25 @@ TEST_CASE("medial_points: a capsule's surface points land on its axis") {
   const Points P = synth::sample_capsule_union({Capsule{a, b, r}}, 3000, rng);
   const Points M = medial_points(P);
   REQUIRE(M.rows() == P.rows());
-  // the surface itself is r from the axis; every medial point is within half of that, most within a fifth
-  // (0.832 here: the estimated normals are a few degrees off, so the balls stop a little short; with p's
-  // near neighbours allowed to bound them, 0.43)
+  // the surface itself is r from the axis; nearly every medial point is within half of that, most within a
+  // fifth (0.832 here: the estimated normals are a few degrees off, so the balls stop a little short; with p's
+  // near neighbours allowed to bound them, 0.45)
   CHECK(fraction_near(P, a, b, 0.5 * r) == 0.0);
   CHECK(fraction_near(M, a, b, 0.5 * r) > 0.99);
   CHECK(fraction_near(M, a, b, 0.2 * r) > 0.75);
   // each point moves about r, inwards (towards the axis)
   double moved = 0;
   for (index_t i = 0; i < P.rows(); ++i) moved += (M.row(i) - P.row(i)).norm();
-  CHECK(moved / double(P.rows()) == doctest::Approx(r).epsilon(0.15));
+  CHECK(std::abs(moved / double(P.rows()) - r) < 0.15 * r);
 }
 
 TEST_CASE("medial_points: a sphere's points land near its centre") {
   Rng rng(5);
   const Eigen::Vector3d c(1, -2, 0.5);
   const Points P = synth::sample_capsule_union({Capsule{c, c, 0.3}}, 2000, rng);
-  MedialOptions o;
-  o.max_radius = 1;  // a ball as large as the frame: the sphere's own radius is half its extent
-  const Points M = medial_points(P, o);
+  // the sphere's own radius is half its extent, more than the first ball's (a quarter): neither way shrinks
+  // it, and the balls as large as the frame find the centre
+  const Points M = medial_points(P);
   int near = 0, half = 0;
   for (index_t i = 0; i < M.rows(); ++i) {
     const double d = (M.row(i).cast<double>().transpose() - c).norm();
@@ -83,6 +86,20 @@ TEST_CASE("medial_points: two touching capsules keep their points on their own a
   CHECK(double(own) / double(P.rows()) > 0.75);
 }
 
+TEST_CASE("medial_points: a normal turned outwards is tried the other way") {
+  // inward_k = 1: the "mean" of p's one nearest sample is p itself, so nothing turns the normal inwards and its
+  // sign is the eigen-solver's; the balls of the points whose normal points out never shrink, and the other way
+  // finds the axis as the default does
+  Rng rng(17);
+  const Eigen::Vector3d a(0, 0, 0), b(0, 0, 0.8);
+  const Points P = synth::sample_capsule_union({Capsule{a, b, 0.1}}, 3000, rng);
+  MedialOptions o;
+  o.inward_k = 1;
+  const Points M = medial_points(P, o);
+  CHECK(fraction_near(M, a, b, 0.05) > 0.99);
+  CHECK(fraction_near(M, a, b, 0.02) > 0.75);
+}
+
 TEST_CASE("medial_points: an open surface (one side of a scan) stays where it is") {
   // a flat square, as a depth camera sees a wall: no sample on an opposite side bounds any ball
   Rng rng(13);
@@ -95,28 +112,35 @@ TEST_CASE("medial_points: order, small frames, threads, sequences and bad option
   Rng rng(11);
   const Points P = synth::sample_capsule_union({Capsule{Eigen::Vector3d(0, 0, 0), Eigen::Vector3d(0, 0.5, 0), 0.05}}, 701, rng);
   const Points M = medial_points(P);
-  // the same with one thread: the points are independent, parallel_for only splits them
+  // the same with one thread and with two: the points are independent, parallel_for only splits them
   const int threads = num_threads();
   set_num_threads(1);
   const Points M1 = medial_points(P);
+  set_num_threads(2);
+  const Points M2 = medial_points(P);
   set_num_threads(threads);
   CHECK((M1 - M).cwiseAbs().maxCoeff() == 0.0f);
+  CHECK((M2 - M).cwiseAbs().maxCoeff() == 0.0f);
   // point i of the output is point i's medial point: a reversed input gives the reversed output
   const Points R = P.colwise().reverse();
   const Points MR = medial_points(R);
   CHECK((MR.colwise().reverse() - M).cwiseAbs().maxCoeff() < 1e-6f);
-  // normal_k (16) points or fewer: returned as they are
-  const Points two = P.topRows(16);
-  CHECK((medial_points(two) - two).cwiseAbs().maxCoeff() == 0.0f);
+  // normal_k (16) points or fewer: returned as they are; 17, fewer than inward_k (40): one point each, finite
+  // (scattered so sparsely that p's 16 neighbours are nearly all the others, so few balls shrink)
+  const Points sixteen = P.topRows(16), seventeen = P.topRows(17);
+  CHECK((medial_points(sixteen) - sixteen).cwiseAbs().maxCoeff() == 0.0f);
+  CHECK(medial_points(seventeen).rows() == 17);
+  CHECK(medial_points(seventeen).allFinite());
   CHECK(medial_points(Points(0, 3)).rows() == 0);
   // a sequence: frame by frame, timing and source kept
   Sequence s;
-  s.frames = {P, two};
+  s.frames = {P, sixteen};
   s.frame_time = 0.1;
   s.source = "clip.npy";
   const Sequence ms = medial_sequence(s);
   REQUIRE(ms.frames.size() == 2);
   CHECK((ms.frames[0] - M).cwiseAbs().maxCoeff() == 0.0f);
+  CHECK((ms.frames[1] - sixteen).cwiseAbs().maxCoeff() == 0.0f);
   CHECK(ms.frame_time == 0.1);
   CHECK(ms.source == "clip.npy");
   MedialOptions bad;
@@ -125,4 +149,6 @@ TEST_CASE("medial_points: order, small frames, threads, sequences and bad option
   bad = MedialOptions{};
   bad.max_radius = 0;
   expect_error([&] { medial_points(P, bad); }, {"max_radius > 0"});
+  bad.max_radius = std::numeric_limits<double>::infinity();
+  expect_error([&] { medial_points(P, bad); }, {"finite max_radius"});
 }

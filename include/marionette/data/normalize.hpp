@@ -99,12 +99,7 @@ struct ClipNormalization {
     return out;
   }
   Sequence map(const Sequence& s, bool forward) const {
-    Sequence out;
-    out.frame_time = s.frame_time;
-    out.source = s.source;
-    out.frames.reserve(s.frames.size());
-    for (const Points& f : s.frames) out.frames.push_back(map(f, forward));
-    return out;
+    return map_frames(s, [&](const Points& f) { return map(f, forward); });
   }
   Tensor<float> map(const Tensor<float>& x, bool forward) const {
     MARIONETTE_CHECK(x.defined() && x.rank() >= 1 && x.dim(-1) == 3, "ClipNormalization: expected a tensor (..., 3), got ",

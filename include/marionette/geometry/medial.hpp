@@ -10,8 +10,8 @@
 // many points and draws many centres, two fingers that touch are one blob, and the boundary between two
 // centres' points is a plane that cuts a thin part wherever the other centre is. Moved to the medial axis, a
 // limb is a line along its bones, two touching fingers are two lines a finger's width apart, and the centres
-// land on the bones, where the joints are: the kept k-means centres scored higher as keypoints on every body
-// but the hand (docs/QUALITY.md, session 28).
+// land on the bones, where the joints are: the kept k-means centres scored higher as keypoints on each of the
+// eleven clips measured, 0.886 -> 0.931 in their mean (docs/QUALITY.md, session 28).
 //
 // For a point p with inward unit normal n, the medial ball is the largest ball touching p whose inside holds
 // no sample: centre p + r n. From r = r_max, each step takes the sample q nearest the centre (other than p)
@@ -19,11 +19,14 @@
 //     |p + r n - q| = r   =>   r = |q - p|^2 / (2 n . (q - p)),
 // until no sample is nearer the centre than p and q (r stops changing) or `iters` steps. Samples among p's
 // normal_k nearest are not taken for q (the ball would stop at the first one the normal's error tilts it
-// into; Ma et al. guard against noise with a separation angle instead). The medial point
-// is p + r n. A point whose ball never shrank is tried the other way along the normal, and if that ball does
-// not shrink either (no sample on an opposite side: an open or one-sided scan) stays where it is. The normal is the direction of least variance of p's `normal_k` nearest samples (principal
-// component analysis, as Hoppe et al. 1992), turned to point to the mean of its `inward_k` nearest ones,
-// which for a closed surface sampled across a part's cross-section lies inside it.
+// into; Ma et al. guard against noise with a separation angle instead). The medial point is p + r n.
+// A ball that never shrank from r_max is tried the other way along the normal. If neither shrinks, the part
+// may be thicker than r_max (a ball, a torso alone): both ways are tried again from a ball as large as the
+// frame's bounding box, and the smaller ball kept; a point whose ball finds no sample on either side even so
+// (a flat patch of an open or one-sided scan) stays where it is. The normal is the direction of least
+// variance of p's `normal_k` nearest samples (principal component analysis, as Hoppe et al. 1992), turned to
+// point to the mean of its `inward_k` nearest ones, which for a closed surface sampled across a part's
+// cross-section lies inside it.
 //
 // Deterministic: the KD-tree (geometry/knn.hpp) breaks ties by index, the points are independent and
 // parallel_for only splits them. A frame of normal_k points or fewer is returned as it is.
@@ -44,15 +47,15 @@ namespace marionette {
 struct MedialOptions {
   int normal_k = 16;        // neighbours whose least-variance direction is the normal
   int inward_k = 40;        // neighbours whose mean says which way is in
-  double max_radius = 0.25;  // the first ball's radius, as a fraction of the frame's largest extent
+  double max_radius = 0.25;  // the first ball's radius, as a fraction of the frame's largest extent (> 0, finite)
   int iters = 30;           // shrinking steps at most
   int candidates = 8;       // samples nearest a ball's centre looked at for one beyond p's neighbours
 };
 
 namespace medial_detail {
 inline void check(const MedialOptions& o) {
-  MARIONETTE_CHECK(o.normal_k >= 3 && o.inward_k >= 1 && o.max_radius > 0 && o.iters >= 1 && o.candidates >= 1,
-                   "medial_points: needs normal_k >= 3, inward_k >= 1, max_radius > 0, iters >= 1 and candidates >= 1 "
+  MARIONETTE_CHECK(o.normal_k >= 3 && o.inward_k >= 1 && std::isfinite(o.max_radius) && o.max_radius > 0 && o.iters >= 1 && o.candidates >= 1,
+                   "medial_points: needs normal_k >= 3, inward_k >= 1, a finite max_radius > 0, iters >= 1 and candidates >= 1 "
                    "(got ", o.normal_k, ", ", o.inward_k, ", ", o.max_radius, ", ", o.iters, ", ", o.candidates, ")");
 }
 }  // namespace medial_detail
@@ -66,6 +69,7 @@ inline Points medial_points(const Points& P, const MedialOptions& o = {}) {
   const KdTree3<float> tree(pts);
   const Eigen::Vector3f extent = P.colwise().maxCoeff() - P.colwise().minCoeff();
   const double r_max = o.max_radius * double(extent.maxCoeff());
+  const double r_box = double(extent.norm());  // a ball as large as the frame's bounding box
   Points out(P.rows(), 3);
   parallel_for(0, N, 64, [&](index_t b, index_t e) {
     for (index_t i = b; i < e; ++i) {
@@ -90,8 +94,8 @@ inline Points medial_points(const Points& P, const MedialOptions& o = {}) {
       // the nearest ones would stop it short of the axis (a capsule's points came 77% of the way in the
       // median, 90% with them left out; docs/QUALITY.md, session 28).
       const float near_sq = nb[nk - 1].dist_sq;
-      auto shrink = [&](const Eigen::Vector3d& dir) {
-        double r = r_max;
+      auto shrink = [&](const Eigen::Vector3d& dir, const double r0) {
+        double r = r0;
         for (int it = 0; it < o.iters; ++it) {
           const Eigen::Vector3d c = p + r * dir;
           const float q[3] = {float(c[0]), float(c[1]), float(c[2])};
@@ -110,31 +114,31 @@ inline Points medial_points(const Points& P, const MedialOptions& o = {}) {
         }
         return r;
       };
-      // A ball that never shrank found no side opposite p. Where the surface is closed, the neighbours' mean
-      // pointed the wrong way (0.1-0.3% of the built-in bodies' points, most on the hand), and the other way
-      // finds it; where neither does (an open or one-sided scan: a depth camera's view, a plane) there is no
-      // medial point to move to, and the point stays where it is.
-      double r = shrink(n);
+      // A ball that never shrank found no side opposite p within r_max. Where the surface is closed, the
+      // neighbours' mean pointed the wrong way (0.1-0.3% of the built-in bodies' points, most on the hand), and
+      // the other way finds it. Where neither does, the part may be thicker than r_max: both ways again from a
+      // ball as large as the frame, the smaller kept (6 of the built-in quadruped's 240,000 points get this
+      // far, none of the other bodies'). A point whose ball finds no sample on either side even so (a flat
+      // patch of an open or one-sided scan) has no medial point to move to, and stays where it is.
+      double r = shrink(n, r_max);
       if (r == r_max) {
         n = -n;
-        r = shrink(n);
+        r = shrink(n, r_max);
       }
-      if (r < r_max)
-        out.row(i) = (p + r * n).cast<float>().transpose();
-      else
-        out.row(i) = P.row(i);
+      if (r == r_max) {
+        const double back = shrink(-n, r_box), here = shrink(n, r_box);
+        r = std::min(back, here);
+        if (back < here) n = -n;
+        if (r == r_box) r = 0;  // stays
+      }
+      out.row(i) = (p + r * n).cast<float>().transpose();
     }
   });
   return out;
 }
 
 inline Sequence medial_sequence(const Sequence& seq, const MedialOptions& o = {}) {
-  Sequence m;
-  m.frame_time = seq.frame_time;
-  m.source = seq.source;
-  m.frames.reserve(seq.frames.size());
-  for (const Points& P : seq.frames) m.frames.push_back(medial_points(P, o));
-  return m;
+  return map_frames(seq, [&](const Points& P) { return medial_points(P, o); });
 }
 
 }  // namespace marionette

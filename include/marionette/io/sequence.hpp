@@ -57,6 +57,18 @@ struct Sequence {
   std::string source;              // where it came from (for messages)
 };
 
+// The sequence with every frame replaced by f(frame), its timing and source kept (a normalization, the medial
+// points of geometry/medial.hpp).
+template <class F>
+Sequence map_frames(const Sequence& s, F&& f) {
+  Sequence out;
+  out.frame_time = s.frame_time;
+  out.source = s.source;
+  out.frames.reserve(s.frames.size());
+  for (const Points& P : s.frames) out.frames.push_back(f(P));
+  return out;
+}
+
 struct GroundTruth {
   Tensor<float> joints;             // (T, J, 3), same coordinates as the Sequence
   std::vector<int> parents;         // -1 root

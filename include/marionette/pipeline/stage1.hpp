@@ -499,6 +499,7 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
             {added("kmeans_motion", opt.kmeans_motion != "none"),
              "its k-means targets were tracked without the body's motion, the default before session 24: "
              "train-skeleton --kmeans-motion none continues it"},
+            // (kmeans_run first: it implies w is an object, and value() throws on any other json)
             {opt.kmeans_motion == "none" && kmeans_run && w.value("kmeans_motion", "") == "rigid",
              "its k-means targets were tracked with the body's rigid motion, the panda preset's default before "
              "session 27: train-skeleton --kmeans-motion rigid continues it"},
