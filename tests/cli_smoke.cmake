@@ -77,6 +77,12 @@ endif()
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --preset panda --steps 2 --checkpoint-every 1 --out ${WORK}/run)
 expect_in("${last_output}" "tracked k-means targets")  # the fast configuration's default since session 22
 expect_in("${last_output}" "kept solution")  # the least deforming of 16 k-means solutions since session 23
+if(NOT EXISTS ${WORK}/run/kmeans_targets_0.npy)  # the targets it drew, saved with the run since session 29
+  message(FATAL_ERROR "train-skeleton did not save its k-means targets")
+endif()
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --preset panda --steps 3 --checkpoint-every 1 --out ${WORK}/run)
+expect_in("${last_output}" "the targets drawn when the run started")  # read back, not drawn again
+expect_not_in("${last_output}" "kept solution")
 run(TRUE ${CLI} skeleton --model ${WORK}/run --input ${WORK}/data --out ${WORK}/skel)
 foreach(f skeleton.json keypoints.npy skeleton.bvh preview.png frames/frame_0000.ply recon.npy voxels.npy)
   if(NOT EXISTS ${WORK}/skel/${f})
@@ -126,7 +132,7 @@ expect_not_in("${last_output}" "--kmeans-restarts 1 continues it")
 expect_not_in("${last_output}" "--weight joint=10 continues it")
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --steps 2 --quiet --out ${WORK}/runkmn)  # panda's default: none
 # And the other way: tracked with the rigid motion (panda's default in sessions 24-26), continued only with it.
-run(TRUE ${CLI} train-skeleton --data ${WORK}/data --kmeans-motion rigid --steps 1 --quiet --out ${WORK}/runkmr)
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --kmeans-motion rigid --steps 1 --out ${WORK}/runkmr)
 expect_in("${last_output}" "kept solution")
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --steps 2 --quiet --out ${WORK}/runkmr)
 expect_in("${last_output}" "--kmeans-motion rigid continues it")

@@ -245,3 +245,81 @@ TEST_CASE("train_stage1 supervise_gt: the joint MSE falls over a short run") {
   std::filesystem::remove_all(a);
   std::filesystem::remove_all(b);
 }
+
+namespace {
+double weight_difference(const std::string& a, const std::string& b) {
+  auto ma = pipeline::load_skeleton_model(a), mb = pipeline::load_skeleton_model(b);
+  auto pa = ma->named_parameters(), pb = mb->named_parameters();
+  REQUIRE(pa.size() == pb.size());
+  double worst = 0;
+  for (std::size_t i = 0; i < pa.size(); ++i) worst = std::max(worst, max_abs_diff(pa[i].second.value(), pb[i].second.value()));
+  return worst;
+}
+}  // namespace
+
+TEST_CASE("train_stage1 kmeans_targets, no ground truth given: draws the recipe's centres, saves them, reads them back on resume") {
+  const Sequence s = swinging_bar(12, 4);
+  pipeline::Stage1Options o = tiny_stage1_options(5, 4);
+  o.checkpoint_every = 2;
+  o.keypoints_override = 3;
+  o.kmeans_targets = true;  // and ground_truth empty: train_stage1 draws them (since session 29)
+  o.kmeans_restarts = 3;
+  o.kmeans_motion = "rigid";
+  o.kmeans_smooth = 1;
+  o.kmeans_frame_iters = 8;
+  o.kmeans_points = "medial";
+  TempDir ta("kmt_full"), tb("kmt_resumed"), tc("kmt_caller"), td("kmt_edited"), tw("kmt_wrong");
+  const std::string a = ta.path.string(), b = tb.path.string(), c = tc.path.string(), d = td.path.string(),
+                    w = tw.path.string();
+  const pipeline::Stage1Result ra = pipeline::train_stage1({s}, o, a);
+  REQUIRE(ra.last_terms.contains("joint"));  // the MSE to the targets is on: supervise_gt was set
+  // The saved targets are the recipe's centres, in the sequence's coordinates.
+  const std::vector<Tensor<float>> drawn = draw_kmeans_centres({s}, 3, 5, o.kmeans_recipe());
+  const Tensor<float> saved = read_npy_tensor<float>(a + "/kmeans_targets_0.npy");
+  REQUIRE(saved.shape() == Shape({12, 3, 3}));
+  CHECK(max_abs_diff(saved, drawn[0]) == 0.0);
+  // The same training as a caller who draws them itself (as before session 29), which saves nothing.
+  pipeline::Stage1Options oc = o;
+  oc.supervise_gt = true;
+  oc.ground_truth = {GroundTruth{drawn[0], {}, {}}};
+  CHECK(pipeline::train_stage1({s}, oc, c).last_loss == ra.last_loss);
+  CHECK(weight_difference(a, c) == 0.0);
+  CHECK_FALSE(std::filesystem::exists(c + "/kmeans_targets_0.npy"));
+  // Stopped at step 2 and resumed: the uninterrupted run's weights.
+  pipeline::Stage1Options o2 = o;
+  o2.stop_after = 2;
+  pipeline::train_stage1({s}, o2, b);
+  const pipeline::Stage1Result rb = pipeline::train_stage1({s}, o, b);
+  CHECK(rb.resumed_from == 2);
+  CHECK(rb.last_loss == ra.last_loss);
+  CHECK(weight_difference(a, b) == 0.0);
+  // Resumed, the run reads its targets back rather than drawing them again: moved by 0.05, it trains on them.
+  pipeline::train_stage1({s}, o2, d);
+  const std::string dt = d + "/kmeans_targets_0.npy";
+  Tensor<float> moved = read_npy_tensor<float>(dt);
+  for (float& x : moved) x += 0.05f;
+  write_npy(dt, moved);
+  CHECK(pipeline::train_stage1({s}, o, d).last_loss != ra.last_loss);
+  // A saved file of the wrong shape is refused, naming it.
+  pipeline::train_stage1({s}, o2, w);
+  write_npy(w + "/kmeans_targets_0.npy", Tensor<float>({12, 2, 3}));
+  expect_error([&] { pipeline::train_stage1({s}, o, w); },
+               {"kmeans_targets_0.npy", "(12, 2, 3)", "must be (12, 3, 3)"});
+  // Other options are refused before anything is drawn: with the file gone, the refusal leaves none.
+  std::filesystem::remove(w + "/kmeans_targets_0.npy");
+  pipeline::Stage1Options other = o;
+  other.kmeans_restarts = 2;
+  expect_error([&] { pipeline::train_stage1({s}, other, w); }, {"different options"});
+  CHECK_FALSE(std::filesystem::exists(w + "/kmeans_targets_0.npy"));
+  // A run that saved none (sessions 22-28) draws them again, the same, and saves them.
+  const pipeline::Stage1Result rw = pipeline::train_stage1({s}, o, w);
+  CHECK(rw.resumed_from == 2);
+  CHECK(rw.last_loss == ra.last_loss);
+  CHECK(max_abs_diff(read_npy_tensor<float>(w + "/kmeans_targets_0.npy"), drawn[0]) == 0.0);
+  // Centres that cannot be drawn (more than a frame's 600 points) fail a fresh run before its folder exists.
+  const std::string none = temp_dir("kmt_none");
+  pipeline::Stage1Options many = o;
+  many.keypoints_override = 700;
+  expect_error([&] { pipeline::train_stage1({s}, many, none); }, {"700"});
+  CHECK_FALSE(std::filesystem::exists(none));
+}

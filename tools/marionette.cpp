@@ -12,8 +12,7 @@
 //   marionette demo
 #include <CLI/CLI.hpp>
 #include <marionette/data/synth.hpp>
-#include <marionette/geometry/kmeans.hpp>
-#include <marionette/geometry/medial.hpp>
+#include <marionette/geometry/kmeans_targets.hpp>
 #include <marionette/pipeline/evaluate.hpp>
 #include <marionette/pipeline/export.hpp>
 #include <marionette/pipeline/stage1.hpp>
@@ -167,25 +166,18 @@ void run_import(const ImportArgs&) {
 }
 #endif
 
-// Which of the tracked k-means solutions was kept (tracked_kmeans_best_of), on stderr.
-void print_kmeans_choice(const char* who, const KmeansChoice& c) {
-  if (c.seeds.size() < 2) return;
-  const auto [lo, hi] = std::minmax_element(c.deformation.begin(), c.deformation.end());
-  std::fprintf(stderr, "%s: k-means: kept solution %d of %zu (seed %llu), the least deforming: %.4f (the others up to %.4f)\n",
-               who, c.chosen, c.seeds.size(), (unsigned long long)c.seeds[std::size_t(c.chosen)], *lo, *hi);
-}
-
 // The tool's tracked k-means, shared by train-skeleton's targets and `marionette kmeans`: the same settings
 // draw the same centres in both (the library's own defaults keep the sessions before each of these). Their
 // defaults differ in one place: train-skeleton's motion follows the preset (motion_for_preset: none for panda),
 // while `marionette kmeans` has no preset and tracks with the rigid motion unless --motion none, so on a panda
 // body the two draw different centres unless told the same motion.
 struct KmeansSettings {
-  int restarts = 16;            // the least deforming of 16 solutions (session 23)
-  std::string motion = "rigid";  // each tracked with the body's rigid motion (session 24)
-  double smooth = 1;             // then averaged over the frames, sigma 1 frame (session 26)
-  int frame_iters = 8;           // at most 8 Lloyd iterations in each frame after the first (session 27)
-  std::string points = "medial";  // of the points moved onto the medial axis (geometry/medial.hpp; session 28)
+  // KmeansRecipe's defaults (geometry/kmeans_targets.hpp), as the flags' names and values:
+  int restarts = KmeansRecipe{}.restarts;               // the least deforming of 16 solutions (session 23)
+  std::string motion = "rigid";                         // each tracked with the body's rigid motion (session 24)
+  double smooth = KmeansRecipe{}.tracking.smooth;       // then averaged over the frames, sigma 1 frame (session 26)
+  int frame_iters = KmeansRecipe{}.tracking.frame_iters;  // at most 8 Lloyd iterations a frame after the first (session 27)
+  std::string points = "medial";                        // of the points moved onto the medial axis (session 28)
   // train-skeleton's motion when --kmeans-motion is not given: none for the panda preset, a robot arm whose base
   // stands still (or nearly: the built-in arm's platform drifts up to 10 cm over 80 frames), whose centres the
   // whole-body motion moves off the still base (docs/QUALITY.md, session 27); the default above for every other
@@ -193,29 +185,9 @@ struct KmeansSettings {
   static std::string motion_for_preset(const std::string& preset) {
     return preset == "panda" ? "none" : KmeansSettings{}.motion;
   }
-  // The library's tracking for these (max_iters its default: 100 Lloyd iterations in the first frame).
-  KmeansTracking tracking() const {
-    KmeansTracking t;
-    t.motion = kmeans_motion_from_name(motion);
-    t.frame_iters = frame_iters;
-    t.smooth = smooth;
-    return t;
-  }
-  // K centres per frame of every clip, numbered alike, seeded by `seed`; which solution was kept goes to stderr.
-  std::vector<Tensor<float>> draw(const std::vector<Sequence>& seqs, int K, std::uint64_t seed, const char* who) const {
-    std::vector<Sequence> medial;
-    if (points == "medial") {  // 3 s of one core for 80 frames of 3000 points, 44 s for BCN's 100 of 20,000
-      std::size_t frames = 0;
-      for (const Sequence& s : seqs) frames += s.frames.size();
-      std::fprintf(stderr, "%s: k-means: moving the points of %zu frame(s) onto the medial axis\n", who, frames);
-      for (const Sequence& s : seqs) medial.push_back(medial_sequence(s));
-    }
-    KmeansChoice why;
-    std::vector<Tensor<float>> cs =
-        tracked_kmeans_best_of(points == "medial" ? medial : seqs, K, seed, restarts, tracking(), &why);
-    print_kmeans_choice(who, why);
-    return cs;
-  }
+  // The library's recipe for these (geometry/kmeans_targets.hpp; max_iters its default: 100 Lloyd iterations in
+  // the first frame); train-skeleton hands the same fields to Stage1Options, whose kmeans_recipe() is this.
+  KmeansRecipe recipe() const { return KmeansRecipe::from_names(restarts, motion, smooth, frame_iters, points); }
 };
 
 // ---- train-skeleton ---------------------------------------------------------------------------------
@@ -295,7 +267,8 @@ pipeline::Stage1Result run_train(TrainArgs a) {
     const Tensor<float>& g = a.opt.ground_truth[0].joints;
     if (a.keypoints == 0 && g.rank() == 3) a.opt.keypoints_override = int(g.dim(1));  // K = J unless --keypoints
   }
-  // Not the paper's: the GT-supervised loss, with tracked k-means centres (geometry/kmeans.hpp, below) for the joints.
+  // Not the paper's: the GT-supervised loss, with tracked k-means centres (geometry/kmeans_targets.hpp, drawn
+  // by train_stage1) for the joints.
   if (a.opt.kmeans_targets) a.opt.supervise_gt = true;
   {  // a bad configuration fails before the banner (train_stage1 resolves and checks it again, the same way)
     pipeline::Stage1Options probe = a.opt;
@@ -305,9 +278,8 @@ pipeline::Stage1Result run_train(TrainArgs a) {
                  a.opt.kmeans_targets ? ", on tracked k-means targets (not the paper's)"
                  : a.opt.supervise_gt ? ", GT-supervised (paper Table 2)" : "",
                  a.opt.steps, a.opt.batch, a.opt.clip_len, a.out.c_str());
-    if (a.opt.kmeans_targets)  // K centres, seeded by --seed, stand in for the joints; numbered alike in every sequence
-      for (Tensor<float>& c : a.kmeans.draw(seqs, probe.detector.keypoints, a.opt.seed, "train-skeleton"))
-        a.opt.ground_truth.push_back(GroundTruth{std::move(c), {}, {}});
+    // With k-means targets, train_stage1 draws K centres (seeded by --seed, numbered alike in every sequence) to
+    // stand in for the joints, and saves them in the run folder for a resumed run to read back.
   }
   auto r = pipeline::train_stage1(seqs, a.opt, a.out);
   std::fprintf(stderr, "train-skeleton: %lld steps%s in %.1f s, final loss %.4f, checkpoint %s\n", r.steps_done,
@@ -384,7 +356,7 @@ struct KmeansArgs {
 void run_kmeans(const KmeansArgs& a) {
   std::vector<Sequence> seqs;
   for (const auto& p : a.data) seqs.push_back(load_data(p));
-  const std::vector<Tensor<float>> cs = a.s.draw(seqs, a.k, a.seed, "kmeans");
+  const std::vector<Tensor<float>> cs = draw_kmeans_centres(seqs, a.k, a.seed, a.s.recipe(), "kmeans");
   for (std::size_t i = 0; i < cs.size(); ++i) {
     const std::string dir = seqs.size() == 1 ? a.out : a.out + "/clip_" + std::to_string(i);
     fs::create_directories(dir);

@@ -31,7 +31,9 @@
 #include "../core/progress.hpp"
 #include "../data/normalize.hpp"
 #include "../data/voxelize.hpp"
+#include "../geometry/kmeans_targets.hpp"
 #include "../io/checkpoint.hpp"
+#include "../io/npy.hpp"
 #include "../io/sequence.hpp"
 #include "../model/affinity.hpp"
 #include "../model/keypoint_detector.hpp"
@@ -147,11 +149,12 @@ struct Stage1Options {
   // paired runs, the joint distance lower in all 8; docs/QUALITY.md); weight_overrides vol=0 and
   // vol_reverse=0 give session 19's MSE alone. The `marionette` tool turns it on for the fast configuration
   // by default since session 22 (train-skeleton --no-kmeans-targets: the paper's losses); this struct's
-  // default stays the paper's losses, and the caller fills ground_truth with centres drawn as the five fields
-  // below say: tracked_kmeans_best_of(points, K, seed, kmeans_restarts, tracking), where points are the data,
-  // or medial_sequence of each clip when kmeans_points is "medial", and tracking is a KmeansTracking with
-  // motion = kmeans_motion_from_name(kmeans_motion), smooth = kmeans_smooth and frame_iters =
-  // kmeans_frame_iters (max_iters its default), as the `marionette` tool does.
+  // default stays the paper's losses. With ground_truth left empty (since session 29), train_stage1 draws the
+  // centres itself, as the five fields below say (draw_kmeans_centres(data, K, seed, kmeans_recipe()),
+  // geometry/kmeans_targets.hpp), sets supervise_gt, and saves them in the run folder (kmeans_targets_<i>.npy,
+  // one per training sequence, in its coordinates); a resumed run reads them back there, after its identity
+  // has been checked, so that it trains on what it started on. A caller may still fill ground_truth with
+  // centres of its own (and set supervise_gt), as before session 29; those are neither saved nor read back.
   bool kmeans_targets = false;
   // How many tracked k-means solutions the caller drew for those targets, keeping the least deforming one
   // (tracked_kmeans_best_of; train-skeleton --kmeans-restarts, 16 since session 23). Not used here: recorded
@@ -176,6 +179,10 @@ struct Stage1Options {
   // moved onto the body's medial axis first (geometry/medial.hpp; train-skeleton's default since session 28).
   // Not used here either: recorded in the identity when kmeans_targets and "medial".
   std::string kmeans_points = "surface";
+  // The recipe the five fields above describe (geometry/kmeans_targets.hpp; max_iters its default).
+  KmeansRecipe kmeans_recipe() const {
+    return KmeansRecipe::from_names(kmeans_restarts, kmeans_motion, kmeans_smooth, kmeans_frame_iters, kmeans_points);
+  }
   // Not in the paper: > 0 adds model::window_consistency_loss with this weight. Each of the `batch` clips
   // then comes with a partner: the same sequence's window shifted by 1 to T-1 frames (either way, drawn
   // with the clip), normalized on its own, so a step runs 2 * batch clips; every other loss sees all of them.
@@ -393,6 +400,10 @@ inline int sequence_of_sample(long long i, int nseq, std::uint64_t seed) {
   return perm[std::size_t(i % nseq)];
 }
 inline std::string checkpoint_path(const std::string& run_dir) { return run_dir + "/checkpoint.ckpt"; }
+// The k-means targets train_stage1 drew for training sequence i (Stage1Options::kmeans_targets).
+inline std::string kmeans_targets_path(const std::string& run_dir, std::size_t i) {
+  return run_dir + "/kmeans_targets_" + std::to_string(i) + ".npy";
+}
 
 // The consistency term's partner of a clip (frames of a sequence of L frames, every `rate`-th): the same
 // window shifted by d frames of the clip, d drawn uniformly from the shifts 1 <= |d| <= T-1 that stay inside
@@ -435,13 +446,26 @@ inline std::string stage1_identity(const Stage1Options& o) {
 
 inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Options opt, const std::string& run_dir) {
   MARIONETTE_CHECK(!data.empty(), "train_stage1: no training sequences");
+  // k-means targets the caller did not draw are drawn here (Stage1Options::kmeans_targets): a fresh run's before
+  // its folder exists, a resumed run's read back from it once its identity has been checked.
+  const bool own_targets = opt.kmeans_targets && opt.ground_truth.empty();
+  if (own_targets) opt.supervise_gt = true;
   opt.resolve_and_check();  // before the run folder exists, as every check here
   for (const Sequence& s : data) validate_sequence(s, 2);
   // The conv kernels of this run (Stage1Options::winograd, winograd_min_extent), restored on the way out,
   // exceptions included.
   cpu::WinogradScope kernels(opt.winograd, opt.winograd_min_extent);
+  const std::string ckpt = detail::checkpoint_path(run_dir);
+  const bool resuming = std::filesystem::exists(ckpt);
+  const char* who = opt.quiet ? nullptr : "train-skeleton";
+  auto draw_targets = [&] {
+    opt.ground_truth.clear();
+    for (Tensor<float>& c : draw_kmeans_centres(data, opt.detector.keypoints, opt.seed, opt.kmeans_recipe(), who))
+      opt.ground_truth.push_back(GroundTruth{std::move(c), {}, {}});
+  };
+  if (own_targets && !resuming) draw_targets();
   index_t gt_J = 0;
-  if (opt.supervise_gt) {
+  auto check_ground_truth = [&] {
     MARIONETTE_CHECK(opt.ground_truth.size() == data.size(), "train_stage1: supervise_gt needs the ground truth of "
                      "every training sequence: ", data.size(), " sequence(s) but ", opt.ground_truth.size(), " ground truth(s)");
     for (std::size_t i = 0; i < data.size(); ++i) {
@@ -456,9 +480,13 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
     MARIONETTE_CHECK(opt.detector.keypoints >= gt_J, "train_stage1: supervise_gt: K = ", opt.detector.keypoints,
                      " keypoints but the ground truth has J = ", gt_J, " joints; keypoint k is supervised by joint k, so K "
                      "must be >= J (use ", gt_J, " or more keypoints)");
-  }
+  };
+  if (opt.supervise_gt && !(own_targets && resuming)) check_ground_truth();
   std::filesystem::create_directories(run_dir);
-  const std::string ckpt = detail::checkpoint_path(run_dir);
+  auto save_targets = [&] {
+    for (std::size_t i = 0; i < data.size(); ++i) write_npy(detail::kmeans_targets_path(run_dir, i), opt.ground_truth[i].joints);
+  };
+  if (own_targets && !resuming) save_targets();
   const std::string identity = stage1_identity(opt);
 
   Rng init_rng(detail::mix(opt.seed, 0));
@@ -468,7 +496,7 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
   io::CheckpointExtras extras;
   long long step = 0;
   Stage1Result res;
-  if (std::filesystem::exists(ckpt)) {
+  if (resuming) {
     io::LoadOptions lo;
     lo.check_config = [&](const std::string& file_cfg) -> std::string {
       json f = json::parse(file_cfg, nullptr, false);
@@ -540,6 +568,28 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
     io::load_checkpoint(ckpt, model, &adam, &extras, lo);
     step = extras.get_pod<long long>("step");
     res.resumed_from = step;
+    if (own_targets) {  // what the run started on; a run of before session 29 saved none and draws them again
+      bool saved = true;
+      for (std::size_t i = 0; i < data.size(); ++i) saved = saved && std::filesystem::exists(detail::kmeans_targets_path(run_dir, i));
+      if (saved) {
+        for (std::size_t i = 0; i < data.size(); ++i) {
+          const std::string p = detail::kmeans_targets_path(run_dir, i);
+          Tensor<float> c = read_npy_tensor<float>(p);
+          MARIONETTE_CHECK(c.rank() == 3 && c.dim(0) == index_t(data[i].frames.size()) && c.dim(1) == opt.detector.keypoints &&
+                               c.dim(2) == 3,
+                           "train_stage1: ", p, ": k-means targets ", c.shape().to_string(), " must be (",
+                           data[i].frames.size(), ", ", opt.detector.keypoints, ", 3): K centres per frame of training "
+                           "sequence ", i, " (", data[i].source, "); is this the run's own data?");
+          opt.ground_truth.push_back(GroundTruth{std::move(c), {}, {}});
+        }
+        if (who) std::fprintf(stderr, "%s: k-means: the targets drawn when the run started, %s\n", who,
+                              (detail::kmeans_targets_path(run_dir, 0) + (data.size() > 1 ? " ..." : "")).c_str());
+      } else {
+        draw_targets();
+        save_targets();
+      }
+      check_ground_truth();
+    }
   }
   auto save = [&](long long s) {
     extras.set_pod("step", s);
