@@ -352,9 +352,7 @@ InterpolateSummary run_interpolate(const InterpolateArgs& a) {
       for (index_t f : cols) {
         pipeline::PreviewTile t;
         if (std::string(m.name) == "detected") {  // the real points under the detections
-          const Points& p = seq.frames[std::size_t(r.clip.frames[std::size_t(f)])];
-          t.points = Tensor<float>({index_t(p.rows()), 3});
-          std::copy(p.data(), p.data() + p.size(), t.points.data());
+          t.points = points_tensor(seq.frames[std::size_t(r.clip.frames[std::size_t(f)])]);
         } else {  // what the decoder makes of the method's keypoints
           t.points = pipeline::voxels_to_input_points(m.decoded.data() + f * G3, G, r.clip.norm);
         }

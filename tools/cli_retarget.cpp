@@ -104,8 +104,7 @@ RetargetSummary run_retarget(const RetargetArgs& a) {
     for (index_t f : cols) {
       pipeline::PreviewTile tile;
       const Mesh m = r.frame(f);
-      tile.points = Tensor<float>({index_t(m.vertices.rows()), 3});
-      std::copy(m.vertices.data(), m.vertices.data() + m.vertices.size(), tile.points.data());
+      tile.points = points_tensor(m.vertices);
       tile.kp = &r.joints;
       tile.frame = f;
       tiles.push_back(std::move(tile));

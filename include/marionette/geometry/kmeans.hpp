@@ -202,6 +202,13 @@ inline void check_frames(const Sequence& seq, int K, int max_iters) {
                      K, " k-means centres");
 }
 
+// Every check of the public functions' arguments, before any work (and outside any parallel region).
+// The clips are [first, last), so that one clip is checked without copying it into a vector.
+inline void check(const Sequence* first, const Sequence* last, int K, const KmeansTracking& tracking) {
+  for (const Sequence* s = first; s != last; ++s) check_frames(*s, K, tracking.max_iters);
+  check_tracking(tracking);
+}
+
 // Tracks seq from the centres c of frame t0: Lloyd's iterations in frame t0 (at most tracking.max_iters), then
 // each later frame from the one before it, then each earlier frame (t0 - 1 down to 0) from the one after it,
 // each at most tracking.frame_iters when that is > 0 (checked by the caller: check_tracking). motion: empty, or
@@ -257,8 +264,7 @@ inline std::vector<RigidMotion> frame_motion(const Sequence& seq, int rounds = 1
     for (index_t t = b; t < e; ++t) {
       const Points& from = seq.frames[std::size_t(t - 1)];
       const Points& to = seq.frames[std::size_t(t)];
-      Tensor<float> dst({index_t(to.rows()), 3});
-      std::copy(to.data(), to.data() + to.size(), dst.data());
+      const Tensor<float> dst = points_tensor(to);
       const KdTree3<float> tree(dst);
       const index_t step = std::max<index_t>(1, (index_t(from.rows()) + 1023) / 1024);
       std::vector<Eigen::Vector3d> a, b2;
@@ -367,8 +373,7 @@ inline Tensor<float> smooth_centres(const Tensor<float>& c, const std::vector<Ri
 
 // (T, K, 3) centres per frame, in the sequence's coordinates. Every frame needs at least K points.
 inline Tensor<float> tracked_kmeans(const Sequence& seq, int K, std::uint64_t seed, const KmeansTracking& tracking = {}) {
-  kmeans_detail::check_frames(seq, K, tracking.max_iters);
-  kmeans_detail::check_tracking(tracking);
+  kmeans_detail::check(&seq, &seq + 1, K, tracking);
   Rng rng(seed);
   const std::vector<RigidMotion> motion =
       tracking.motion == KmeansMotion::rigid ? kmeans_detail::frame_motion(seq) : std::vector<RigidMotion>{};
@@ -452,8 +457,7 @@ inline void smooth_clips(std::vector<Tensor<float>>& cs, const std::vector<std::
 
 inline std::vector<Tensor<float>> tracked_kmeans(const std::vector<Sequence>& seqs, int K, std::uint64_t seed,
                                                  const KmeansTracking& tracking = {}) {
-  for (const Sequence& s : seqs) kmeans_detail::check_frames(s, K, tracking.max_iters);
-  kmeans_detail::check_tracking(tracking);
+  kmeans_detail::check(seqs.data(), seqs.data() + seqs.size(), K, tracking);
   const std::vector<std::vector<RigidMotion>> motions = kmeans_detail::clip_motions(seqs, tracking.motion);
   std::vector<Tensor<float>> out = kmeans_detail::track_clips(seqs, K, seed, motions, tracking);
   kmeans_detail::smooth_clips(out, motions, tracking.smooth);
@@ -524,8 +528,7 @@ inline std::vector<Tensor<float>> tracked_kmeans_best_of(const std::vector<Seque
                                                          int restarts, const KmeansTracking& tracking = {},
                                                          KmeansChoice* choice = nullptr) {
   MARIONETTE_CHECK(restarts >= 1, "tracked_kmeans_best_of: needs at least one restart (got ", restarts, ")");
-  for (const Sequence& s : seqs) kmeans_detail::check_frames(s, K, tracking.max_iters);  // before the parallel region
-  kmeans_detail::check_tracking(tracking);
+  kmeans_detail::check(seqs.data(), seqs.data() + seqs.size(), K, tracking);  // before the parallel region
   const std::vector<std::vector<RigidMotion>> motions = kmeans_detail::clip_motions(seqs, tracking.motion);  // shared
   std::vector<std::vector<Tensor<float>>> sol(static_cast<std::size_t>(restarts));
   KmeansChoice c;

@@ -64,8 +64,7 @@ inline Points medial_points(const Points& P, const MedialOptions& o = {}) {
   medial_detail::check(o);
   const index_t N = index_t(P.rows());
   if (N <= o.normal_k) return P;  // too few for a normal from neighbours beyond p's own
-  Tensor<float> pts({N, 3});
-  std::copy(P.data(), P.data() + P.size(), pts.data());
+  const Tensor<float> pts = points_tensor(P);
   const KdTree3<float> tree(pts);
   const Eigen::Vector3f extent = P.colwise().maxCoeff() - P.colwise().minCoeff();
   const double r_max = o.max_radius * double(extent.maxCoeff());

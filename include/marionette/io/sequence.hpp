@@ -51,6 +51,13 @@ namespace marionette {
 
 using Points = Eigen::Matrix<float, Eigen::Dynamic, 3, Eigen::RowMajor>;  // one frame, N x 3
 
+// A frame's points as an (N, 3) tensor, in the same row order (for KdTree3 and the tensor code).
+inline Tensor<float> points_tensor(const Points& p) {
+  Tensor<float> t({index_t(p.rows()), 3});
+  std::copy(p.data(), p.data() + p.size(), t.data());
+  return t;
+}
+
 struct Sequence {
   std::vector<Points> frames;
   double frame_time = 1.0 / 30.0;  // seconds between frames

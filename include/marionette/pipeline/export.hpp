@@ -208,10 +208,7 @@ inline ExportSummary export_skeleton(const std::string& out_dir, const Sequence&
       sk.parents = ps.skeleton.parents;
       for (int i = 0; i < n; ++i) {
         const index_t f = n > 1 ? index_t(i) * (L - 1) / (n - 1) : 0;
-        const Points& p = seq.frames[std::size_t(f)];
-        Tensor<float> t({index_t(p.rows()), 3});
-        std::copy(p.data(), p.data() + p.size(), t.data());
-        frames.push_back(t);
+        frames.push_back(points_tensor(seq.frames[std::size_t(f)]));
         Tensor<float> k({J, 3});
         std::vector<double> inten;
         for (int j = 0; j < J; ++j) {

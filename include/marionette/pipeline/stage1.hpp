@@ -327,10 +327,7 @@ inline PreparedClip prepare_clip(const Sequence& seq, const std::vector<int>& fr
   Sequence x = c.norm.to_normalized(clip);
   c.vox = voxelize(x, G);
   for (const VoxelCoords& occ : occupied_voxels(x, G)) {
-    Points p = voxel_centers(occ, G);
-    Tensor<float> t({index_t(p.rows()), 3});
-    std::copy(p.data(), p.data() + p.size(), t.data());
-    c.points.push_back(t);
+    c.points.push_back(points_tensor(voxel_centers(occ, G)));
   }
   return c;
 }
