@@ -172,6 +172,17 @@ run(FALSE ${CLI} train-skeleton --data ${WORK}/data --steps 2 --quiet --out ${WO
 expect_in("${last_output}" "--kmeans-points surface continues it")
 expect_not_in("${last_output}" "--kmeans-frame-iters 0 continues it")
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --kmeans-points surface --steps 2 --quiet --out ${WORK}/runkps)
+# And every setting the other way: a run drawn with the defaults, asked to continue with others, is told the
+# flags with its own values (the medial axis, sigma 1, 8 iterations, 16 restarts; panda: no motion).
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --steps 1 --quiet --out ${WORK}/runkdef)
+run(FALSE ${CLI} train-skeleton --data ${WORK}/data --kmeans-points surface --kmeans-smooth 2 --kmeans-frame-iters 3
+    --kmeans-restarts 4 --kmeans-motion rigid --steps 2 --quiet --out ${WORK}/runkdef)
+foreach(h "--kmeans-points medial continues it" "--kmeans-smooth 1 continues it" "--kmeans-frame-iters 8 continues it"
+          "--kmeans-restarts 16 continues it" "--kmeans-motion none continues it")
+  expect_in("${last_output}" "${h}")
+endforeach()
+expect_not_in("${last_output}" "medial, the default")  # in that run's identity, unlike panda's motion (none)
+expect_in("${last_output}" "--kmeans-motion none, the default before session 24, and the panda preset's")
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --kmeans-points skin --steps 1 --out ${WORK}/badkp)
 expect_in("${last_output}" "skin")
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --kmeans-motion affine --steps 1 --out ${WORK}/badkmm)

@@ -508,39 +508,34 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
         // (a GT-supervised run has no "targets" key either, and --no-kmeans-targets does not continue it).
         const bool paper_losses_run =
             opt.kmeans_targets && keyed && !w.contains("targets") && !w.value("supervise_gt", false);
-        // The k-means settings that entered the identity one session at a time: a k-means run from before a
-        // setting's session has no key for it, and the flag named here draws its targets again. One row the
-        // other way round: tracked with the body's motion, now without it (the `marionette` tool's panda preset,
-        // since session 27).
+        // The k-means settings, which entered the identity one session at a time: where the run drew its targets
+        // otherwise, the flag that draws them as it did, with the run's value, or when the run has no key for it
+        // the value of before that setting's session.
         const bool kmeans_run = opt.kmeans_targets && keyed && w.value("targets", "") == "kmeans";
-        auto added = [&](const char* key, bool set) { return set && !w.contains(key); };
+        const json now = opt.to_json();
         const struct {
-          bool applies;
-          const char* hint;
-        } kmeans_hints[] = {
-            {added("kmeans_restarts", opt.kmeans_restarts > 1),
-             "its k-means targets are one solution, the default before session 23: train-skeleton --kmeans-restarts 1 "
-             "continues it"},
-            {added("kmeans_motion", opt.kmeans_motion != "none"),
-             "its k-means targets were tracked without the body's motion, the default before session 24: "
-             "train-skeleton --kmeans-motion none continues it"},
-            // (kmeans_run first: it implies w is an object, and value() throws on any other json)
-            {opt.kmeans_motion == "none" && kmeans_run && w.value("kmeans_motion", "") == "rigid",
-             "its k-means targets were tracked with the body's rigid motion, the panda preset's default before "
-             "session 27: train-skeleton --kmeans-motion rigid continues it"},
-            {added("kmeans_smooth", opt.kmeans_smooth > 0),
-             "its k-means targets were not averaged over the frames, the default before session 26: train-skeleton "
-             "--kmeans-smooth 0 continues it"},
-            {added("kmeans_frame_iters", opt.kmeans_frame_iters > 0),
-             "its k-means centres were iterated until they settled in every frame, the default before session 27: "
-             "train-skeleton --kmeans-frame-iters 0 continues it"},
-            {added("kmeans_points", opt.kmeans_points != "surface"),
-             "its k-means targets are centres of the surface points, the default before session 28: train-skeleton "
-             "--kmeans-points surface continues it"},
-        };
+          const char* key;
+          const char* flag;
+          json before;         // the value a run without the key drew with
+          const char* absent;  // what such a run is
+        } kmeans_keys[] = {
+            {"kmeans_restarts", "--kmeans-restarts", 1, "the default before session 23"},
+            {"kmeans_motion", "--kmeans-motion", "none", "the default before session 24, and the panda preset's since session 27"},
+            {"kmeans_smooth", "--kmeans-smooth", 0, "the default before session 26"},
+            {"kmeans_frame_iters", "--kmeans-frame-iters", 0, "the default before session 27"},
+            {"kmeans_points", "--kmeans-points", "surface", "the default before session 28"}};
         std::string added_hints;
-        for (const auto& h : kmeans_hints)
-          if (kmeans_run && h.applies) added_hints += std::string(" (") + h.hint + ")";
+        for (const auto& k : kmeans_keys) {
+          if (!kmeans_run) break;
+          const json was_v = w.contains(k.key) ? w[k.key] : k.before, now_v = now.contains(k.key) ? now[k.key] : k.before;
+          if (was_v == now_v || (was_v.is_number() && now_v.is_number() && was_v.get<double>() == now_v.get<double>())) continue;
+          char v[64];
+          if (was_v.is_string()) std::snprintf(v, sizeof v, "%s", was_v.get<std::string>().c_str());
+          else std::snprintf(v, sizeof v, "%g", was_v.is_number() ? was_v.get<double>() : 0.0);
+          added_hints += std::string(" (its k-means targets were drawn with ") + k.flag + " " + v +
+                         (w.contains(k.key) ? std::string("") : std::string(", ") + k.absent) + ": train-skeleton " +
+                         k.flag + " " + v + " continues it)";
+        }
         // Fast runs of sessions 22-24 weighed the MSE to their k-means targets by w_vol = 10 (weights[9]: joint
         // is the last of to_json's ten weights).
         const json ww = keyed ? w.value("weights", json::array()) : json::array();
