@@ -156,28 +156,29 @@ struct Stage1Options {
   // has been checked, so that it trains on what it started on. A caller may still fill ground_truth with
   // centres of its own (and set supervise_gt), as before session 29; those are neither saved nor read back.
   bool kmeans_targets = false;
-  // How many tracked k-means solutions the caller drew for those targets, keeping the least deforming one
-  // (tracked_kmeans_best_of; train-skeleton --kmeans-restarts, 16 since session 23). Not used here: recorded
-  // in the identity (when kmeans_targets and > 1) so that a run is not resumed on other targets.
+  // The five fields below say how those targets are drawn (by train_stage1 when ground_truth is empty, or by
+  // the caller), and each is recorded in the identity when it is not sessions 19-22's, so that a run is not
+  // resumed on other targets.
+  // How many tracked k-means solutions are drawn, keeping the least deforming one (tracked_kmeans_best_of;
+  // train-skeleton --kmeans-restarts, 16 since session 23); in the identity when > 1.
   int kmeans_restarts = 1;
   // How those solutions were tracked from frame to frame: "none" (sessions 19-23) or "rigid" (KmeansMotion in
   // geometry/kmeans.hpp: each frame's centres first moved with the body's rigid motion; train-skeleton's default
-  // since session 24, for every preset but panda since session 27). Not used here either: recorded in the
-  // identity when kmeans_targets and "rigid". Its default stays "none" so that a library caller's run of before
-  // keeps its identity; geometry/kmeans.hpp's own default is rigid, so a caller who draws the centres with it
-  // sets "rigid" here.
+  // since session 24, for every preset but panda since session 27); in the identity when "rigid". Its default
+  // stays "none" so that a library caller's run of before keeps its identity; geometry/kmeans.hpp's own default
+  // is rigid, so a caller who draws the centres with it sets "rigid" here.
   std::string kmeans_motion = "none";
   // Whether the kept solution's centres were then averaged over the frames (smooth_centres in
   // geometry/kmeans.hpp, this sigma in frames; 0: not, sessions 19-25; train-skeleton's default 1 since session
-  // 26). Not used here either: recorded in the identity when kmeans_targets and > 0.
+  // 26); in the identity when > 0.
   double kmeans_smooth = 0;
   // At most how many Lloyd iterations each frame after the first ran (KmeansTracking::frame_iters; 0: until no
-  // point changed centre, sessions 19-26; train-skeleton's default 8 since session 27). Not used here either:
-  // recorded in the identity when kmeans_targets and > 0.
+  // point changed centre, sessions 19-26; train-skeleton's default 8 since session 27); in the
+  // identity when > 0.
   int kmeans_frame_iters = 0;
   // Which points were clustered: "surface", the data's own (sessions 19-27), or "medial", each frame's points
   // moved onto the body's medial axis first (geometry/medial.hpp; train-skeleton's default since session 28).
-  // Not used here either: recorded in the identity when kmeans_targets and "medial".
+  // In the identity when "medial".
   std::string kmeans_points = "surface";
   // The recipe the five fields above describe (geometry/kmeans_targets.hpp; max_iters its default).
   KmeansRecipe kmeans_recipe() const {
