@@ -2,6 +2,7 @@
 // clusters' means, depend on the seed only, and bad input is named.
 #include <marionette/core/rng.hpp>
 #include <marionette/geometry/kmeans.hpp>
+#include <marionette/geometry/kmeans_targets.hpp>
 
 #include <cmath>
 
@@ -587,4 +588,39 @@ TEST_CASE("tracked_kmeans, frame_iters: the first frame until it settles, every 
   bad_smooth.smooth = std::nan("");
   expect_error([&] { tracked_kmeans_best_of(seqs, 3, 0, 2, bad_smooth); }, {"smooth", "finite"});
   expect_error([&] { tracked_kmeans(seqs, 3, 0, bad_smooth); }, {"smooth", "finite"});
+}
+
+TEST_CASE("draw_kmeans_centres: the recipe is the medial points, then the least deforming of the restarts; names checked") {
+  const std::vector<Sequence> seqs = {moving_clusters(6, 40, 11), moving_clusters(4, 40, 12)};
+  KmeansRecipe r;  // the tool's defaults
+  CHECK(r.restarts == 16);
+  CHECK(r.medial);
+  CHECK(r.tracking.motion == KmeansMotion::rigid);
+  CHECK(r.tracking.frame_iters == 8);
+  CHECK(r.tracking.smooth == 1);
+  r.restarts = 3;
+  KmeansChoice why;
+  const std::vector<Tensor<float>> got = draw_kmeans_centres(seqs, 3, 9, r, nullptr, &why);
+  const std::vector<Sequence> medial = {medial_sequence(seqs[0]), medial_sequence(seqs[1])};
+  const std::vector<Tensor<float>> want = tracked_kmeans_best_of(medial, 3, 9, 3, r.tracking);
+  REQUIRE(got.size() == 2);
+  for (std::size_t i = 0; i < 2; ++i) CHECK(std::equal(got[i].begin(), got[i].end(), want[i].begin()));
+  CHECK(why.seeds.size() == 3);
+  CHECK(describe(why).find("kept solution " + std::to_string(why.chosen) + " of 3") == 0);
+  CHECK(describe(KmeansChoice{}).empty());  // one restart: nothing was chosen
+  // Without the medial axis: the points themselves.
+  r.medial = false;
+  const std::vector<Tensor<float>> raw = draw_kmeans_centres(seqs, 3, 9, r);
+  const std::vector<Tensor<float>> raw_want = tracked_kmeans_best_of(seqs, 3, 9, 3, r.tracking);
+  CHECK(std::equal(raw[0].begin(), raw[0].end(), raw_want[0].begin()));
+  // from_names: the flags' names, each refused by name.
+  const KmeansRecipe n = KmeansRecipe::from_names(4, "none", 0.5, 2, "surface");
+  CHECK(n.restarts == 4);
+  CHECK(n.tracking.motion == KmeansMotion::none);
+  CHECK(n.tracking.smooth == 0.5);
+  CHECK(n.tracking.frame_iters == 2);
+  CHECK_FALSE(n.medial);
+  CHECK(n.tracking.max_iters == KmeansTracking{}.max_iters);
+  expect_error([] { KmeansRecipe::from_names(4, "affine", 0, 0, "medial"); }, {"affine"});
+  expect_error([] { KmeansRecipe::from_names(4, "rigid", 0, 0, "skin"); }, {"skin", "medial or surface"});
 }
