@@ -103,6 +103,7 @@ expect_in("${last_output}" "J = 11")
 # k-means targets (not the paper's): any point data, K from the preset (panda: 12); not with --supervise-gt.
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data/points.npy --kmeans-targets --steps 2 --quiet --out ${WORK}/runkm)
 expect_in("${last_output}" "tracked k-means targets")
+expect_not_in("${last_output}" "k-means:")  # --quiet: none of the k-means lines
 run(TRUE ${CLI} skeleton --model ${WORK}/runkm --input ${WORK}/data --out ${WORK}/skelkm --no-volumes)
 expect_in("${last_output}" "12 keypoints")
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --kmeans-targets --supervise-gt --steps 1 --out ${WORK}/badkm)
@@ -118,8 +119,9 @@ run(FALSE ${CLI} train-skeleton --data ${WORK}/data --steps 3 --out ${WORK}/runs
 expect_in("${last_output}" "use another --out")
 expect_not_in("${last_output}" "--no-kmeans-targets continues it")
 # One k-means solution (sessions 19-22): no choice printed, and the default (16) does not continue that run.
-run(TRUE ${CLI} train-skeleton --data ${WORK}/data --kmeans-restarts 1 --steps 1 --quiet --out ${WORK}/runkr1)
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --kmeans-restarts 1 --steps 1 --out ${WORK}/runkr1)
 expect_not_in("${last_output}" "kept solution")
+expect_in("${last_output}" "onto the medial axis")  # not quiet: the k-means lines are there
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --steps 2 --quiet --out ${WORK}/runkr1)
 expect_in("${last_output}" "--kmeans-restarts 1 continues it")
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --kmeans-restarts 0 --steps 1 --out ${WORK}/badkr)
@@ -183,6 +185,14 @@ foreach(h "--kmeans-points medial continues it" "--kmeans-smooth 1 continues it"
 endforeach()
 expect_not_in("${last_output}" "medial, the default")  # in that run's identity, unlike panda's motion (none)
 expect_in("${last_output}" "--kmeans-motion none, the default before session 24, and the panda preset's")
+# A value the flag takes in full (not rounded to six digits).
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --kmeans-smooth 0.3333333 --steps 1 --quiet --out ${WORK}/runksf)
+run(FALSE ${CLI} train-skeleton --data ${WORK}/data --steps 2 --quiet --out ${WORK}/runksf)
+expect_in("${last_output}" "train-skeleton --kmeans-smooth 0.3333333 continues it")
+# Another clip in a run's folder: refused (a run continues on the points it started on).
+run(FALSE ${CLI} train-skeleton --data ${WORK}/data --data ${WORK}/data --kmeans-smooth 0.3333333 --steps 2 --quiet
+    --out ${WORK}/runksf)
+expect_in("${last_output}" "trained on other data")
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --kmeans-points skin --steps 1 --out ${WORK}/badkp)
 expect_in("${last_output}" "skin")
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --kmeans-motion affine --steps 1 --out ${WORK}/badkmm)

@@ -604,7 +604,10 @@ TEST_CASE("draw_kmeans_centres: the recipe is the medial points, then the least 
   const std::vector<Sequence> medial = {medial_sequence(seqs[0]), medial_sequence(seqs[1])};
   const std::vector<Tensor<float>> want = tracked_kmeans_best_of(medial, 3, 9, 3, r.tracking);
   REQUIRE(got.size() == 2);
-  for (std::size_t i = 0; i < 2; ++i) CHECK(std::equal(got[i].begin(), got[i].end(), want[i].begin()));
+  for (std::size_t i = 0; i < 2; ++i) {
+    REQUIRE(got[i].shape() == want[i].shape());
+    CHECK(std::equal(got[i].begin(), got[i].end(), want[i].begin()));
+  }
   CHECK(why.seeds.size() == 3);
   CHECK(describe(why).find("kept solution " + std::to_string(why.chosen) + " of 3") == 0);
   CHECK(describe(KmeansChoice{}).empty());  // one restart: nothing was chosen
@@ -612,7 +615,16 @@ TEST_CASE("draw_kmeans_centres: the recipe is the medial points, then the least 
   r.medial = false;
   const std::vector<Tensor<float>> raw = draw_kmeans_centres(seqs, 3, 9, r);
   const std::vector<Tensor<float>> raw_want = tracked_kmeans_best_of(seqs, 3, 9, 3, r.tracking);
-  CHECK(std::equal(raw[0].begin(), raw[0].end(), raw_want[0].begin()));
+  REQUIRE(raw.size() == 2);
+  for (std::size_t i = 0; i < 2; ++i) {
+    REQUIRE(raw[i].shape() == raw_want[i].shape());
+    CHECK(std::equal(raw[i].begin(), raw[i].end(), raw_want[i].begin()));
+  }
+  // Bad arguments are refused before the medial axis: K over a frame's points, no restarts.
+  expect_error([&] { draw_kmeans_centres(seqs, 500, 9, KmeansRecipe{}); }, {"fewer than the 500"});
+  KmeansRecipe none = KmeansRecipe{};
+  none.restarts = 0;
+  expect_error([&] { draw_kmeans_centres(seqs, 3, 9, none); }, {"at least one restart"});
   // from_names: the flags' names, each refused by name.
   const KmeansRecipe n = KmeansRecipe::from_names(4, "none", 0.5, 2, "surface");
   CHECK(n.restarts == 4);

@@ -316,6 +316,39 @@ TEST_CASE("train_stage1 kmeans_targets, no ground truth given: draws the recipe'
   CHECK(rw.resumed_from == 2);
   CHECK(rw.last_loss == ra.last_loss);
   CHECK(max_abs_diff(read_npy_tensor<float>(w + "/kmeans_targets_0.npy"), drawn[0]) == 0.0);
+  // Resumed on other points (another draw of the bar), the run is refused before anything is drawn or trained,
+  // whatever its options (checkpoints record their data's fingerprint since session 29); on its own, not.
+  pipeline::Stage1Options o1 = o;
+  o1.stop_after = 1;
+  TempDir tx("kmt_other");
+  const std::string x = tx.path.string();
+  pipeline::train_stage1({s}, o1, x);
+  std::filesystem::remove(x + "/kmeans_targets_0.npy");
+  expect_error([&] { pipeline::train_stage1({swinging_bar(12, 5)}, o, x); }, {"other data", "sequence 0", "use another --out"});
+  expect_error([&] { pipeline::train_stage1({s, s}, o, x); }, {"other data", "1 sequence(s)"});
+  CHECK_FALSE(std::filesystem::exists(x + "/kmeans_targets_0.npy"));
+  CHECK(pipeline::train_stage1({s}, o, x).resumed_from == 1);
+  CHECK(pipeline::detail::points_fingerprint(s) == pipeline::detail::points_fingerprint(swinging_bar(12, 4)));
+  CHECK(pipeline::detail::points_fingerprint(s) != pipeline::detail::points_fingerprint(swinging_bar(12, 5)));
+  // Two sequences, one file gone: refused, naming it (not drawn again over the other's).
+  TempDir tp("kmt_partial");
+  const std::string y = tp.path.string();
+  const Sequence s2 = swinging_bar(10, 6);
+  pipeline::train_stage1({s, s2}, o1, y);
+  REQUIRE(std::filesystem::exists(y + "/kmeans_targets_1.npy"));
+  std::filesystem::remove(y + "/kmeans_targets_1.npy");
+  expect_error([&] { pipeline::train_stage1({s, s2}, o, y); }, {"1 of its 2", "kmeans_targets_1.npy", "missing"});
+  // A fresh run leaves no target file of an earlier run in its folder (here one of a fifth sequence).
+  TempDir ts("kmt_stale");
+  const std::string z = ts.path.string();
+  write_npy(z + "/kmeans_targets_4.npy", Tensor<float>({12, 3, 3}));
+  pipeline::train_stage1({s}, o1, z);
+  CHECK_FALSE(std::filesystem::exists(z + "/kmeans_targets_4.npy"));
+  CHECK(std::filesystem::exists(z + "/kmeans_targets_0.npy"));
+  // The caller's own targets without supervise_gt would train without them: refused.
+  pipeline::Stage1Options unsup = oc;
+  unsup.supervise_gt = false;
+  expect_error([&] { pipeline::train_stage1({s}, unsup, temp_dir("kmt_unsup")); }, {"needs supervise_gt"});
   // Centres that cannot be drawn (more than a frame's 600 points) fail a fresh run before its folder exists.
   const std::string none = temp_dir("kmt_none");
   pipeline::Stage1Options many = o;

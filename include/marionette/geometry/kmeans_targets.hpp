@@ -1,7 +1,8 @@
 // marionette/geometry/kmeans_targets.hpp: the recipe of the tracked k-means centres that the fast
 // configuration trains its keypoints towards (not the paper's; sessions 19-28), in one function, so that
 // train_stage1 (pipeline/stage1.hpp), `marionette kmeans` and a library caller draw the same centres from the
-// same settings:
+// same settings (KmeansRecipe's defaults are the tool's; Stage1Options' own kmeans_* defaults stay sessions 19-22's,
+// and Stage1Options::kmeans_recipe() converts them):
 //
 //   KmeansRecipe r;                                  // the `marionette` tool's defaults, below
 //   std::vector<Tensor<float>> cs = draw_kmeans_centres(seqs, /*K=*/24, /*seed=*/0, r);  // (T, 24, 3) per clip
@@ -74,6 +75,9 @@ inline std::string describe(const KmeansChoice& c) {
 inline std::vector<Tensor<float>> draw_kmeans_centres(const std::vector<Sequence>& seqs, int K, std::uint64_t seed,
                                                       const KmeansRecipe& r, const char* who = nullptr,
                                                       KmeansChoice* choice = nullptr) {
+  // Every argument checked before the medial axis (44 s on BCN) is computed: the medial points are one per point.
+  MARIONETTE_CHECK(r.restarts >= 1, "draw_kmeans_centres: needs at least one restart (got ", r.restarts, ")");
+  kmeans_detail::check(seqs.data(), seqs.data() + seqs.size(), K, r.tracking);
   std::vector<Sequence> medial;
   if (r.medial) {
     std::size_t frames = 0;

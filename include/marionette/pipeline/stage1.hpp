@@ -21,6 +21,8 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
+#include <cstdio>
 #include <cstring>
 #include <filesystem>
 #include <memory>
@@ -398,6 +400,29 @@ inline int sequence_of_sample(long long i, int nseq, std::uint64_t seed) {
   return perm[std::size_t(i % nseq)];
 }
 inline std::string checkpoint_path(const std::string& run_dir) { return run_dir + "/checkpoint.ckpt"; }
+// A fingerprint of a sequence's points (FNV-1a over the frame count, each frame's point count and the bits of
+// every coordinate, as 16 hex digits): the same for the same points however they were read (a folder of PLY or an
+// .npy of the same float32 values), different for other points. Stored in a stage-1 checkpoint (since session 29)
+// so that a resume on other data is refused.
+inline std::string points_fingerprint(const Sequence& s) {
+  std::uint64_t h = 0xcbf29ce484222325ull;
+  auto eat = [&](std::uint64_t v, int bytes) {
+    for (int b = 0; b < bytes; ++b) h = (h ^ ((v >> (8 * b)) & 0xff)) * 0x100000001b3ull;
+  };
+  eat(s.frames.size(), 8);
+  for (const Points& P : s.frames) {
+    eat(std::uint64_t(P.rows()), 8);
+    for (Eigen::Index i = 0; i < P.size(); ++i) {
+      std::uint32_t u;
+      const float x = P.data()[i];
+      std::memcpy(&u, &x, 4);
+      eat(u, 4);
+    }
+  }
+  char buf[17];
+  std::snprintf(buf, sizeof buf, "%016llx", (unsigned long long)h);
+  return buf;
+}
 // The k-means targets train_stage1 drew for training sequence i (Stage1Options::kmeans_targets).
 inline std::string kmeans_targets_path(const std::string& run_dir, std::size_t i) {
   return run_dir + "/kmeans_targets_" + std::to_string(i) + ".npy";
@@ -448,6 +473,8 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
   // its folder exists, a resumed run's read back from it once its identity has been checked.
   const bool own_targets = opt.kmeans_targets && opt.ground_truth.empty();
   if (own_targets) opt.supervise_gt = true;
+  MARIONETTE_CHECK(!opt.kmeans_targets || opt.supervise_gt, "train_stage1: kmeans_targets with the caller's ground_truth "
+                   "needs supervise_gt (the MSE to them); or leave ground_truth empty and train_stage1 draws them");
   opt.resolve_and_check();  // before the run folder exists, as every check here
   for (const Sequence& s : data) validate_sequence(s, 2);
   // The conv kernels of this run (Stage1Options::winograd, winograd_min_extent), restored on the way out,
@@ -484,8 +511,16 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
   auto save_targets = [&] {
     for (std::size_t i = 0; i < data.size(); ++i) write_npy(detail::kmeans_targets_path(run_dir, i), opt.ground_truth[i].joints);
   };
-  if (own_targets && !resuming) save_targets();
+  if (!resuming) {  // a fresh run: no target file of an earlier run in this folder is left to be read back
+    for (const auto& e : std::filesystem::directory_iterator(run_dir)) {
+      const std::string n = e.path().filename().string();
+      if (n.rfind("kmeans_targets_", 0) == 0 && e.path().extension() == ".npy") std::filesystem::remove(e.path());
+    }
+    if (own_targets) save_targets();
+  }
   const std::string identity = stage1_identity(opt);
+  json fingerprints = json::array();  // of the training sequences, in order (detail::points_fingerprint)
+  for (const Sequence& s : data) fingerprints.push_back(detail::points_fingerprint(s));
 
   Rng init_rng(detail::mix(opt.seed, 0));
   SkeletonModel<float> model(init_rng, opt.detector);
@@ -530,9 +565,12 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
           if (!kmeans_run) break;
           const json was_v = w.contains(k.key) ? w[k.key] : k.before, now_v = now.contains(k.key) ? now[k.key] : k.before;
           if (was_v == now_v || (was_v.is_number() && now_v.is_number() && was_v.get<double>() == now_v.get<double>())) continue;
-          char v[64];
-          if (was_v.is_string()) std::snprintf(v, sizeof v, "%s", was_v.get<std::string>().c_str());
-          else std::snprintf(v, sizeof v, "%g", was_v.is_number() ? was_v.get<double>() : 0.0);
+          // As the flag takes it: a string as it is, a whole number without a point, any other value in full.
+          const bool whole = was_v.is_number() && std::floor(was_v.get<double>()) == was_v.get<double>() &&
+                             std::abs(was_v.get<double>()) < 1e15;
+          const std::string v = was_v.is_string() ? was_v.get<std::string>()
+                                : whole           ? std::to_string((long long)was_v.get<double>())
+                                                  : was_v.dump();
           added_hints += std::string(" (its k-means targets were drawn with ") + k.flag + " " + v +
                          (w.contains(k.key) ? std::string("") : std::string(", ") + k.absent) + ": train-skeleton " +
                          k.flag + " " + v + " continues it)";
@@ -556,14 +594,34 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
                                    "train-skeleton --weight joint=10 continues it)"
                                  : "");
       }
+      // The data it was trained on (checkpoints since session 29 record it): a run continues on its own.
+      if (f.contains("data") && f["data"] != fingerprints) {
+        std::string which;
+        const json& fd = f["data"];
+        for (std::size_t i = 0; i < data.size(); ++i)
+          if (!fd.is_array() || i >= fd.size() || fd[i] != fingerprints[i])
+            which += (which.empty() ? "" : ", ") + std::string("sequence ") + std::to_string(i) +
+                     (data[i].source.empty() ? "" : " (" + data[i].source + ")");
+        return "it was trained on other data (" + std::to_string(fd.is_array() ? fd.size() : 0) + " sequence(s); " +
+               (which.empty() ? std::string("a different count") : which + " differ") +
+               "); a run continues on the points it started on, in the same order: use another --out";
+      }
       return "";
     };
     io::load_checkpoint(ckpt, model, &adam, &extras, lo);
     step = extras.get_pod<long long>("step");
     res.resumed_from = step;
     if (own_targets) {  // what the run started on; a run of before session 29 saved none and draws them again
-      bool saved = true;
-      for (std::size_t i = 0; i < data.size(); ++i) saved = saved && std::filesystem::exists(detail::kmeans_targets_path(run_dir, i));
+      std::size_t saved = 0;
+      std::string missing;
+      for (std::size_t i = 0; i < data.size(); ++i) {
+        const std::string p = detail::kmeans_targets_path(run_dir, i);
+        if (std::filesystem::exists(p)) ++saved;
+        else missing += (missing.empty() ? "" : ", ") + p;
+      }
+      MARIONETTE_CHECK(saved == 0 || saved == data.size(), "train_stage1: ", run_dir, " holds the k-means targets of ",
+                       saved, " of its ", data.size(), " training sequences; missing: ", missing,
+                       " (a run continues on the targets it started on: use another --out)");
       if (saved) {
         for (std::size_t i = 0; i < data.size(); ++i) {
           const std::string p = detail::kmeans_targets_path(run_dir, i);
@@ -586,7 +644,7 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
   }
   auto save = [&](long long s) {
     extras.set_pod("step", s);
-    json cfg = {{"identity", identity}, {"options", opt.to_json()}, {"step", s}};
+    json cfg = {{"identity", identity}, {"options", opt.to_json()}, {"step", s}, {"data", fingerprints}};
     io::save_checkpoint(ckpt, model, cfg.dump(), &adam, &extras);
   };
 
