@@ -564,7 +564,7 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
         for (const auto& k : kmeans_keys) {
           if (!kmeans_run) break;
           const json was_v = w.contains(k.key) ? w[k.key] : k.before, now_v = now.contains(k.key) ? now[k.key] : k.before;
-          if (was_v == now_v || (was_v.is_number() && now_v.is_number() && was_v.get<double>() == now_v.get<double>())) continue;
+          if (was_v == now_v) continue;  // (json compares an integer and a float by value)
           // As the flag takes it: a string as it is, a whole number without a point, any other value in full.
           const bool whole = was_v.is_number() && std::floor(was_v.get<double>()) == was_v.get<double>() &&
                              std::abs(was_v.get<double>()) < 1e15;
