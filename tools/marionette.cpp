@@ -63,28 +63,33 @@ std::string default_motion(Body b) {
   return "";
 }
 
+// The points of a synth folder, into dir: points.npy (every frame the same point count) or frames/*.ply.
+void write_clip_points(const std::string& dir, const std::string& out, const std::string& format, const Sequence& seq) {
+  if (format == "npy") {
+    const index_t T = index_t(seq.frames.size()), N = seq.frames[0].rows();
+    for (const Points& f : seq.frames)
+      MARIONETTE_CHECK(f.rows() == N, out, ": the frames have different point counts (", N, ", ", f.rows(),
+                       "), which points.npy cannot hold (--format ply can)");
+    Tensor<float> pts({T, N, 3});
+    for (index_t t = 0; t < T; ++t)
+      std::copy(seq.frames[std::size_t(t)].data(), seq.frames[std::size_t(t)].data() + N * 3, pts.data() + t * N * 3);
+    write_npy(dir + "/points.npy", pts);
+  } else {
+    fs::create_directories(dir + "/frames");
+    for (std::size_t t = 0; t < seq.frames.size(); ++t) {
+      char name[64];
+      std::snprintf(name, sizeof name, "/frames/frame_%04zu.ply", t);
+      write_ply(dir + name, seq.frames[t]);
+    }
+  }
+}
+
 // A synth folder: points.npy (or frames/*.ply), gt_joints.npy and gt_parents.json (parents, names,
 // frame_time and what `meta` adds), written as one folder atomically. synth and import write these.
 void write_clip_folder(const std::string& out, const std::string& format, const Sequence& seq, const GroundTruth& gt,
                        nlohmann::json meta) {
   pipeline::detail::write_folder_atomically(out, [&](const std::string& dir) {
-    if (format == "npy") {
-      const index_t T = index_t(seq.frames.size()), N = seq.frames[0].rows();
-      for (const Points& f : seq.frames)
-        MARIONETTE_CHECK(f.rows() == N, out, ": the frames have different point counts (", N, ", ", f.rows(),
-                         "), which points.npy cannot hold (--format ply can)");
-      Tensor<float> pts({T, N, 3});
-      for (index_t t = 0; t < T; ++t)
-        std::copy(seq.frames[std::size_t(t)].data(), seq.frames[std::size_t(t)].data() + N * 3, pts.data() + t * N * 3);
-      write_npy(dir + "/points.npy", pts);
-    } else {
-      fs::create_directories(dir + "/frames");
-      for (std::size_t t = 0; t < seq.frames.size(); ++t) {
-        char name[64];
-        std::snprintf(name, sizeof name, "/frames/frame_%04zu.ply", t);
-        write_ply(dir + name, seq.frames[t]);
-      }
-    }
+    write_clip_points(dir, out, format, seq);
     write_npy(dir + "/gt_joints.npy", gt.joints);
     meta["parents"] = gt.parents;
     meta["names"] = gt.names;
@@ -372,6 +377,24 @@ void run_kmeans(const KmeansArgs& a) {
   }
 }
 
+// ---- medial -------------------------------------------------------------------------------------------
+// Each frame's points moved onto the body's medial axis (geometry/medial.hpp), as the k-means targets cluster
+// them by default (train-skeleton --kmeans-points medial, session 28): one point per input point, in its order
+// and coordinates, written as the points of a synth folder (no ground truth), to look at beside the input or to
+// cluster with `kmeans --points surface` (the same centres as `kmeans` on the input).
+struct MedialArgs {
+  std::string data, out, format = "npy";
+};
+
+void run_medial(const MedialArgs& a) {
+  const Sequence seq = load_data(a.data);
+  std::fprintf(stderr, "medial: moving the points of %zu frame(s) onto the medial axis\n", seq.frames.size());
+  const Sequence m = medial_sequence(seq);
+  pipeline::detail::write_folder_atomically(a.out, [&](const std::string& dir) { write_clip_points(dir, a.out, a.format, m); });
+  std::printf("medial: %s: %zu frames -> %s/%s\n", a.data.c_str(), m.frames.size(), a.out.c_str(),
+              a.format == "npy" ? "points.npy" : "frames/*.ply");
+}
+
 // ---- eval ---------------------------------------------------------------------------------------------
 pipeline::EvalReport run_eval(const std::string& pred, const std::string& gt, const std::string& json_out) {
   auto r = pipeline::evaluate_dirs(pred, gt);
@@ -582,6 +605,14 @@ int main(int argc, char** argv) {
       ->capture_default_str()->check(CLI::IsMember({"medial", "surface"}));
   km->add_option("--out", ma.out, "output folder (keypoints.npy, for eval --pred)")->required();
 
+  MedialArgs mda;
+  auto* med = app.add_subcommand("medial", "Each frame's points moved onto the body's medial axis, as the k-means targets "
+                                           "cluster them (not the paper's; session 28)");
+  med->add_option("--data", mda.data, "a sequence (as --data of train-skeleton)")->required();
+  med->add_option("--out", mda.out, "output folder (points.npy or frames/*.ply, one medial point per input point)")->required();
+  med->add_option("--format", mda.format, "npy (points.npy) or ply (frames/*.ply)")->capture_default_str()
+      ->check(CLI::IsMember({"npy", "ply"}));
+
   std::string ep, eg, ej;
   auto* ev = app.add_subcommand("eval", "SC-score, joint distance and Chamfer of a skeleton output vs ground truth");
   ev->add_option("--pred", ep, "output folder of `marionette skeleton`")->required();
@@ -615,6 +646,7 @@ int main(int argc, char** argv) {
     }
     if (*skel) run_skeleton(ka);
     if (*km) run_kmeans(ma);
+    if (*med) run_medial(mda);
     if (*ev) run_eval(ep, eg, ej);
     if (*demo) {
       const Body body = parse_body(dbody);
