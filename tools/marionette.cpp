@@ -384,12 +384,13 @@ void run_kmeans(const KmeansArgs& a) {
 // cluster with `kmeans --points surface` (the same centres as `kmeans` on the input).
 struct MedialArgs {
   std::string data, out, format = "npy";
+  MedialOptions options;  // the library's defaults, which the k-means targets use
 };
 
 void run_medial(const MedialArgs& a) {
   const Sequence seq = load_data(a.data);
   std::fprintf(stderr, "medial: moving the points of %zu frame(s) onto the medial axis\n", seq.frames.size());
-  const Sequence m = medial_sequence(seq);
+  const Sequence m = medial_sequence(seq, a.options);
   pipeline::detail::write_folder_atomically(a.out, [&](const std::string& dir) { write_clip_points(dir, a.out, a.format, m); });
   std::printf("medial: %s: %zu frames -> %s/%s\n", a.data.c_str(), m.frames.size(), a.out.c_str(),
               a.format == "npy" ? "points.npy" : "frames/*.ply");
@@ -612,6 +613,11 @@ int main(int argc, char** argv) {
   med->add_option("--out", mda.out, "output folder (points.npy or frames/*.ply, one medial point per input point)")->required();
   med->add_option("--format", mda.format, "npy (points.npy) or ply (frames/*.ply)")->capture_default_str()
       ->check(CLI::IsMember({"npy", "ply"}));
+  med->add_option("--normal-k", mda.options.normal_k, "neighbours whose least-variance direction is a point's normal (the "
+                  "targets' default; docs/QUALITY.md, session 30, measures others on noisy points)")
+      ->capture_default_str()->check(CLI::Range(3, 1000));
+  med->add_option("--inward-k", mda.options.inward_k, "neighbours whose mean says which way is in")
+      ->capture_default_str()->check(CLI::Range(1, 1000));
 
   std::string ep, eg, ej;
   auto* ev = app.add_subcommand("eval", "SC-score, joint distance and Chamfer of a skeleton output vs ground truth");
