@@ -413,8 +413,8 @@ TEST_CASE("track_from, KmeansMotion::rigid: tracked back from the last frame, th
   const Tensor<float> fwd = tracked_kmeans(s, 3, 0);
   std::vector<double> last(9);
   for (int i = 0; i < 9; ++i) last[std::size_t(i)] = fwd[11 * 9 + i];
-  const Tensor<float> back = kmeans_detail::track_from(s, last, 11, 3, m);
-  const Tensor<float> lost = kmeans_detail::track_from(s, last, 11, 3, wrong);
+  const Tensor<float> back = kmeans_detail::track_from(s, last, kmeans_detail::only(11), 3, m);
+  const Tensor<float> lost = kmeans_detail::track_from(s, last, kmeans_detail::only(11), 3, wrong);
   bool slid = false;
   for (int k = 0; k < 3; ++k) {
     const int own = label_of(fwd, 0, k, s.frames[0], 60, zero);
@@ -635,4 +635,107 @@ TEST_CASE("draw_kmeans_centres: the recipe is the medial points, then the least 
   CHECK(n.tracking.max_iters == KmeansTracking{}.max_iters);
   expect_error([] { KmeansRecipe::from_names(4, "affine", 0, 0, "medial"); }, {"affine"});
   expect_error([] { KmeansRecipe::from_names(4, "rigid", 0, 0, "skin"); }, {"skin", "medial or surface"});
+}
+
+namespace {
+
+// Three clusters (cubes of side 0.2, n points each, drawn anew every frame) in one of two poses: spread, at
+// (0,0,0), (3,0,0), (0,3,0), turned about z by `turn` and moved by `shift`; or folded, the two outer ones pulled in
+// to (2,0,0) and (0,2,0). Cluster c's centre in frame t: centre(t, c).
+struct TwoPoses {
+  std::vector<int> spread;  // 1: spread, 0: folded, per frame
+  std::vector<double> turn, shift;
+  Eigen::Vector3d centre(int t, int c) const {
+    const double r = spread[std::size_t(t)] ? 3.0 : 2.0;
+    const Eigen::Vector3d b = c == 0 ? Eigen::Vector3d(0, 0, 0) : c == 1 ? Eigen::Vector3d(r, 0, 0) : Eigen::Vector3d(0, r, 0);
+    const double a = turn[std::size_t(t)];
+    return Eigen::Vector3d(std::cos(a) * b[0] - std::sin(a) * b[1] + shift[std::size_t(t)],
+                           std::sin(a) * b[0] + std::cos(a) * b[1], b[2]);
+  }
+  Sequence draw(int n, std::uint64_t seed) const {
+    Rng rng(seed);
+    Sequence s;
+    s.source = "two poses";
+    for (std::size_t t = 0; t < spread.size(); ++t) {
+      Points P(3 * n, 3);
+      for (int c = 0; c < 3; ++c) {
+        const Eigen::Vector3d m = centre(int(t), c);
+        for (int i = 0; i < n; ++i)
+          for (int d = 0; d < 3; ++d) P(c * n + i, d) = float(m[d] + rng.uniform(-0.1, 0.1));
+      }
+      s.frames.push_back(P);
+    }
+    return s;
+  }
+};
+
+}  // namespace
+
+TEST_CASE("KmeansTracking::anchors: the spread pose's frames are found again, and their centres keep their clusters") {
+  // Spread in frames 0, 3 and 6 (each turned and moved a little), folded in between.
+  const TwoPoses poses{{1, 0, 0, 1, 0, 0, 1}, {0, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35}, {0, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3}};
+  const Sequence s = poses.draw(40, 3);
+  const std::vector<RigidMotion> motion = kmeans_detail::frame_motion(s);
+  const index_t t0 = kmeans_detail::spread_frame(s);
+  CHECK((t0 == 0 || t0 == 3 || t0 == 6));
+  const kmeans_detail::Anchors a = kmeans_detail::find_anchors(s, motion, 2.0);
+  REQUIRE(a.frames.size() == a.from_t0.size());
+  CHECK(a.frames[0] == t0);
+  std::vector<index_t> sorted = a.frames;
+  std::sort(sorted.begin(), sorted.end());
+  CHECK(sorted == std::vector<index_t>{0, 3, 6});  // the folded frames fit frame t0 far worse
+  // The motion found onto each anchor takes t0's cluster centres onto its own.
+  for (std::size_t i = 0; i < a.frames.size(); ++i)
+    for (int c = 0; c < 3; ++c) {
+      const Eigen::Vector3d moved = a.from_t0[i].R * poses.centre(int(t0), c) + a.from_t0[i].t;
+      CHECK((moved - poses.centre(int(a.frames[i]), c)).norm() < 0.05);
+    }
+  // Tracked with anchors, each centre is the mean of one cluster in every frame, the same cluster in every spread
+  // frame; and the frames between are tracked from the nearest anchor.
+  KmeansTracking tr;
+  tr.anchors = 2.0;
+  for (std::uint64_t seed : {0u, 1u, 2u}) {
+    const Tensor<float> c = tracked_kmeans(s, 3, seed, tr);
+    REQUIRE(c.shape() == Shape{7, 3, 3});
+    for (int k = 0; k < 3; ++k) {
+      auto cluster_of = [&](int t) {
+        int best = -1;
+        double bd = 1e30;
+        for (int cl = 0; cl < 3; ++cl) {
+          const Eigen::Vector3d x(c[(t * 3 + k) * 3], c[(t * 3 + k) * 3 + 1], c[(t * 3 + k) * 3 + 2]);
+          const double d = (x - poses.centre(t, cl)).norm();
+          if (d < bd) bd = d, best = cl;
+        }
+        CHECK(bd < 0.1);  // on a cluster's mean, not between two
+        return best;
+      };
+      const int own = cluster_of(int(t0));
+      for (int t : {0, 3, 6}) CHECK(cluster_of(t) == own);
+      for (int t : {1, 2, 4, 5}) cluster_of(t);
+    }
+    // One restart of best_of is tracked_kmeans, with the same anchors reported.
+    KmeansChoice why;
+    const std::vector<Tensor<float>> one = tracked_kmeans_best_of({s}, 3, seed, 1, tr, &why);
+    CHECK(std::equal(one[0].begin(), one[0].end(), c.begin()));
+    CHECK(why.anchors == a.frames);
+    CHECK(describe(why).find("started in frame " + std::to_string(t0)) != std::string::npos);
+  }
+  // Off (the default): frame 0 alone, and the result of before.
+  KmeansChoice off;
+  const std::vector<Tensor<float>> plain = tracked_kmeans_best_of({s}, 3, 1, 1, KmeansTracking{}, &off);
+  CHECK(off.anchors == std::vector<index_t>{0});
+  const Tensor<float> from0 = kmeans_detail::track_from(s, [&] {
+    Rng rng(1);
+    return kmeans_detail::kmeans_pp(s.frames[0], 3, rng);
+  }(), kmeans_detail::only(0), 3, kmeans_detail::frame_motion(s));
+  CHECK(std::equal(plain[0].begin(), plain[0].end(), from0.begin()));
+  // A factor under 1 (no frame fits better than the best) or not finite is refused, naming the field.
+  KmeansTracking bad;
+  bad.anchors = 0.5;
+  expect_error([&] { tracked_kmeans(s, 3, 0, bad); }, {"anchors 0.5", ">= 1"});
+  bad.anchors = std::nan("");
+  expect_error([&] { tracked_kmeans(s, 3, 0, bad); }, {"anchors"});
+  // The recipe carries it: from_names' last argument.
+  CHECK(KmeansRecipe::from_names(4, "rigid", 1, 8, "medial", 1.3).tracking.anchors == 1.3);
+  CHECK(KmeansRecipe::from_names(4, "rigid", 1, 8, "medial").tracking.anchors == 0);
 }

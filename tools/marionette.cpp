@@ -183,6 +183,7 @@ struct KmeansSettings {
   double smooth = KmeansRecipe{}.tracking.smooth;       // then averaged over the frames, sigma 1 frame (session 26)
   int frame_iters = KmeansRecipe{}.tracking.frame_iters;  // at most 8 Lloyd iterations a frame after the first (session 27)
   std::string points = "medial";                        // of the points moved onto the medial axis (session 28)
+  double anchors = KmeansRecipe{}.tracking.anchors;     // 0: from frame 0, each frame from the last (session 30: off)
   // train-skeleton's motion when --kmeans-motion is not given: none for the panda preset, a robot arm whose base
   // stands still (or nearly: the built-in arm's platform drifts up to 10 cm over 80 frames), whose centres the
   // whole-body motion moves off the still base (docs/QUALITY.md, session 27); the default above for every other
@@ -192,7 +193,7 @@ struct KmeansSettings {
   }
   // The library's recipe for these (geometry/kmeans_targets.hpp; max_iters its default: 100 Lloyd iterations in
   // the first frame); train-skeleton hands the same fields to Stage1Options, whose kmeans_recipe() is this.
-  KmeansRecipe recipe() const { return KmeansRecipe::from_names(restarts, motion, smooth, frame_iters, points); }
+  KmeansRecipe recipe() const { return KmeansRecipe::from_names(restarts, motion, smooth, frame_iters, points, anchors); }
 };
 
 // ---- train-skeleton ---------------------------------------------------------------------------------
@@ -229,6 +230,7 @@ pipeline::Stage1Result run_train(TrainArgs a) {
   a.opt.kmeans_smooth = a.kmeans.smooth;
   a.opt.kmeans_frame_iters = a.kmeans.frame_iters;
   a.opt.kmeans_points = a.kmeans.points;
+  a.opt.kmeans_anchors = a.kmeans.anchors;
   if (a.grid > 0) a.opt.detector.grid = a.grid;
   if (!a.decoder_widths.empty()) {
     a.opt.detector.dec_adjust = a.decoder_widths[0];
@@ -551,6 +553,12 @@ int main(int argc, char** argv) {
                     "the centres sit on the bones, where the joints are (docs/QUALITY.md, session 28); surface: "
                     "the points themselves (sessions 19-27)")
       ->capture_default_str()->check(CLI::IsMember({"medial", "surface"}));
+  train->add_option("--kmeans-anchors", ta.kmeans.anchors,
+                    "not the paper's: F >= 1: the targets' k-means starts in the clip's most spread-out frame, and every "
+                    "frame that frame's points fit rigidly within F times its best fit of another frame (the same pose "
+                    "again) starts from its centres, the others tracked from the nearest such frame (docs/QUALITY.md, "
+                    "session 30; 1.3 measured); 0: from frame 0, each frame from the last")
+      ->capture_default_str()->check(CLI::NonNegativeNumber);
   train->add_flag("--no-kmeans-targets", ta.kmeans_off,
                   "the paper's losses only (the fast configuration's training before session 22; every table of "
                   "docs/QUALITY.md before it)");
@@ -604,6 +612,9 @@ int main(int argc, char** argv) {
   km->add_option("--points", ma.s.points, "medial: of each frame's points moved onto the body's medial axis, as "
                  "train-skeleton --kmeans-points; surface: of the points themselves (sessions 19-27)")
       ->capture_default_str()->check(CLI::IsMember({"medial", "surface"}));
+  km->add_option("--anchors", ma.s.anchors, "F >= 1: start in the clip's most spread-out frame and anchor every frame of "
+                 "the same pose (fit within F times the best), as train-skeleton --kmeans-anchors; 0: from frame 0")
+      ->capture_default_str()->check(CLI::NonNegativeNumber);
   km->add_option("--out", ma.out, "output folder (keypoints.npy, for eval --pred)")->required();
 
   MedialArgs mda;

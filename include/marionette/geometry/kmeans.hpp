@@ -87,6 +87,15 @@ struct KmeansTracking {
   // the clip's motion (session 26); by tracked_kmeans_best_of after it has chosen, its deformation scored on the
   // centres as tracked. 0: as tracked. Must be finite and >= 0.
   double smooth = 0;
+  // > 0 (session 30; not the paper's): anchored to the poses that come back. The first clip's k-means starts in
+  // its most spread-out frame (the points' largest RMS distance from their mean: an open hand, not a fist), and
+  // every frame whose points that frame's fit rigidly (ICP) within `anchors` times as far as its best fit of
+  // any other frame (the same pose again) starts from that frame's centres moved there; every other frame is
+  // tracked from its nearest anchor (the earlier of two as near), so that a centre handed to another part while
+  // the body passes through contact gets its own part back when the pose returns (kmeans_detail::find_anchors,
+  // docs/QUALITY.md, session 30). 0: the first clip from frame 0, every frame from the last (sessions 19-29).
+  // Later clips are bridged as before. Must be 0 or >= 1.
+  double anchors = 0;
 };
 
 // A rigid motion x -> R x + t.
@@ -191,6 +200,8 @@ inline void check_tracking(const KmeansTracking& t) {
                    " must be >= 0 (0: max_iters in every frame)");
   MARIONETTE_CHECK(std::isfinite(t.smooth) && t.smooth >= 0, "tracked_kmeans: smooth ", t.smooth,
                    " must be finite and >= 0 (0: the centres as tracked)");
+  MARIONETTE_CHECK(std::isfinite(t.anchors) && (t.anchors == 0 || t.anchors >= 1), "tracked_kmeans: anchors ", t.anchors,
+                   " must be 0 (none) or a factor >= 1");
 }
 
 inline void check_frames(const Sequence& seq, int K, int max_iters) {
@@ -209,15 +220,28 @@ inline void check(const Sequence* first, const Sequence* last, int K, const Kmea
   check_tracking(tracking);
 }
 
-// Tracks seq from the centres c of frame t0: Lloyd's iterations in frame t0 (at most tracking.max_iters), then
-// each later frame from the one before it, then each earlier frame (t0 - 1 down to 0) from the one after it,
-// each at most tracking.frame_iters when that is > 0 (checked by the caller: check_tracking). motion: empty, or
-// frame_motion(seq) (motion[t] takes frame t - 1 onto frame t; its inverse is used going back), as the caller
-// chose by tracking.motion; tracking.smooth is the caller's to apply, too.
-inline Tensor<float> track_from(const Sequence& seq, std::vector<double> c, index_t t0, int K,
+// The frames a clip's tracking starts from (KmeansTracking::anchors): frames[0] = t0, where the k-means is
+// drawn, then the other anchors in order, each with the rigid motion that takes frame t0 onto it. Only t0: the
+// tracking of sessions 19-29.
+struct Anchors {
+  std::vector<index_t> frames;
+  std::vector<RigidMotion> from_t0;  // alongside frames; the identity for t0
+};
+
+inline Anchors only(index_t t0) { return Anchors{{t0}, {RigidMotion{}}}; }
+
+// Tracks seq from the centres c of frame anchors.frames[0] = t0: Lloyd's iterations in frame t0 (at most
+// tracking.max_iters); in each other anchor from t0's centres moved there; then each frame from its nearest
+// anchor (the earlier of two as near), forward from the one before it or back from the one after it, each at
+// most tracking.frame_iters when that is > 0 (checked by the caller: check_tracking). With t0 the only anchor:
+// each later frame from the one before it, then each earlier frame (t0 - 1 down to 0) from the one after it.
+// motion: empty, or frame_motion(seq) (motion[t] takes frame t - 1 onto frame t; its inverse is used going
+// back), as the caller chose by tracking.motion; tracking.smooth is the caller's to apply, too.
+inline Tensor<float> track_from(const Sequence& seq, std::vector<double> c, const Anchors& anchors, int K,
                                 const std::vector<RigidMotion>& motion, const KmeansTracking& tracking = {}) {
   const int max_iters = tracking.max_iters, frame_iters = tracking.frame_iters;
-  const index_t T = index_t(seq.frames.size());
+  const int iters = frame_iters <= 0 ? max_iters : std::min(frame_iters, max_iters);
+  const index_t T = index_t(seq.frames.size()), t0 = anchors.frames[0];
   Tensor<float> out({T, index_t(K), 3});
   auto move = [&](const RigidMotion& m, bool inverse) {
     for (int k = 0; k < K; ++k) {
@@ -226,17 +250,42 @@ inline Tensor<float> track_from(const Sequence& seq, std::vector<double> c, inde
       for (int d = 0; d < 3; ++d) c[std::size_t(k) * 3 + d] = y[d];
     }
   };
-  auto step = [&](index_t t) {
-    if (!motion.empty() && t > t0) move(motion[std::size_t(t)], false);
-    if (!motion.empty() && t < t0) move(motion[std::size_t(t + 1)], true);
-    lloyd(seq.frames[std::size_t(t)], c, K, t == t0 || frame_iters <= 0 ? max_iters : std::min(frame_iters, max_iters));
+  auto fit = [&](index_t t, int n) {
+    lloyd(seq.frames[std::size_t(t)], c, K, n);
     for (int k = 0; k < K; ++k)
       for (int d = 0; d < 3; ++d) out[(t * K + k) * 3 + d] = float(c[std::size_t(k) * 3 + d]);
   };
-  for (index_t t = t0; t < T; ++t) step(t);
-  for (int k = 0; k < K; ++k)
-    for (int d = 0; d < 3; ++d) c[std::size_t(k) * 3 + d] = double(out[(t0 * K + k) * 3 + d]);
-  for (index_t t = t0 - 1; t >= 0; --t) step(t);
+  auto load = [&](index_t t) {
+    for (int k = 0; k < K; ++k)
+      for (int d = 0; d < 3; ++d) c[std::size_t(k) * 3 + d] = double(out[(t * K + k) * 3 + d]);
+  };
+  std::vector<index_t> sorted = anchors.frames;
+  std::sort(sorted.begin(), sorted.end());
+  auto nearest_anchor = [&](index_t t) {
+    index_t best = sorted[0];
+    for (index_t a : sorted)
+      if (std::abs(a - t) < std::abs(best - t)) best = a;  // sorted: the earlier of two as near stays
+    return best;
+  };
+  fit(t0, max_iters);
+  for (std::size_t i = 1; i < anchors.frames.size(); ++i) {
+    load(t0);
+    move(anchors.from_t0[i], false);
+    fit(anchors.frames[i], iters);
+  }
+  for (std::size_t i = 0; i < anchors.frames.size(); ++i) {
+    const index_t a = anchors.frames[i];
+    load(a);
+    for (index_t t = a + 1; t < T && nearest_anchor(t) == a; ++t) {
+      if (!motion.empty()) move(motion[std::size_t(t)], false);
+      fit(t, iters);
+    }
+    load(a);
+    for (index_t t = a - 1; t >= 0 && nearest_anchor(t) == a; --t) {
+      if (!motion.empty()) move(motion[std::size_t(t + 1)], true);
+      fit(t, iters);
+    }
+  }
   return out;
 }
 
@@ -245,6 +294,36 @@ inline void mean_of(const Points& P, double m[3]) {
   for (index_t i = 0; i < P.rows(); ++i)
     for (int d = 0; d < 3; ++d) m[d] += double(P(i, d));
   for (int d = 0; d < 3; ++d) m[d] /= double(std::max<index_t>(P.rows(), 1));
+}
+
+// At most 1024 evenly spaced points of P.
+inline std::vector<Eigen::Vector3d> subsample(const Points& P) {
+  const index_t step = std::max<index_t>(1, (index_t(P.rows()) + 1023) / 1024);
+  std::vector<Eigen::Vector3d> a;
+  for (index_t i = 0; i < index_t(P.rows()); i += step) a.emplace_back(P(i, 0), P(i, 1), P(i, 2));
+  return a;
+}
+
+// ICP (point to point) of the points a onto `to` (its KD-tree given) from the motion m: `rounds` rounds of
+// matching each moved point to its nearest and refitting (fit_rigid), or until the matches repeat.
+inline RigidMotion icp(const std::vector<Eigen::Vector3d>& a, const Points& to, const KdTree3<float>& tree, RigidMotion m,
+                       int rounds) {
+  std::vector<Eigen::Vector3d> b(a.size());
+  std::vector<index_t> match(a.size(), -1);
+  for (int it = 0; it < rounds; ++it) {
+    bool changed = false;
+    for (std::size_t i = 0; i < a.size(); ++i) {
+      const Eigen::Vector3d y = m.R * a[i] + m.t;
+      const float q[3] = {float(y[0]), float(y[1]), float(y[2])};
+      const index_t j = tree.nearest(q).index;
+      changed |= j != match[i];
+      match[i] = j;
+      b[i] = Eigen::Vector3d(to(j, 0), to(j, 1), to(j, 2));
+    }
+    if (!changed) break;
+    m = fit_rigid(a, b);
+  }
+  return m;
 }
 
 // motion[t], t >= 1: the rigid motion taking frame t - 1's points onto frame t's, by ICP (Besl and McKay
@@ -262,33 +341,94 @@ inline std::vector<RigidMotion> frame_motion(const Sequence& seq, int rounds = 1
   std::vector<RigidMotion> motion(T);
   parallel_for(1, index_t(T), 1, [&](index_t b, index_t e) {
     for (index_t t = b; t < e; ++t) {
-      const Points& from = seq.frames[std::size_t(t - 1)];
       const Points& to = seq.frames[std::size_t(t)];
       const Tensor<float> dst = points_tensor(to);
       const KdTree3<float> tree(dst);
-      const index_t step = std::max<index_t>(1, (index_t(from.rows()) + 1023) / 1024);
-      std::vector<Eigen::Vector3d> a, b2;
-      for (index_t i = 0; i < index_t(from.rows()); i += step) a.emplace_back(from(i, 0), from(i, 1), from(i, 2));
-      b2.resize(a.size());
-      std::vector<index_t> match(a.size(), -1);
-      RigidMotion m;
-      for (int it = 0; it < rounds; ++it) {
-        bool changed = false;
-        for (std::size_t i = 0; i < a.size(); ++i) {
-          const Eigen::Vector3d y = m.R * a[i] + m.t;
-          const float q[3] = {float(y[0]), float(y[1]), float(y[2])};
-          const index_t j = tree.nearest(q).index;
-          changed |= j != match[i];
-          match[i] = j;
-          b2[i] = Eigen::Vector3d(to(j, 0), to(j, 1), to(j, 2));
-        }
-        if (!changed) break;
-        m = fit_rigid(a, b2);
-      }
-      motion[std::size_t(t)] = m;
+      motion[std::size_t(t)] = icp(subsample(seq.frames[std::size_t(t - 1)]), to, tree, RigidMotion{}, rounds);
     }
   });
   return motion;
+}
+
+// The frame whose points lie furthest from their mean (root mean square; the first of equals): the pose most
+// spread out, where parts that touch in other frames (a fist's fingers) are apart.
+inline index_t spread_frame(const Sequence& seq) {
+  index_t best = 0;
+  double best_r = -1;
+  for (std::size_t t = 0; t < seq.frames.size(); ++t) {
+    const Points& P = seq.frames[t];
+    double m[3] = {0, 0, 0}, r = 0;
+    for (index_t i = 0; i < P.rows(); ++i)
+      for (int d = 0; d < 3; ++d) m[d] += double(P(i, d)) / double(P.rows());
+    for (index_t i = 0; i < P.rows(); ++i)
+      for (int d = 0; d < 3; ++d) r += (double(P(i, d)) - m[d]) * (double(P(i, d)) - m[d]);
+    r /= double(std::max<index_t>(P.rows(), 1));
+    if (r > best_r) best_r = r, best = index_t(t);
+  }
+  return best;
+}
+
+// KmeansTracking::anchors (session 30): frame t0 = spread_frame(seq) and the frames its points fit as well as
+// the same pose again. For each frame f, frame t0's points (at most 1024) are moved onto f's by ICP (30 rounds)
+// from the motion that chains motion[] from t0 to f (the identity without motion), and the fit is the mean of
+// two median distances: from those moved points to their nearest of f's, and from f's (at most 1024) to their
+// nearest moved point. The anchors are t0 and every frame whose fit is at most `factor` times the least fit of
+// any frame but t0. One frame: t0 alone.
+inline Anchors find_anchors(const Sequence& seq, const std::vector<RigidMotion>& motion, double factor) {
+  const index_t T = index_t(seq.frames.size()), t0 = spread_frame(seq);
+  std::vector<RigidMotion> chain(static_cast<std::size_t>(T));  // chain[f] takes frame t0 onto frame f
+  if (!motion.empty()) {
+    for (index_t f = t0 + 1; f < T; ++f) {
+      const RigidMotion& a = motion[std::size_t(f)];
+      chain[std::size_t(f)].R = a.R * chain[std::size_t(f - 1)].R;
+      chain[std::size_t(f)].t = a.R * chain[std::size_t(f - 1)].t + a.t;
+    }
+    for (index_t f = t0 - 1; f >= 0; --f) {  // x_{f+1} = R x_f + t, so x_f = R^T (x_{f+1} - t)
+      const RigidMotion& a = motion[std::size_t(f + 1)];
+      chain[std::size_t(f)].R = a.R.transpose() * chain[std::size_t(f + 1)].R;
+      chain[std::size_t(f)].t = a.R.transpose() * (chain[std::size_t(f + 1)].t - a.t);
+    }
+  }
+  const std::vector<Eigen::Vector3d> src = subsample(seq.frames[std::size_t(t0)]);
+  std::vector<RigidMotion> fitted(static_cast<std::size_t>(T));
+  std::vector<double> fit(static_cast<std::size_t>(T), 0.0);
+  parallel_for(0, T, 1, [&](index_t b, index_t e) {
+    for (index_t f = b; f < e; ++f) {
+      if (f == t0) continue;
+      const Points& to = seq.frames[std::size_t(f)];
+      const Tensor<float> dst = points_tensor(to);
+      const KdTree3<float> tree(dst);
+      const RigidMotion m = icp(src, to, tree, chain[std::size_t(f)], 30);
+      Tensor<float> moved({index_t(src.size()), 3});
+      std::vector<double> d1, d2;
+      for (std::size_t i = 0; i < src.size(); ++i) {
+        const Eigen::Vector3d y = m.R * src[i] + m.t;
+        for (int d = 0; d < 3; ++d) moved[index_t(i) * 3 + d] = float(y[d]);
+        d1.push_back(std::sqrt(double(tree.nearest(&moved[index_t(i) * 3]).dist_sq)));
+      }
+      const KdTree3<float> mtree(moved);
+      for (const Eigen::Vector3d& q : subsample(to)) {
+        const float qq[3] = {float(q[0]), float(q[1]), float(q[2])};
+        d2.push_back(std::sqrt(double(mtree.nearest(qq).dist_sq)));
+      }
+      auto median = [](std::vector<double>& v) {
+        std::nth_element(v.begin(), v.begin() + std::ptrdiff_t(v.size() / 2), v.end());
+        return v[v.size() / 2];
+      };
+      fitted[std::size_t(f)] = m;
+      fit[std::size_t(f)] = 0.5 * (median(d1) + median(d2));
+    }
+  });
+  Anchors out = only(t0);
+  double least = std::numeric_limits<double>::infinity();
+  for (index_t f = 0; f < T; ++f)
+    if (f != t0) least = std::min(least, fit[std::size_t(f)]);
+  for (index_t f = 0; f < T; ++f)
+    if (f != t0 && fit[std::size_t(f)] <= factor * least) {
+      out.frames.push_back(f);
+      out.from_t0.push_back(fitted[std::size_t(f)]);
+    }
+  return out;
 }
 
 // The k-means energy of every step-th point of P, moved by -m, against the centres c: the mean squared
@@ -377,8 +517,10 @@ inline Tensor<float> tracked_kmeans(const Sequence& seq, int K, std::uint64_t se
   Rng rng(seed);
   const std::vector<RigidMotion> motion =
       tracking.motion == KmeansMotion::rigid ? kmeans_detail::frame_motion(seq) : std::vector<RigidMotion>{};
-  const Tensor<float> out =
-      kmeans_detail::track_from(seq, kmeans_detail::kmeans_pp(seq.frames[0], K, rng), 0, K, motion, tracking);
+  const kmeans_detail::Anchors anchors =
+      tracking.anchors > 0 ? kmeans_detail::find_anchors(seq, motion, tracking.anchors) : kmeans_detail::only(0);
+  const Tensor<float> out = kmeans_detail::track_from(
+      seq, kmeans_detail::kmeans_pp(seq.frames[std::size_t(anchors.frames[0])], K, rng), anchors, K, motion, tracking);
   return tracking.smooth > 0 ? smooth_centres(out, motion, tracking.smooth) : out;
 }
 
@@ -397,7 +539,7 @@ inline Tensor<float> tracked_kmeans(const Sequence& seq, int K, std::uint64_t se
 namespace kmeans_detail {
 inline std::vector<Tensor<float>> track_clips(const std::vector<Sequence>& seqs, int K, std::uint64_t seed,
                                               const std::vector<std::vector<RigidMotion>>& motions,
-                                              const KmeansTracking& tracking = {}) {
+                                              const Anchors& first, const KmeansTracking& tracking = {}) {
   Rng rng(seed);
   std::vector<Tensor<float>> out;
   std::vector<std::vector<double>> seen;  // every tracked frame's centres, moved by minus its points' mean
@@ -405,7 +547,7 @@ inline std::vector<Tensor<float>> track_clips(const std::vector<Sequence>& seqs,
     const Sequence& s = seqs[i];
     const index_t T = index_t(s.frames.size());
     if (seen.empty()) {
-      out.push_back(track_from(s, kmeans_pp(s.frames[0], K, rng), 0, K, motions[i], tracking));
+      out.push_back(track_from(s, kmeans_pp(s.frames[std::size_t(first.frames[0])], K, rng), first, K, motions[i], tracking));
     } else {
       const index_t F = index_t(seen.size()), new_step = (T + 31) / 32, old_step = (F + 511) / 512;
       double best = std::numeric_limits<double>::infinity();
@@ -425,7 +567,7 @@ inline std::vector<Tensor<float>> track_clips(const std::vector<Sequence>& seqs,
       std::vector<double> c = seen[std::size_t(f0)];
       for (int k = 0; k < K; ++k)
         for (int d = 0; d < 3; ++d) c[std::size_t(k) * 3 + d] += m[d];
-      out.push_back(track_from(s, std::move(c), t0, K, motions[i], tracking));
+      out.push_back(track_from(s, std::move(c), only(t0), K, motions[i], tracking));
     }
     const Tensor<float>& o = out.back();
     for (index_t t = 0; t < T; ++t) {
@@ -447,6 +589,12 @@ inline std::vector<std::vector<RigidMotion>> clip_motions(const std::vector<Sequ
   return m;
 }
 
+// The first clip's anchors (KmeansTracking::anchors), or its frame 0 alone.
+inline Anchors first_anchors(const std::vector<Sequence>& seqs, const std::vector<std::vector<RigidMotion>>& motions,
+                             const KmeansTracking& tracking) {
+  return tracking.anchors > 0 ? find_anchors(seqs[0], motions[0], tracking.anchors) : only(0);
+}
+
 // smooth > 0: each clip's centres averaged over its frames with its motion (smooth_centres); else as tracked.
 inline void smooth_clips(std::vector<Tensor<float>>& cs, const std::vector<std::vector<RigidMotion>>& motions,
                          double smooth) {
@@ -459,7 +607,8 @@ inline std::vector<Tensor<float>> tracked_kmeans(const std::vector<Sequence>& se
                                                  const KmeansTracking& tracking = {}) {
   kmeans_detail::check(seqs.data(), seqs.data() + seqs.size(), K, tracking);
   const std::vector<std::vector<RigidMotion>> motions = kmeans_detail::clip_motions(seqs, tracking.motion);
-  std::vector<Tensor<float>> out = kmeans_detail::track_clips(seqs, K, seed, motions, tracking);
+  std::vector<Tensor<float>> out =
+      kmeans_detail::track_clips(seqs, K, seed, motions, kmeans_detail::first_anchors(seqs, motions, tracking), tracking);
   kmeans_detail::smooth_clips(out, motions, tracking.smooth);
   return out;
 }
@@ -514,6 +663,7 @@ struct KmeansChoice {
   int chosen = 0;                    // the restart kept
   std::vector<std::uint64_t> seeds;  // of every restart
   std::vector<double> deformation;   // of every restart (centre_deformation)
+  std::vector<index_t> anchors;      // the first clip's frames tracked from (KmeansTracking::anchors; the first: t0)
 };
 
 // Not the paper's (session 23): `restarts` tracked k-means solutions of the same clips from different
@@ -530,13 +680,14 @@ inline std::vector<Tensor<float>> tracked_kmeans_best_of(const std::vector<Seque
   MARIONETTE_CHECK(restarts >= 1, "tracked_kmeans_best_of: needs at least one restart (got ", restarts, ")");
   kmeans_detail::check(seqs.data(), seqs.data() + seqs.size(), K, tracking);  // before the parallel region
   const std::vector<std::vector<RigidMotion>> motions = kmeans_detail::clip_motions(seqs, tracking.motion);  // shared
+  const kmeans_detail::Anchors anchors = kmeans_detail::first_anchors(seqs, motions, tracking);            // likewise
   std::vector<std::vector<Tensor<float>>> sol(static_cast<std::size_t>(restarts));
   KmeansChoice c;
   c.deformation.assign(std::size_t(restarts), 0.0);
   for (int r = 0; r < restarts; ++r) c.seeds.push_back(kmeans_restart_seed(seed, r));
   parallel_for(0, restarts, 1, [&](index_t b, index_t e) {
     for (index_t r = b; r < e; ++r) {
-      sol[std::size_t(r)] = kmeans_detail::track_clips(seqs, K, c.seeds[std::size_t(r)], motions, tracking);
+      sol[std::size_t(r)] = kmeans_detail::track_clips(seqs, K, c.seeds[std::size_t(r)], motions, anchors, tracking);
       c.deformation[std::size_t(r)] = centre_deformation(sol[std::size_t(r)]);
     }
   });
@@ -544,6 +695,7 @@ inline std::vector<Tensor<float>> tracked_kmeans_best_of(const std::vector<Seque
     if (c.deformation[std::size_t(r)] < c.deformation[std::size_t(c.chosen)]) c.chosen = r;
   std::vector<Tensor<float>> out = std::move(sol[std::size_t(c.chosen)]);
   kmeans_detail::smooth_clips(out, motions, tracking.smooth);
+  c.anchors = anchors.frames;
   if (choice) *choice = std::move(c);
   return out;
 }

@@ -44,7 +44,7 @@ struct KmeansRecipe {
   // From the names the tool's flags and Stage1Options's fields use: motion "rigid" or "none", points "medial" or
   // "surface"; any other name is refused, naming it.
   static KmeansRecipe from_names(int restarts, const std::string& motion, double smooth, int frame_iters,
-                                 const std::string& points) {
+                                 const std::string& points, double anchors = 0) {
     MARIONETTE_CHECK(points == "medial" || points == "surface", "k-means points '", points,
                      "': expected medial or surface");
     KmeansRecipe r;
@@ -53,19 +53,29 @@ struct KmeansRecipe {
     r.tracking.motion = kmeans_motion_from_name(motion);
     r.tracking.smooth = smooth;
     r.tracking.frame_iters = frame_iters;
+    r.tracking.anchors = anchors;
     r.medial = points == "medial";
     return r;
   }
 };
 
-// One line on which of the solutions was kept; empty with one restart (nothing was chosen).
+// One line on which of the solutions was kept and, when anchored, from which frames; empty with one restart and no
+// anchors (nothing was chosen).
 inline std::string describe(const KmeansChoice& c) {
-  if (c.seeds.size() < 2) return "";
-  const auto [lo, hi] = std::minmax_element(c.deformation.begin(), c.deformation.end());
+  std::string out;
   char buf[200];
-  std::snprintf(buf, sizeof buf, "kept solution %d of %zu (seed %llu), the least deforming: %.4f (the others up to %.4f)",
-                c.chosen, c.seeds.size(), (unsigned long long)c.seeds[std::size_t(c.chosen)], *lo, *hi);
-  return buf;
+  if (c.seeds.size() >= 2) {
+    const auto [lo, hi] = std::minmax_element(c.deformation.begin(), c.deformation.end());
+    std::snprintf(buf, sizeof buf, "kept solution %d of %zu (seed %llu), the least deforming: %.4f (the others up to %.4f)",
+                  c.chosen, c.seeds.size(), (unsigned long long)c.seeds[std::size_t(c.chosen)], *lo, *hi);
+    out = buf;
+  }
+  if (c.anchors.size() > 1 || (c.anchors.size() == 1 && c.anchors[0] != 0)) {
+    std::snprintf(buf, sizeof buf, "%sstarted in frame %lld, the most spread out, and anchored to %zu other frame(s) of the same pose",
+                  out.empty() ? "" : "; ", (long long)c.anchors[0], c.anchors.size() - 1);
+    out += buf;
+  }
+  return out;
 }
 
 // K centres per frame of every clip (each (T_i, K, 3), in the clip's own coordinates; the clips numbered

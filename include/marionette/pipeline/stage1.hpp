@@ -152,13 +152,13 @@ struct Stage1Options {
   // vol_reverse=0 give session 19's MSE alone. The `marionette` tool turns it on for the fast configuration
   // by default since session 22 (train-skeleton --no-kmeans-targets: the paper's losses); this struct's
   // default stays the paper's losses. With ground_truth left empty (since session 29), train_stage1 draws the
-  // centres itself, as the five fields below say (draw_kmeans_centres(data, K, seed, kmeans_recipe()),
+  // centres itself, as the six fields below say (draw_kmeans_centres(data, K, seed, kmeans_recipe()),
   // geometry/kmeans_targets.hpp), sets supervise_gt, and saves them in the run folder (kmeans_targets_<i>.npy,
   // one per training sequence, in its coordinates); a resumed run reads them back there, after its identity
   // has been checked, so that it trains on what it started on. A caller may still fill ground_truth with
   // centres of its own (and set supervise_gt), as before session 29; those are neither saved nor read back.
   bool kmeans_targets = false;
-  // The five fields below say how those targets are drawn (by train_stage1 when ground_truth is empty, or by
+  // The six fields below say how those targets are drawn (by train_stage1 when ground_truth is empty, or by
   // the caller), and each is recorded in the identity when it is not sessions 19-22's, so that a run is not
   // resumed on other targets.
   // How many tracked k-means solutions are drawn, keeping the least deforming one (tracked_kmeans_best_of;
@@ -182,9 +182,13 @@ struct Stage1Options {
   // moved onto the body's medial axis first (geometry/medial.hpp; train-skeleton's default since session 28).
   // In the identity when "medial".
   std::string kmeans_points = "surface";
-  // The recipe the five fields above describe (geometry/kmeans_targets.hpp; max_iters its default).
+  // Whether the first clip was tracked from anchors, the frames of its most spread-out pose (KmeansTracking::
+  // anchors, this factor; 0: from frame 0, sessions 19-29, still train-skeleton's default); in the identity when > 0.
+  double kmeans_anchors = 0;
+  // The recipe the six fields above describe (geometry/kmeans_targets.hpp; max_iters its default).
   KmeansRecipe kmeans_recipe() const {
-    return KmeansRecipe::from_names(kmeans_restarts, kmeans_motion, kmeans_smooth, kmeans_frame_iters, kmeans_points);
+    return KmeansRecipe::from_names(kmeans_restarts, kmeans_motion, kmeans_smooth, kmeans_frame_iters, kmeans_points,
+                                    kmeans_anchors);
   }
   // Not in the paper: > 0 adds model::window_consistency_loss with this weight. Each of the `batch` clips
   // then comes with a partner: the same sequence's window shifted by 1 to T-1 frames (either way, drawn
@@ -280,6 +284,8 @@ struct Stage1Options {
                      " must be >= 0 (0: until the centres settle)");
     MARIONETTE_CHECK(std::isfinite(kmeans_smooth) && kmeans_smooth >= 0, "Stage1Options: kmeans_smooth ", kmeans_smooth,
                      " must be finite and >= 0");
+    MARIONETTE_CHECK(std::isfinite(kmeans_anchors) && (kmeans_anchors == 0 || kmeans_anchors >= 1),
+                     "Stage1Options: kmeans_anchors ", kmeans_anchors, " must be 0 (none) or a factor >= 1");
   }
   json to_json() const {
     json j = {{"stage", 1},
@@ -306,6 +312,7 @@ struct Stage1Options {
     if (kmeans_targets && kmeans_smooth > 0) j["kmeans_smooth"] = kmeans_smooth;          // likewise
     if (kmeans_targets && kmeans_frame_iters > 0) j["kmeans_frame_iters"] = kmeans_frame_iters;  // likewise
     if (kmeans_targets && kmeans_points != "surface") j["kmeans_points"] = kmeans_points;          // likewise
+    if (kmeans_targets && kmeans_anchors > 0) j["kmeans_anchors"] = kmeans_anchors;                // likewise
     if (winograd) j["winograd"] = true;                   // likewise
     if (winograd && winograd_min_extent > 0) j["winograd_min_extent"] = winograd_min_extent;
     return j;
@@ -559,7 +566,8 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
             {"kmeans_motion", "--kmeans-motion", "none", "the default before session 24, and the panda preset's since session 27"},
             {"kmeans_smooth", "--kmeans-smooth", 0, "the default before session 26"},
             {"kmeans_frame_iters", "--kmeans-frame-iters", 0, "the default before session 27"},
-            {"kmeans_points", "--kmeans-points", "surface", "the default before session 28"}};
+            {"kmeans_points", "--kmeans-points", "surface", "the default before session 28"},
+            {"kmeans_anchors", "--kmeans-anchors", 0, "the default"}};
         std::string added_hints;
         for (const auto& k : kmeans_keys) {
           if (!kmeans_run) break;
