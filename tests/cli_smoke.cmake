@@ -178,13 +178,26 @@ run(TRUE ${CLI} train-skeleton --data ${WORK}/data --kmeans-points surface --ste
 # flags with its own values (the medial axis, sigma 1, 8 iterations, 16 restarts; panda: no motion).
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --steps 1 --quiet --out ${WORK}/runkdef)
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --kmeans-points surface --kmeans-smooth 2 --kmeans-frame-iters 3
-    --kmeans-restarts 4 --kmeans-motion rigid --steps 2 --quiet --out ${WORK}/runkdef)
+    --kmeans-restarts 4 --kmeans-motion rigid --kmeans-anchors 2 --steps 2 --quiet --out ${WORK}/runkdef)
 foreach(h "--kmeans-points medial continues it" "--kmeans-smooth 1 continues it" "--kmeans-frame-iters 8 continues it"
-          "--kmeans-restarts 16 continues it" "--kmeans-motion none continues it")
+          "--kmeans-restarts 16 continues it" "--kmeans-motion none continues it" "--kmeans-anchors 0, the default: train-skeleton --kmeans-anchors 0 continues it")
   expect_in("${last_output}" "${h}")
 endforeach()
 expect_not_in("${last_output}" "medial, the default")  # in that run's identity, unlike panda's motion (none)
 expect_in("${last_output}" "--kmeans-motion none, the default before session 24, and the panda preset's")
+# Anchored targets (session 30, off by default): in the identity, so the default does not continue such a run;
+# a factor under 1 is refused.
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --kmeans-anchors 1.3 --steps 1 --quiet --out ${WORK}/runka)
+run(FALSE ${CLI} train-skeleton --data ${WORK}/data --steps 2 --quiet --out ${WORK}/runka)
+expect_in("${last_output}" "train-skeleton --kmeans-anchors 1.3 continues it")
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --kmeans-anchors 1.3 --steps 2 --quiet --out ${WORK}/runka)
+run(FALSE ${CLI} train-skeleton --data ${WORK}/data --kmeans-anchors 0.5 --steps 1 --out ${WORK}/badka)
+expect_in("${last_output}" "kmeans_anchors 0.5")
+if(EXISTS ${WORK}/badka)
+  message(FATAL_ERROR "train-skeleton --kmeans-anchors 0.5 left ${WORK}/badka")
+endif()
+run(FALSE ${CLI} kmeans --data ${WORK}/data --k 12 --anchors 0.5 --out ${WORK}/kmbadka)
+expect_in("${last_output}" "anchors 0.5")
 # A value the flag takes in full (not rounded to six digits).
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --kmeans-smooth 0.3333333 --steps 1 --quiet --out ${WORK}/runksf)
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --steps 2 --quiet --out ${WORK}/runksf)
