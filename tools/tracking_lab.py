@@ -21,11 +21,12 @@ import sys
 import numpy as np
 from scipy.spatial import cKDTree
 
+from sc_diagnosis import sc_per_joint  # tools/, beside this script
+
 
 def sc_score(kp, gt):
-    """Spec 7's SC: for each joint, the share of frames whose nearest keypoint is its most frequent one."""
-    nn = ((gt[:, :, None, :] - kp[:, None, :, :]) ** 2).sum(-1).argmin(-1)
-    return float(np.mean([np.bincount(nn[:, j]).max() / len(nn) for j in range(nn.shape[1])]))
+    """Spec 7's SC: the mean over joints of sc_diagnosis's per-joint share."""
+    return float(sc_per_joint(kp, gt)[0].mean())
 
 
 def kabsch(a, b):

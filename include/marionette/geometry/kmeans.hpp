@@ -357,9 +357,8 @@ inline index_t spread_frame(const Sequence& seq) {
   double best_r = -1;
   for (std::size_t t = 0; t < seq.frames.size(); ++t) {
     const Points& P = seq.frames[t];
-    double m[3] = {0, 0, 0}, r = 0;
-    for (index_t i = 0; i < P.rows(); ++i)
-      for (int d = 0; d < 3; ++d) m[d] += double(P(i, d)) / double(P.rows());
+    double m[3], r = 0;
+    mean_of(P, m);
     for (index_t i = 0; i < P.rows(); ++i)
       for (int d = 0; d < 3; ++d) r += (double(P(i, d)) - m[d]) * (double(P(i, d)) - m[d]);
     r /= double(std::max<index_t>(P.rows(), 1));
@@ -429,6 +428,12 @@ inline Anchors find_anchors(const Sequence& seq, const std::vector<RigidMotion>&
       out.from_t0.push_back(fitted[std::size_t(f)]);
     }
   return out;
+}
+
+// The anchors a clip's tracking starts from (KmeansTracking::anchors, its motion as track_from's), or its frame 0
+// alone. Only the first clip's: a later one is bridged at one frame (track_clips).
+inline Anchors first_anchors(const Sequence& seq, const std::vector<RigidMotion>& motion, const KmeansTracking& tracking) {
+  return tracking.anchors > 0 ? find_anchors(seq, motion, tracking.anchors) : only(0);
 }
 
 // The k-means energy of every step-th point of P, moved by -m, against the centres c: the mean squared
@@ -517,8 +522,7 @@ inline Tensor<float> tracked_kmeans(const Sequence& seq, int K, std::uint64_t se
   Rng rng(seed);
   const std::vector<RigidMotion> motion =
       tracking.motion == KmeansMotion::rigid ? kmeans_detail::frame_motion(seq) : std::vector<RigidMotion>{};
-  const kmeans_detail::Anchors anchors =
-      tracking.anchors > 0 ? kmeans_detail::find_anchors(seq, motion, tracking.anchors) : kmeans_detail::only(0);
+  const kmeans_detail::Anchors anchors = kmeans_detail::first_anchors(seq, motion, tracking);
   const Tensor<float> out = kmeans_detail::track_from(
       seq, kmeans_detail::kmeans_pp(seq.frames[std::size_t(anchors.frames[0])], K, rng), anchors, K, motion, tracking);
   return tracking.smooth > 0 ? smooth_centres(out, motion, tracking.smooth) : out;
@@ -589,12 +593,6 @@ inline std::vector<std::vector<RigidMotion>> clip_motions(const std::vector<Sequ
   return m;
 }
 
-// The first clip's anchors (KmeansTracking::anchors), or its frame 0 alone.
-inline Anchors first_anchors(const std::vector<Sequence>& seqs, const std::vector<std::vector<RigidMotion>>& motions,
-                             const KmeansTracking& tracking) {
-  return tracking.anchors > 0 ? find_anchors(seqs[0], motions[0], tracking.anchors) : only(0);
-}
-
 // smooth > 0: each clip's centres averaged over its frames with its motion (smooth_centres); else as tracked.
 inline void smooth_clips(std::vector<Tensor<float>>& cs, const std::vector<std::vector<RigidMotion>>& motions,
                          double smooth) {
@@ -608,7 +606,7 @@ inline std::vector<Tensor<float>> tracked_kmeans(const std::vector<Sequence>& se
   kmeans_detail::check(seqs.data(), seqs.data() + seqs.size(), K, tracking);
   const std::vector<std::vector<RigidMotion>> motions = kmeans_detail::clip_motions(seqs, tracking.motion);
   std::vector<Tensor<float>> out =
-      kmeans_detail::track_clips(seqs, K, seed, motions, kmeans_detail::first_anchors(seqs, motions, tracking), tracking);
+      kmeans_detail::track_clips(seqs, K, seed, motions, kmeans_detail::first_anchors(seqs[0], motions[0], tracking), tracking);
   kmeans_detail::smooth_clips(out, motions, tracking.smooth);
   return out;
 }
@@ -680,7 +678,7 @@ inline std::vector<Tensor<float>> tracked_kmeans_best_of(const std::vector<Seque
   MARIONETTE_CHECK(restarts >= 1, "tracked_kmeans_best_of: needs at least one restart (got ", restarts, ")");
   kmeans_detail::check(seqs.data(), seqs.data() + seqs.size(), K, tracking);  // before the parallel region
   const std::vector<std::vector<RigidMotion>> motions = kmeans_detail::clip_motions(seqs, tracking.motion);  // shared
-  const kmeans_detail::Anchors anchors = kmeans_detail::first_anchors(seqs, motions, tracking);            // likewise
+  const kmeans_detail::Anchors anchors = kmeans_detail::first_anchors(seqs[0], motions[0], tracking);      // likewise
   std::vector<std::vector<Tensor<float>>> sol(static_cast<std::size_t>(restarts));
   KmeansChoice c;
   c.deformation.assign(std::size_t(restarts), 0.0);
