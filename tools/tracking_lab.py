@@ -11,7 +11,7 @@ numbers are its own baseline's (`plain`), not the tool's. Input: the medial poin
   marionette medial --data DATA --out MED
   python3 tools/tracking_lab.py --medial MED --gt DATA --k 28 --seeds 0,1,2,3,4 --variant plain
   variants: plain | weights (--rho R --power P) | start (--start first|spread|mid) | anchors (--thr F --ref ...)
-            | loop | visibility (--surface DATA --alpha A)
+            | loop | visibility (--surface DATA --alpha A) | arclength (--radius R --gain G)
 """
 import argparse
 import json
@@ -19,6 +19,8 @@ import os
 import sys
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
 from sc_diagnosis import sc_per_joint  # tools/, beside this script
@@ -137,10 +139,58 @@ class Lab:
                         r2, t2 = self.mo[g]
                         r, t = r @ r2, r @ t2 + t
                 self.source.append(best[1:])
+        if a.variant == "arclength":  # neighbouring centres keep their distance along the medial graph
+            self.size, self.graphs = np.linalg.norm(X[0].max(0) - X[0].min(0)), {}
         if a.variant == "visibility":  # a point joins a centre only along a segment inside the medial balls
             self.radius = [np.linalg.norm(P - M, axis=1) for P, M in zip(a.surface_points, X)]
 
+    def medial_graph(self, f):
+        """Frame f's medial points joined within --radius x the body's size, and its kd-tree (arclength)."""
+        if f not in self.graphs:
+            X = self.X[f]
+            tree = cKDTree(X)
+            e = tree.query_pairs(self.a.radius * self.size, output_type="ndarray")
+            w = np.linalg.norm(X[e[:, 0]] - X[e[:, 1]], axis=1)
+            self.graphs[f] = tree, coo_matrix((w, (e[:, 0], e[:, 1])), shape=(len(X), len(X))).tocsr(), e
+        return self.graphs[f]
+
+    def geodesic(self, f, c):
+        """Centre-to-centre distances along frame f's medial graph (through each centre's nearest point)."""
+        tree, G, _ = self.medial_graph(f)
+        src = tree.query(c)[1]
+        return dijkstra(G, directed=False, indices=src, limit=0.5 * self.size)[:, src]
+
+    def arclength_at(self, f, c, iters):
+        """Lloyd's iterations, each followed by a step that gives every pair of neighbouring centres back the
+        distance along the medial graph they had in the start frame (a bone's length does not bend)."""
+        if iters > 8:  # the start frame: its neighbouring centres (>= 3 graph edges between their clusters)
+            c = lloyd(self.X[f], self.W[f], c, iters)
+            _, _, e = self.medial_graph(f)
+            lab = cKDTree(c).query(self.X[f])[1]
+            a, b = lab[e[:, 0]], lab[e[:, 1]]
+            pairs, n = np.unique(np.stack([np.minimum(a, b), np.maximum(a, b)], 1)[a != b], axis=0, return_counts=True)
+            E = pairs[n >= 3]
+            g = self.geodesic(f, c)[E[:, 0], E[:, 1]]
+            ok = np.isfinite(g) & (g < 1.3 * np.linalg.norm(c[E[:, 0]] - c[E[:, 1]], axis=1))  # not round a bend
+            self.edges, self.spacing = E[ok], g[ok]
+            return c
+        E = self.edges
+        n = np.bincount(E.ravel(), minlength=len(c))[:, None]
+        for _ in range(iters):
+            c = lloyd(self.X[f], self.W[f], c, 1)
+            g = self.geodesic(f, c)[E[:, 0], E[:, 1]]
+            err = np.where(np.isfinite(g), g - self.spacing, 0.0)
+            u = c[E[:, 1]] - c[E[:, 0]]
+            u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-12)
+            dc = np.zeros_like(c)
+            np.add.at(dc, E[:, 0], 0.5 * err[:, None] * u)
+            np.add.at(dc, E[:, 1], -0.5 * err[:, None] * u)
+            c = c + self.a.gain * dc / np.maximum(n, 1)
+        return c
+
     def lloyd_at(self, f, c, iters):
+        if self.a.variant == "arclength":
+            return self.arclength_at(f, c, iters)
         assign = None
         if self.a.variant == "visibility":
             R, tree, s = self.radius[f], cKDTree(self.X[f]), np.linspace(0.15, 0.85, 6)
@@ -210,13 +260,16 @@ def main():
     ap.add_argument("--k", type=int, required=True)
     ap.add_argument("--seeds", default="0,1,2,3,4")
     ap.add_argument("--restarts", type=int, default=16)
-    ap.add_argument("--variant", default="plain", choices=["plain", "weights", "start", "anchors", "loop", "visibility"])
+    ap.add_argument("--variant", default="plain", choices=["plain", "weights", "start", "anchors", "loop", "visibility",
+                                                                    "arclength"])
     ap.add_argument("--rho", type=float, default=0.07, help="weights: neighbourhood, a fraction of the body's size")
     ap.add_argument("--power", type=float, default=0.5, help="weights: exponent of the neighbour count")
     ap.add_argument("--start", default="spread", choices=["first", "spread", "mid"], help="start / anchors: the frame")
     ap.add_argument("--thr", type=float, default=1.3, help="anchors: residual at most this times the best other frame's")
     ap.add_argument("--surface", help="visibility: the folder of the points the medial points came from")
     ap.add_argument("--alpha", type=float, default=0.8, help="visibility: the medial balls shrunk by this")
+    ap.add_argument("--radius", type=float, default=0.04, help="arclength: the medial graph's edges, x the body's size")
+    ap.add_argument("--gain", type=float, default=1.0, help="arclength: the share of the spacing error corrected")
     a = ap.parse_args()
     X = load_points(a.medial)
     gt = np.load(os.path.join(a.gt, "gt_joints.npy"))
