@@ -54,15 +54,12 @@ def main():
     kp_path = a.pred if a.pred.endswith(".npy") else os.path.join(a.pred, "keypoints.npy")
     try:
         kp = np.load(kp_path).astype(np.float64)
-        gt = np.load(os.path.join(a.gt, "gt_joints.npy")).astype(np.float64)
-        meta = json.load(open(os.path.join(a.gt, "gt_parents.json")))
     except (OSError, ValueError) as e:
         sys.exit("sc_diagnosis: %s" % e)
-    if kp.ndim != 3 or kp.shape[2] < 3 or gt.ndim != 3 or gt.shape[2] != 3 or kp.shape[0] != gt.shape[0]:
+    gt, parents, names = load_gt(a.gt)
+    if kp.ndim != 3 or kp.shape[2] < 3 or kp.shape[0] != gt.shape[0]:
         sys.exit("sc_diagnosis: %s %s and gt_joints.npy %s must be (T, K, 3|4) and (T, J, 3) of the same T"
                  % (kp_path, kp.shape, gt.shape))
-    parents = meta["parents"] if isinstance(meta, dict) else meta
-    names = meta.get("names", [str(j) for j in range(len(parents))]) if isinstance(meta, dict) else [str(j) for j in range(len(parents))]
     if kp.shape[2] >= 4:  # dim keypoints are left out of SC, as the authors' metric (spec 7)
         kp[kp[..., 3] < 0.2, :3] = 1e4
     kp = kp[..., :3]
@@ -90,7 +87,8 @@ def main():
     print("joints off their keypoint, per frame: " + "".join("%x" % min(w, 15) for w in wrong))
 
 
-def ideal(gt_dir):
+def load_gt(gt_dir):
+    """gt_joints.npy (T, J, 3) as float64, the J parents and the joints' names of a synth or imported folder."""
     try:
         gt = np.load(os.path.join(gt_dir, "gt_joints.npy")).astype(np.float64)
         meta = json.load(open(os.path.join(gt_dir, "gt_parents.json")))
@@ -99,6 +97,12 @@ def ideal(gt_dir):
     parents = meta["parents"] if isinstance(meta, dict) else meta
     if gt.ndim != 3 or gt.shape[2] != 3 or gt.shape[1] != len(parents):
         sys.exit("sc_diagnosis: gt_joints.npy %s must be (T, J, 3) with J = %d parents" % (gt.shape, len(parents)))
+    default = [str(j) for j in range(len(parents))]
+    return gt, parents, meta.get("names", default) if isinstance(meta, dict) else default
+
+
+def ideal(gt_dir):
+    gt, parents, _ = load_gt(gt_dir)
     bones = [(j, p) for j, p in enumerate(parents) if p >= 0]
     jp, pp = np.array([j for j, _ in bones]), np.array([p for _, p in bones])
     rng = np.random.default_rng(0)

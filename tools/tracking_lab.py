@@ -113,10 +113,10 @@ class Lab:
         self.X, self.a, self.T = X, a, len(X)
         self.mo = frame_motions(X)
         self.W = [np.ones(len(x)) for x in X]
-        self.assign = None
+        self.size = np.linalg.norm(X[0].max(0) - X[0].min(0))  # the diagonal of frame 0's box
         if a.variant == "weights":  # each point weighed by its neighbours within rho x body size, to the -power
-            size = np.linalg.norm(X[0].max(0) - X[0].min(0))
-            self.W = [np.array([len(n) for n in cKDTree(x).query_ball_point(x, a.rho * size)], float) ** -a.power for x in X]
+            self.W = [np.array([len(n) for n in cKDTree(x).query_ball_point(x, a.rho * self.size)], float) ** -a.power
+                      for x in X]
         spread = [np.sqrt(((x - x.mean(0)) ** 2).sum(1).mean()) for x in X]
         self.start = {"first": 0, "spread": int(np.argmax(spread)), "mid": self.T // 2}[a.start if a.variant in ("start", "anchors") else "first"]
         if a.variant == "anchors":  # frames the start frame fits rigidly nearly as well as its best other frame
@@ -140,7 +140,7 @@ class Lab:
                         r, t = r @ r2, r @ t2 + t
                 self.source.append(best[1:])
         if a.variant == "arclength":  # neighbouring centres keep their distance along the medial graph
-            self.size, self.graphs = np.linalg.norm(X[0].max(0) - X[0].min(0)), {}
+            self.graphs = {}
         if a.variant == "visibility":  # a point joins a centre only along a segment inside the medial balls
             self.radius = [np.linalg.norm(P - M, axis=1) for P, M in zip(a.surface_points, X)]
 
@@ -163,7 +163,7 @@ class Lab:
     def arclength_at(self, f, c, iters):
         """Lloyd's iterations, each followed by a step that gives every pair of neighbouring centres back the
         distance along the medial graph they had in the start frame (a bone's length does not bend)."""
-        if iters > 8:  # the start frame: its neighbouring centres (>= 3 graph edges between their clusters)
+        if f == self.start:  # its neighbouring centres (>= 3 graph edges between their clusters)
             c = lloyd(self.X[f], self.W[f], c, iters)
             _, _, e = self.medial_graph(f)
             lab = cKDTree(c).query(self.X[f])[1]
