@@ -180,7 +180,7 @@ run(TRUE ${CLI} train-skeleton --data ${WORK}/data --steps 1 --quiet --out ${WOR
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --kmeans-points surface --kmeans-smooth 2 --kmeans-frame-iters 3
     --kmeans-restarts 4 --kmeans-motion rigid --kmeans-anchors 2 --steps 2 --quiet --out ${WORK}/runkdef)
 foreach(h "--kmeans-points medial continues it" "--kmeans-smooth 1 continues it" "--kmeans-frame-iters 8 continues it"
-          "--kmeans-restarts 16 continues it" "--kmeans-motion none continues it" "--kmeans-anchors 0, the default: train-skeleton --kmeans-anchors 0 continues it")
+          "--kmeans-restarts 16 continues it" "--kmeans-motion none continues it" "--kmeans-anchors 0, the default, and the hanco preset's before session 32: train-skeleton --kmeans-anchors 0 continues it")
   expect_in("${last_output}" "${h}")
 endforeach()
 expect_not_in("${last_output}" "medial, the default")  # in that run's identity, unlike panda's motion (none)
@@ -196,6 +196,26 @@ expect_in("${last_output}" "kmeans_anchors 0.5")
 if(EXISTS ${WORK}/badka)
   message(FATAL_ERROR "train-skeleton --kmeans-anchors 0.5 left ${WORK}/badka")
 endif()
+# The hanco preset anchors its targets (1.3) and weighs their MSE 160 by default (session 32): the banner says so,
+# the options of before (0 and 40) do not continue such a run, and the default does not continue one of them.
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --preset hanco --steps 1 --out ${WORK}/runkh)
+expect_in("${last_output}" "anchors 1.3 and MSE weight 160")
+run(FALSE ${CLI} train-skeleton --data ${WORK}/data --preset hanco --kmeans-anchors 0 --weight joint=40 --steps 2 --quiet
+    --out ${WORK}/runkh)
+expect_in("${last_output}" "train-skeleton --kmeans-anchors 1.3 continues it")
+expect_in("${last_output}" "weighed 160: train-skeleton --weight joint=160 continues it")
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --preset hanco --steps 2 --quiet --out ${WORK}/runkh)
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --preset hanco --kmeans-anchors 0 --weight joint=40 --steps 1
+    --out ${WORK}/runkh40)
+expect_in("${last_output}" "anchors 0 and MSE weight 40")
+run(FALSE ${CLI} train-skeleton --data ${WORK}/data --preset hanco --steps 2 --quiet --out ${WORK}/runkh40)
+expect_in("${last_output}" "--kmeans-anchors 0, the default, and the hanco preset's before session 32")
+expect_in("${last_output}" "weighed 40, the hanco preset's before session 32: train-skeleton --weight joint=40 continues it")
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --preset hanco --kmeans-anchors 0 --weight joint=40 --steps 2 --quiet
+    --out ${WORK}/runkh40)
+# Every other preset: 0 and 40, as before.
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --preset aist --steps 1 --out ${WORK}/runkaist)
+expect_in("${last_output}" "anchors 0 and MSE weight 40")
 run(FALSE ${CLI} kmeans --data ${WORK}/data --k 12 --anchors 0.5 --out ${WORK}/kmbadka)
 expect_in("${last_output}" "anchors 0.5")
 # A value the flag takes in full (not rounded to six digits).

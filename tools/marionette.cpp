@@ -21,6 +21,7 @@
 #include <marionette/io/assimp_scene.hpp>
 #endif
 
+#include <algorithm>
 #include <chrono>
 #include <cstdio>
 #include <filesystem>
@@ -191,6 +192,18 @@ struct KmeansSettings {
   static std::string motion_for_preset(const std::string& preset) {
     return preset == "panda" ? "none" : KmeansSettings{}.motion;
   }
+  // train-skeleton's anchors and MSE weight when --kmeans-anchors and --weight joint= are not given (session 32):
+  // the hanco preset, a hand whose fingers touch and whose poses come back, anchors its targets (1.3) and weighs
+  // their MSE 160, not the fast configuration's 40, so that the detector copies the better targets (the hand's
+  // three clips, seeds 0-4 of the grasp and 0-2 of the count and the wave; docs/QUALITY.md, session 32). Every
+  // other preset keeps 0 and 40: the anchors lose on the humanoid's jump (session 30), and 160 was not measured
+  // there.
+  static double anchors_for_preset(const std::string& preset) {
+    return preset == "hanco" ? 1.3 : KmeansSettings{}.anchors;
+  }
+  static double joint_weight_for_preset(const std::string& preset) {
+    return preset == "hanco" ? 160 : pipeline::Stage1Options::kFastKmeansWeight;
+  }
   // The library's recipe for these (geometry/kmeans_targets.hpp; max_iters its default: 100 Lloyd iterations in
   // the first frame); train-skeleton hands the same fields to Stage1Options, whose kmeans_recipe() is this.
   KmeansRecipe recipe() const { return KmeansRecipe::from_names(restarts, motion, smooth, frame_iters, points, anchors); }
@@ -217,6 +230,7 @@ struct TrainArgs {
   // --kmeans-motion, or when that is empty from KmeansSettings::motion_for_preset(preset)
   KmeansSettings kmeans;
   std::string kmeans_motion;
+  std::optional<double> kmeans_anchors;  // --kmeans-anchors; unset: KmeansSettings::anchors_for_preset(preset)
   pipeline::Stage1Options opt;
 };
 
@@ -224,6 +238,7 @@ pipeline::Stage1Result run_train(TrainArgs a) {
   a.opt.detector = a.config == "paper" ? model::DetectorConfig::paper() : model::DetectorConfig::fast();
   a.opt.preset = a.preset;
   a.kmeans.motion = a.kmeans_motion.empty() ? KmeansSettings::motion_for_preset(a.preset) : a.kmeans_motion;
+  a.kmeans.anchors = a.kmeans_anchors ? *a.kmeans_anchors : KmeansSettings::anchors_for_preset(a.preset);
   // The run's identity records the targets' settings (Stage1Options::kmeans_*), so that it is not resumed on others.
   a.opt.kmeans_restarts = a.kmeans.restarts;
   a.opt.kmeans_motion = a.kmeans.motion;
@@ -277,6 +292,13 @@ pipeline::Stage1Result run_train(TrainArgs a) {
   // Not the paper's: the GT-supervised loss, with tracked k-means centres (geometry/kmeans_targets.hpp, drawn
   // by train_stage1) for the joints.
   if (a.opt.kmeans_targets) a.opt.supervise_gt = true;
+  // The preset's weight of that MSE in the fast configuration (KmeansSettings::joint_weight_for_preset), before any
+  // --weight joint=W, which still decides.
+  const double preset_joint = KmeansSettings::joint_weight_for_preset(a.preset);
+  const bool joint_given = std::any_of(a.opt.weight_overrides.begin(), a.opt.weight_overrides.end(),
+                                       [](const auto& o) { return o.first == "joint"; });
+  if (a.opt.kmeans_targets && a.config == "fast" && !joint_given && preset_joint != pipeline::Stage1Options::kFastKmeansWeight)
+    a.opt.weight_overrides.emplace_back("joint", preset_joint);
   {  // a bad configuration fails before the banner (train_stage1 resolves and checks it again, the same way)
     pipeline::Stage1Options probe = a.opt;
     probe.resolve_and_check();
@@ -285,6 +307,9 @@ pipeline::Stage1Result run_train(TrainArgs a) {
                  a.opt.kmeans_targets ? ", on tracked k-means targets (not the paper's)"
                  : a.opt.supervise_gt ? ", GT-supervised (paper Table 2)" : "",
                  a.opt.steps, a.opt.batch, a.opt.clip_len, a.out.c_str());
+    if (a.opt.kmeans_targets)
+      std::fprintf(stderr, "train-skeleton: the targets' anchors %g and MSE weight %g (%s)\n", a.kmeans.anchors,
+                   probe.weights.joint, "--kmeans-anchors F and --weight joint=W to change them");
     // With k-means targets, train_stage1 draws K centres (seeded by --seed, numbered alike in every sequence) to
     // stand in for the joints, and saves them in the run folder for a resumed run to read back.
   }
@@ -518,8 +543,8 @@ int main(int argc, char** argv) {
   train->add_flag("--kmeans-targets", ta.kmeans_on,
                   "not the paper's, the fast configuration's default: beside L_vol, the MSE of keypoint k to centre k "
                   "of a k-means of each frame's points started from the last frame's centres (moved with the body: "
-                  "--kmeans-motion; weight 40 in the fast configuration (10 before session 25), w_vol with --config "
-                  "paper, --weight joint=W; seeded "
+                  "--kmeans-motion; weight 40 in the fast configuration (10 before session 25; 160 with --preset hanco since "
+                  "session 32), w_vol with --config paper, --weight joint=W; seeded "
                   "by --seed; no ground truth used; several --data clips are numbered alike, each later one bridged "
                   "at its frame most like one seen); higher SC than the paper's losses on every body "
                   "(docs/QUALITY.md, sessions 19-22); with --config paper, adds it to the paper's losses");
@@ -553,12 +578,13 @@ int main(int argc, char** argv) {
                     "the centres sit on the bones, where the joints are (docs/QUALITY.md, session 28); surface: "
                     "the points themselves (sessions 19-27)")
       ->capture_default_str()->check(CLI::IsMember({"medial", "surface"}));
-  train->add_option("--kmeans-anchors", ta.kmeans.anchors,
+  train->add_option("--kmeans-anchors", ta.kmeans_anchors,
                     "not the paper's: F >= 1: the targets' k-means starts in the clip's most spread-out frame, and every "
                     "frame that frame's points fit rigidly within F times its best fit of another frame (the same pose "
                     "again) starts from its centres, the others tracked from the nearest such frame (docs/QUALITY.md, "
-                    "session 30; 1.3 measured); 0: from frame 0, each frame from the last")
-      ->capture_default_str()->check(CLI::NonNegativeNumber);
+                    "session 30; 1.3 measured); 0: from frame 0, each frame from the last. Default: 1.3 with --preset "
+                    "hanco (a hand; since session 32, with the MSE weighed 160), 0 with every other preset")
+      ->check(CLI::NonNegativeNumber);
   train->add_flag("--no-kmeans-targets", ta.kmeans_off,
                   "the paper's losses only (the fast configuration's training before session 22; every table of "
                   "docs/QUALITY.md before it)");

@@ -567,29 +567,38 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
             {"kmeans_smooth", "--kmeans-smooth", 0, "the default before session 26"},
             {"kmeans_frame_iters", "--kmeans-frame-iters", 0, "the default before session 27"},
             {"kmeans_points", "--kmeans-points", "surface", "the default before session 28"},
-            {"kmeans_anchors", "--kmeans-anchors", 0, "the default"}};
+            {"kmeans_anchors", "--kmeans-anchors", 0, "the default, and the hanco preset's before session 32"}};
+        // As a flag takes a value: a string as it is, a whole number without a point, any other value in full.
+        const auto flag_value = [](const json& v) {
+          const bool whole = v.is_number() && std::floor(v.get<double>()) == v.get<double>() &&
+                             std::abs(v.get<double>()) < 1e15;
+          return v.is_string() ? v.get<std::string>() : whole ? std::to_string((long long)v.get<double>()) : v.dump();
+        };
         std::string added_hints;
         for (const auto& k : kmeans_keys) {
           if (!kmeans_run) break;
           const json was_v = w.contains(k.key) ? w[k.key] : k.before, now_v = now.contains(k.key) ? now[k.key] : k.before;
           if (was_v == now_v) continue;  // (json compares an integer and a float by value)
-          // As the flag takes it: a string as it is, a whole number without a point, any other value in full.
-          const bool whole = was_v.is_number() && std::floor(was_v.get<double>()) == was_v.get<double>() &&
-                             std::abs(was_v.get<double>()) < 1e15;
-          const std::string v = was_v.is_string() ? was_v.get<std::string>()
-                                : whole           ? std::to_string((long long)was_v.get<double>())
-                                                  : was_v.dump();
+          const std::string v = flag_value(was_v);
           added_hints += std::string(" (its k-means targets were drawn with ") + k.flag + " " + v +
                          (w.contains(k.key) ? std::string("") : std::string(", ") + k.absent) + ": train-skeleton " +
                          k.flag + " " + v + " continues it)";
         }
-        // Fast runs of sessions 22-24 weighed the MSE to their k-means targets by w_vol = 10 (weights[9]: joint
-        // is the last of to_json's ten weights).
+        // The MSE to the k-means targets of a fast run weighed otherwise: w_vol = 10 in sessions 22-24, 40 on the
+        // hanco preset in sessions 25-31 (the tool's default there is 160 since session 32), or any --weight
+        // joint=W (weights[9]: joint is the last of to_json's ten weights).
         const json ww = keyed ? w.value("weights", json::array()) : json::array();
-        const bool light_kmeans_run = opt.kmeans_targets && !opt.detector.is_paper() &&
-                                      opt.weights.joint == Stage1Options::kFastKmeansWeight &&
-                                      keyed && w.value("targets", "") == "kmeans" && ww.is_array() && ww.size() == 10 &&
-                                      ww[9].is_number() && ww[9].get<double>() == Stage1Options::kFastVolWeight;
+        const bool other_kmeans_weight = kmeans_run && !opt.detector.is_paper() && ww.is_array() && ww.size() == 10 &&
+                                         ww[9].is_number() && ww[9].get<double>() != opt.weights.joint;
+        if (other_kmeans_weight) {
+          const double v = ww[9].get<double>();
+          added_hints += " (the MSE to its k-means targets weighed " + flag_value(ww[9]) +
+                         (v == Stage1Options::kFastVolWeight ? ", the default before session 25"
+                          : v == Stage1Options::kFastKmeansWeight && opt.preset == "hanco"
+                              ? ", the hanco preset's before session 32"
+                              : "") +
+                         ": train-skeleton --weight joint=" + flag_value(ww[9]) + " continues it)";
+        }
         return "it was trained with different options (" + was + "); use another --out" +
                (direct_run ? " (it was trained with the direct conv kernels, the default before session 16: "
                              "train-skeleton --no-winograd / Stage1Options::winograd = false continues it)"
@@ -597,10 +606,7 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
                (paper_losses_run ? " (it was trained without k-means targets, the fast configuration's default "
                                    "before session 22: train-skeleton --no-kmeans-targets continues it)"
                                  : "") +
-               added_hints +
-               (light_kmeans_run ? " (the MSE to its k-means targets weighed 10, the default before session 25: "
-                                   "train-skeleton --weight joint=10 continues it)"
-                                 : "");
+               added_hints;
       }
       // The data it was trained on (checkpoints since session 29 record it): a run continues on its own.
       if (f.contains("data") && f["data"] != fingerprints) {
