@@ -309,8 +309,8 @@ pipeline::Stage1Result run_train(TrainArgs a) {
                  : a.opt.supervise_gt ? ", GT-supervised (paper Table 2)" : "",
                  a.opt.steps, a.opt.batch, a.opt.clip_len, a.out.c_str());
     if (a.opt.kmeans_targets)
-      std::fprintf(stderr, "train-skeleton: the targets' anchors %g and MSE weight %g (%s)\n", a.kmeans.anchors,
-                   probe.weights.joint, "--kmeans-anchors F and --weight joint=W to change them");
+      std::fprintf(stderr, "train-skeleton: the targets' anchors %g and MSE weight %g (--kmeans-anchors F and --weight "
+                   "joint=W to change them)\n", a.kmeans.anchors, probe.weights.joint);
     // With k-means targets, train_stage1 draws K centres (seeded by --seed, numbered alike in every sequence) to
     // stand in for the joints, and saves them in the run folder for a resumed run to read back.
   }
