@@ -199,7 +199,7 @@ endif()
 # The hanco preset anchors its targets (1.3) and weighs their MSE 160 by default (session 32): the banner says so,
 # the options of before (0 and 40) do not continue such a run, and the default does not continue one of them.
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --preset hanco --steps 1 --out ${WORK}/runkh)
-expect_in("${last_output}" "anchors 1.3 and MSE weight 160")
+expect_in("${last_output}" "anchors 1.3, MSE weight 160 and intensity floor weight 100")
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --preset hanco --kmeans-anchors 0 --weight joint=40 --steps 2 --quiet
     --out ${WORK}/runkh)
 expect_in("${last_output}" "train-skeleton --kmeans-anchors 1.3 continues it")
@@ -207,15 +207,27 @@ expect_in("${last_output}" "weighed 160: train-skeleton --weight joint=160 conti
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --preset hanco --steps 2 --quiet --out ${WORK}/runkh)
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --preset hanco --kmeans-anchors 0 --weight joint=40 --steps 1
     --out ${WORK}/runkh40)
-expect_in("${last_output}" "anchors 0 and MSE weight 40")
+expect_in("${last_output}" "anchors 0, MSE weight 40 and intensity floor weight 100")
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --preset hanco --steps 2 --quiet --out ${WORK}/runkh40)
 expect_in("${last_output}" "--kmeans-anchors 0, the default, and the hanco preset's before session 32")
 expect_in("${last_output}" "weighed 40, the hanco preset's before session 32: train-skeleton --weight joint=40 continues it")
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --preset hanco --kmeans-anchors 0 --weight joint=40 --steps 2 --quiet
     --out ${WORK}/runkh40)
-# Every other preset: 0 and 40, as before.
+# Its intensity floor weighs 100 by default (session 33): a run without it (session 32's) is not continued by the
+# default and is told the flag, and the other way round; the name is one --weight knows.
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --preset hanco --weight floor=0 --steps 1 --out ${WORK}/runkhf0)
+expect_in("${last_output}" "MSE weight 160 and intensity floor weight 0")
+run(FALSE ${CLI} train-skeleton --data ${WORK}/data --preset hanco --steps 2 --quiet --out ${WORK}/runkhf0)
+expect_in("${last_output}" "its intensity floor weighed 0, the hanco preset's before session 33: train-skeleton --weight floor=0 continues it")
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --preset hanco --weight floor=0 --steps 2 --quiet --out ${WORK}/runkhf0)
+run(FALSE ${CLI} train-skeleton --data ${WORK}/data --preset hanco --weight floor=0 --steps 3 --quiet --out ${WORK}/runkh)
+expect_in("${last_output}" "its intensity floor weighed 100: train-skeleton --weight floor=100 continues it")
+# Every other preset: 0, 40 and no floor, as before.
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --preset aist --steps 1 --out ${WORK}/runkaist)
-expect_in("${last_output}" "anchors 0 and MSE weight 40")
+expect_in("${last_output}" "anchors 0, MSE weight 40 and intensity floor weight 0")
+run(FALSE ${CLI} train-skeleton --data ${WORK}/data --preset aist --weight floor=2 --steps 2 --quiet --out ${WORK}/runkaist)
+expect_in("${last_output}" "its intensity floor weighed 0: train-skeleton --weight floor=0 continues it")
+expect_not_in("${last_output}" "before session 33")
 run(FALSE ${CLI} kmeans --data ${WORK}/data --k 12 --anchors 0.5 --out ${WORK}/kmbadka)
 expect_in("${last_output}" "anchors 0.5")
 # A value the flag takes in full (not rounded to six digits).

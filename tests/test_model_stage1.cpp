@@ -108,6 +108,45 @@ TEST_CASE("window consistency loss (not the paper's): hand-computed value, gradi
         std::string::npos);
 }
 
+TEST_CASE("intensity floor: hand-computed, zero over the floor, gradient check, and its place in the total") {
+  // One frame of three keypoints, raw intensities 2, 0.5, 0.2: alpha = raw / (2 + 1e-6), so 1, ~0.25, ~0.1.
+  // Only the two under kIntensityFloor = 0.3 count: ((0.3 - a1)^2 + (0.3 - a2)^2) / 3.
+  Var<double> raw(Tensor<double>::from({1, 1, 3}, {2.0, 0.5, 0.2}), true);
+  const double m = 2 + 1e-6, a1 = 0.5 / m, a2 = 0.2 / m;
+  Var<double> L = intensity_floor_loss(raw);
+  CHECK(L.item() == doctest::Approx(((0.3 - a1) * (0.3 - a1) + (0.3 - a2) * (0.3 - a2)) / 3).epsilon(kLossExact));
+  L.backward();
+  // d/d raw_1 = 2 (0.3 - a1) (-1/m) / 3; the brightest keypoint gains from the others: sum 2 (0.3 - a_k) raw_k / m^2 / 3.
+  CHECK(raw.grad()[1] == doctest::Approx(-2 * (0.3 - a1) / m / 3).epsilon(kLossExact));
+  CHECK(raw.grad()[0] == doctest::Approx(2 * ((0.3 - a1) * 0.5 + (0.3 - a2) * 0.2) / (m * m) / 3).epsilon(kLossExact));
+  // Every keypoint at or over 0.3 of the brightest: exactly 0, with no gradient.
+  Var<double> bright(Tensor<double>::from({2, 1, 2}, {1.0, 0.31, 0.5, 0.4}), true);
+  Var<double> Lb = intensity_floor_loss(bright);
+  CHECK(Lb.item() == 0.0);
+  Lb.backward();
+  for (double g : bright.grad()) CHECK(g == 0.0);
+  // Gradient check (B = 2, T = 3, K = 4), values away from the kinks (alpha = 0.3 and ties for the maximum).
+  Tensor<double> r = Tensor<double>::from({2, 3, 4}, {1.0, 0.1, 0.5, 0.05, 0.2, 0.9, 0.12, 0.6, 0.7, 0.3, 0.02, 0.15,
+                                                      0.4, 0.03, 0.8, 0.25, 0.11, 0.07, 0.5, 0.9, 0.6, 0.05, 0.09, 1.1});
+  expect_gradcheck([&](const auto& in) { return intensity_floor_loss(in[0]); }, {Var<double>(r, true)});
+  CHECK(error_message([&] { intensity_floor_loss(Var<double>(Tensor<double>::ones({2, 3}))); }).find("(B, T, K)") !=
+        std::string::npos);
+  // In stage1_losses: 0 (and absent from the total) at weight 0; w_floor times the term otherwise.
+  const int K = 4;
+  Affinity<double> aff(K);
+  Rng rng(41);
+  std::vector<Tensor<double>> pts(6, Tensor<double>::uniform({5, 3}, rng));
+  Var<double> mu = rand_var({2, 3, K, 3}, 42, false, -0.3, 0.3);
+  LossWeights w0, w1;
+  w1.floor = 7;
+  auto L0 = stage1_losses(mu, Var<double>(r), Var<double>(), Var<double>(), aff.combined(), aff.decomposed(), pts, w0);
+  auto L1 = stage1_losses(mu, Var<double>(r), Var<double>(), Var<double>(), aff.combined(), aff.decomposed(), pts, w1);
+  CHECK(L0.floor.item() == 0.0);
+  CHECK(L1.floor.item() == doctest::Approx(intensity_floor_loss(Var<double>(r)).item()).epsilon(kLossExact));
+  CHECK(L1.floor.item() > 0);
+  CHECK(L1.total.item() - L0.total.item() == doctest::Approx(7 * L1.floor.item()).epsilon(1e-9));
+}
+
 TEST_CASE("graph losses: hand-computed on two keypoints") {
   // B=1, T=3, K=2: keypoint 0 fixed at the origin, keypoint 1 at x = 1, 2, 3.
   Tensor<double> m = Tensor<double>::zeros({1, 3, 2, 3});

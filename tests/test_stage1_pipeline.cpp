@@ -233,6 +233,16 @@ TEST_CASE("Stage1Options: loss-weight overrides apply after the preset; unknown 
   o.detector = model::DetectorConfig::fast();
   o.resolve();
   CHECK(o.to_json().at("weights").at(0) == 0.0);
+  // The intensity floor (session 33) is 0 by default and then absent from the identity, which older runs keep; set,
+  // it is recorded beside the ten positional weights.
+  CHECK(o.weights.floor == 0.0);
+  CHECK(!o.to_json().contains("floor_weight"));
+  CHECK(o.to_json().at("weights").size() == 10);
+  o.weight_overrides = {{"floor", 100.0}};
+  o.resolve();
+  CHECK(o.weights.floor == 100.0);
+  CHECK(o.to_json().at("floor_weight") == 100.0);
+  CHECK(o.to_json().at("weights").size() == 10);
   o.weight_overrides = {{"volume", 1.0}};
   CHECK(error_message([&] { o.resolve(); }).find("unknown loss weight 'volume'") != std::string::npos);
   o.weight_overrides = {{"sep", -1.0}};

@@ -205,6 +205,11 @@ struct KmeansSettings {
   static double joint_weight_for_preset(const std::string& preset) {
     return preset == "hanco" ? 160 : pipeline::Stage1Options::kFastKmeansWeight;
   }
+  // And its intensity floor when --weight floor= is not given (session 33; model::intensity_floor_loss, not the
+  // paper's): the hanco preset weighs it 100, so that the keypoints the MSE of 160 leaves dim stay over the
+  // metric's alpha 0.2 (the count's keypoint-frames under it 4.5-19% -> 0%). Every other preset keeps 0, where no
+  // keypoint was seen to fade and the term was not measured; docs/QUALITY.md, session 33.
+  static double floor_weight_for_preset(const std::string& preset) { return preset == "hanco" ? 100 : 0; }
   // The library's recipe for these (geometry/kmeans_targets.hpp; max_iters its default: 100 Lloyd iterations in
   // the first frame); train-skeleton hands the same fields to Stage1Options, whose kmeans_recipe() is this.
   KmeansRecipe recipe() const { return KmeansRecipe::from_names(restarts, motion, smooth, frame_iters, points, anchors); }
@@ -300,6 +305,11 @@ pipeline::Stage1Result run_train(TrainArgs a) {
                                        [](const auto& o) { return o.first == "joint"; });
   if (a.opt.kmeans_targets && a.config == "fast" && !joint_given && preset_joint != pipeline::Stage1Options::kFastKmeansWeight)
     a.opt.weight_overrides.emplace_back("joint", preset_joint);
+  const double preset_floor = KmeansSettings::floor_weight_for_preset(a.preset);  // likewise, before any --weight floor=W
+  const bool floor_given = std::any_of(a.opt.weight_overrides.begin(), a.opt.weight_overrides.end(),
+                                       [](const auto& o) { return o.first == "floor"; });
+  if (a.opt.kmeans_targets && a.config == "fast" && !floor_given && preset_floor > 0)
+    a.opt.weight_overrides.emplace_back("floor", preset_floor);
   {  // a bad configuration fails before the banner (train_stage1 resolves and checks it again, the same way)
     pipeline::Stage1Options probe = a.opt;
     probe.resolve_and_check();
@@ -309,8 +319,9 @@ pipeline::Stage1Result run_train(TrainArgs a) {
                  : a.opt.supervise_gt ? ", GT-supervised (paper Table 2)" : "",
                  a.opt.steps, a.opt.batch, a.opt.clip_len, a.out.c_str());
     if (a.opt.kmeans_targets)
-      std::fprintf(stderr, "train-skeleton: the targets' anchors %g and MSE weight %g (--kmeans-anchors F and --weight "
-                   "joint=W to change them)\n", a.kmeans.anchors, probe.weights.joint);
+      std::fprintf(stderr, "train-skeleton: the targets' anchors %g, MSE weight %g and intensity floor weight %g "
+                   "(--kmeans-anchors F, --weight joint=W and --weight floor=W to change them)\n", a.kmeans.anchors,
+                   probe.weights.joint, probe.weights.floor);
     // With k-means targets, train_stage1 draws K centres (seeded by --seed, numbered alike in every sequence) to
     // stand in for the joints, and saves them in the run folder for a resumed run to read back.
   }
@@ -517,7 +528,7 @@ int main(int argc, char** argv) {
   train->add_option("--fusion-init", fusion_init, "fusion weights init (0 = the paper's N(0, 0.02^2))");
   train->add_option("--heat-init-std", heat_init_std, "std of the heat heads' init (paper 0.02)");
   train->add_option("--fusion-bias", ta.fusion_bias, "init of the fusion's bias c (paper 0)");
-  train->add_option("--weight", ta.weight_args, "override a loss weight, NAME=VALUE (recon, sparse, sep, vol, local, time, complex, traj, vol_reverse, joint); repeatable");
+  train->add_option("--weight", ta.weight_args, "override a loss weight, NAME=VALUE (recon, sparse, sep, vol, local, time, complex, traj, vol_reverse, joint, floor: not the paper's, keeps every keypoint's intensity over 0.3 of the brightest, 0 by default, 100 with --preset hanco); repeatable");
   train->add_option("--encoder", ta.encoder, "dense (spec 2.2) or sparse (submanifold convs on occupied voxels, docs/SPARSE.md)")
       ->check(CLI::IsMember({"dense", "sparse"}));
   train->add_option("--block-init", ta.block_init, "init of the encoders' block convs: paper (N(0, 0.001^2), spec 2.6; the default of both configs) or kaiming (He init, docs/DESIGN.md)")

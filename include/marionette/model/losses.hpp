@@ -26,6 +26,10 @@ struct LossWeights {
   // Not a term of the unsupervised model: the GT-supervised variant of the paper's Table 2 ("supervised" row),
   // joint_supervision_loss with this weight. 0 unless Stage1Options::supervise_gt moves w_vol here.
   double joint = 0;
+  // Not in the paper (0 there and by default): intensity_floor_loss with this weight, which keeps every keypoint's
+  // normalized intensity over the read-out's threshold (session 33; docs/QUALITY.md). Meant for training on k-means
+  // targets, where every keypoint has a part of the body to follow and none should fade out.
+  double floor = 0;
 };
 
 // Per-dataset presets of spec 6.1 (K, sigma_g and the weights that differ).
@@ -234,10 +238,23 @@ Var<T> window_consistency_loss(const Var<T>& mu, const std::vector<index_t>& row
   return mean(sum(square(d), {2}));
 }
 
+// The intensity floor (not in the paper): mean over (b, t, k) of max(0, kFloor - alpha_{b,t,k})^2, with alpha the
+// read-out's normalized intensity raw / (max_k raw + 1e-6) (spec 2.3) computed here from raw_alpha (B, T, K).
+// kFloor 0.3 sits above the 0.2 under which the metrics and the skeleton export drop a keypoint (spec 7), so the
+// term acts only on keypoints close to being dropped and is 0 while every keypoint is brighter. Differentiable ops.
+inline constexpr double kIntensityFloor = 0.3;
+template <class T>
+Var<T> intensity_floor_loss(const Var<T>& raw_alpha) {
+  MARIONETTE_CHECK(raw_alpha.rank() == 3, "intensity_floor_loss: raw_alpha ", raw_alpha.shape(), " must be (B, T, K)");
+  Var<T> alpha = raw_alpha / add_scalar(max(raw_alpha, 2, true), T(1e-6));
+  return mean(square(relu(affine(alpha, T(-1), T(kIntensityFloor)))));
+}
+
 template <class T>
 struct Stage1Losses {
   Var<T> total, recon, sparse, sep, vol, local, time, complex, traj, vol_reverse;
   Var<T> joint;  // joint_supervision_loss (0 unless w.joint > 0)
+  Var<T> floor;  // intensity_floor_loss (0 unless w.floor > 0)
 };
 
 // All stage-1 terms. mu (B, T, K, 3), raw_alpha (B, T, K), recon/target (B, T, 1, G, G, G) (recon may be
@@ -287,11 +304,12 @@ Stage1Losses<T> stage1_losses(const Var<T>& mu, const Var<T>& raw_alpha, const V
   MARIONETTE_CHECK(w.joint == 0 || gt_joints.defined(),
                    "stage1_losses: the joint-supervision weight is ", w.joint, " but no ground-truth joints were given");
   L.joint = w.joint > 0 ? joint_supervision_loss(mu, gt_joints) : Var<T>(Tensor<T>::scalar(0));
+  L.floor = w.floor > 0 ? intensity_floor_loss(raw_alpha) : Var<T>(Tensor<T>::scalar(0));
 
   L.total = scale(L.recon, T(w.recon)) + scale(L.sparse, T(w.sparse)) + scale(L.sep, T(w.sep)) +
             scale(L.vol, T(w.vol)) + scale(L.local, T(w.local)) + scale(L.time, T(w.time)) +
             scale(L.complex, T(w.complex)) + scale(L.traj, T(w.traj)) + scale(L.vol_reverse, T(w.vol_reverse)) +
-            scale(L.joint, T(w.joint));
+            scale(L.joint, T(w.joint)) + scale(L.floor, T(w.floor));
   return L;
 }
 

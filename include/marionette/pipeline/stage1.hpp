@@ -251,9 +251,10 @@ struct Stage1Options {
                 : name == "traj"      ? &weights.traj
                 : name == "vol_reverse" ? &weights.vol_reverse
                 : name == "joint"     ? &weights.joint
+                : name == "floor"     ? &weights.floor
                                       : nullptr;
       MARIONETTE_CHECK(w != nullptr, "Stage1Options: unknown loss weight '", name,
-                       "' (recon, sparse, sep, vol, local, time, complex, traj, vol_reverse, joint)");
+                       "' (recon, sparse, sep, vol, local, time, complex, traj, vol_reverse, joint, floor)");
       MARIONETTE_CHECK(std::isfinite(value) && value >= 0, "Stage1Options: loss weight '", name, "' must be finite and >= 0, got ", value);
       *w = value;
     }
@@ -306,6 +307,7 @@ struct Stage1Options {
             {"clip_grad_norm", clip_grad_norm},
             {"seed", seed}};
     if (consistency > 0) j["consistency"] = consistency;  // absent when off, so older runs keep their identity
+    if (weights.floor > 0) j["floor_weight"] = weights.floor;  // likewise (not in the positional "weights")
     if (kmeans_targets) j["targets"] = "kmeans";          // likewise
     if (kmeans_targets && kmeans_restarts > 1) j["kmeans_restarts"] = kmeans_restarts;  // likewise
     if (kmeans_targets && kmeans_motion != "none") j["kmeans_motion"] = kmeans_motion;  // likewise
@@ -599,6 +601,15 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
                               : "") +
                          ": train-skeleton --weight joint=" + flag_value(ww[9]) + " continues it)";
         }
+        // The intensity floor (session 33; "floor_weight", absent when 0, as every run before it and, since, every
+        // preset's but hanco's, whose tool default is 100): the weight the run trained with.
+        const double was_floor = keyed && w.contains("floor_weight") && w["floor_weight"].is_number()
+                                     ? w["floor_weight"].get<double>() : 0.0;
+        if (keyed && was_floor != opt.weights.floor)
+          added_hints += " (its intensity floor weighed " + flag_value(json(was_floor)) +
+                         (!w.contains("floor_weight") && opt.preset == "hanco" ? ", the hanco preset's before session 33"
+                                                                              : "") +
+                         ": train-skeleton --weight floor=" + flag_value(json(was_floor)) + " continues it)";
         return "it was trained with different options (" + was + "); use another --out" +
                (direct_run ? " (it was trained with the direct conv kernels, the default before session 16: "
                              "train-skeleton --no-winograd / Stage1Options::winograd = false continues it)"
@@ -752,6 +763,7 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
                   {"vol", L.vol.item()},     {"local", L.local.item()},   {"time", L.time.item()},
                   {"complex", L.complex.item()}, {"traj", L.traj.item()}};
     if (opt.supervise_gt) terms["joint"] = L.joint.item();
+    if (opt.weights.floor > 0) terms["floor"] = L.floor.item();
     if (with_partner) terms["consistency"] = cons.item();
     if (!std::isfinite(total)) stop_nonfinite("the loss is " + std::to_string(total) + " (terms " + terms.dump() + ")");
     model.zero_grad();
@@ -767,6 +779,8 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
                   L.vol.item(), L.vol_reverse.item(), L.sep.item(), L.traj.item());
     if (opt.supervise_gt)
       std::snprintf(text + std::strlen(text), sizeof text - std::strlen(text), " joint %.4f", L.joint.item());
+    if (opt.weights.floor > 0)
+      std::snprintf(text + std::strlen(text), sizeof text - std::strlen(text), " floor %.5f", L.floor.item());
     if (with_partner) std::snprintf(text + std::strlen(text), sizeof text - std::strlen(text), " cons %.4f", cons.item());
     progress.update(step, text);
     if (step % opt.checkpoint_every == 0 || step == stop) save(step);
