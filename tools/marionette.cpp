@@ -196,8 +196,8 @@ struct KmeansSettings {
   // the hanco preset anchors its targets (1.3) and weighs their MSE 160, not the fast configuration's 40, so that
   // the detector copies the anchored targets, better than the others on the hand's grasp and wave. Hand detector,
   // grid 32, 2000 steps: grasp 0.811 -> 0.835 (seeds 0-4), wave 0.894 -> 0.949 (0-3), but count 0.790 -> 0.737
-  // (0-3: with the heavier MSE some keypoints grow dim and fall under the metric's alpha 0.2); docs/QUALITY.md,
-  // session 32. Every other preset keeps 0 and 40: the anchors lose on the humanoid's jump (session 30), and 160
+  // (0-3: with the heavier MSE some keypoints grow dim and fall under the metric's alpha 0.2, which the intensity
+  // floor below mends since session 33: 0.793); docs/QUALITY.md, sessions 32 and 33. Every other preset keeps 0 and 40: the anchors lose on the humanoid's jump (session 30), and 160
   // was not measured there.
   static double anchors_for_preset(const std::string& preset) {
     return preset == "hanco" ? 1.3 : KmeansSettings{}.anchors;
