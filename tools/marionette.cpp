@@ -197,8 +197,8 @@ struct KmeansSettings {
   // the detector copies the anchored targets, better than the others on the hand's grasp and wave. Hand detector,
   // grid 32, 2000 steps: grasp 0.811 -> 0.835 (seeds 0-4), wave 0.894 -> 0.949 (0-3), but count 0.790 -> 0.737
   // (0-3: with the heavier MSE some keypoints grow dim and fall under the metric's alpha 0.2, which the intensity
-  // floor below mends since session 33: 0.793); docs/QUALITY.md, sessions 32 and 33. Every other preset keeps 0 and 40: the anchors lose on the humanoid's jump (session 30), and 160
-  // was not measured there.
+  // floor below mends since session 33: 0.793); docs/QUALITY.md, sessions 32 and 33. Every other preset keeps 0
+  // and 40: the anchors lose on the humanoid's jump (session 30), and 160 was not measured there.
   static double anchors_for_preset(const std::string& preset) {
     return preset == "hanco" ? 1.3 : KmeansSettings{}.anchors;
   }
@@ -298,18 +298,17 @@ pipeline::Stage1Result run_train(TrainArgs a) {
   // Not the paper's: the GT-supervised loss, with tracked k-means centres (geometry/kmeans_targets.hpp, drawn
   // by train_stage1) for the joints.
   if (a.opt.kmeans_targets) a.opt.supervise_gt = true;
-  // The preset's weight of that MSE in the fast configuration (KmeansSettings::joint_weight_for_preset), before any
-  // --weight joint=W, which still decides.
-  const double preset_joint = KmeansSettings::joint_weight_for_preset(a.preset);
-  const bool joint_given = std::any_of(a.opt.weight_overrides.begin(), a.opt.weight_overrides.end(),
-                                       [](const auto& o) { return o.first == "joint"; });
-  if (a.opt.kmeans_targets && a.config == "fast" && !joint_given && preset_joint != pipeline::Stage1Options::kFastKmeansWeight)
-    a.opt.weight_overrides.emplace_back("joint", preset_joint);
-  const double preset_floor = KmeansSettings::floor_weight_for_preset(a.preset);  // likewise, before any --weight floor=W
-  const bool floor_given = std::any_of(a.opt.weight_overrides.begin(), a.opt.weight_overrides.end(),
-                                       [](const auto& o) { return o.first == "floor"; });
-  if (a.opt.kmeans_targets && a.config == "fast" && !floor_given && preset_floor > 0)
-    a.opt.weight_overrides.emplace_back("floor", preset_floor);
+  // The preset's weights of that MSE and of the intensity floor in the fast configuration
+  // (KmeansSettings::joint_weight_for_preset, floor_weight_for_preset), where they differ from the library's
+  // (Stage1Options::resolve: 40 and 0), before any --weight joint=W / floor=W, which still decides.
+  const auto preset_weight = [&a](const char* name, double preset_value, double library_value) {
+    const bool given = std::any_of(a.opt.weight_overrides.begin(), a.opt.weight_overrides.end(),
+                                   [name](const auto& o) { return o.first == name; });
+    if (a.opt.kmeans_targets && a.config == "fast" && !given && preset_value != library_value)
+      a.opt.weight_overrides.emplace_back(name, preset_value);
+  };
+  preset_weight("joint", KmeansSettings::joint_weight_for_preset(a.preset), pipeline::Stage1Options::kFastKmeansWeight);
+  preset_weight("floor", KmeansSettings::floor_weight_for_preset(a.preset), 0);
   {  // a bad configuration fails before the banner (train_stage1 resolves and checks it again, the same way)
     pipeline::Stage1Options probe = a.opt;
     probe.resolve_and_check();
