@@ -205,6 +205,22 @@ TEST_CASE_TEMPLATE("heatmap_readout of a rendered Gaussian recovers mu", T, floa
   }
 }
 
+TEST_CASE("normalized_intensity: hand-computed values on (2, 3) and (1, 2, 3), and a gradcheck in double") {
+  // Each row over its own maximum (+ 1e-6), so that the brightest keypoint of each frame is just under 1.
+  Var<double> raw(Tensor<double>::from({2, 3}, {0.2, 0.8, 0.4, 3.0, 1.5, 0.3}));
+  const Tensor<double> a = normalized_intensity(raw).value();
+  const double want[6] = {0.2 / (0.8 + 1e-6), 0.8 / (0.8 + 1e-6), 0.4 / (0.8 + 1e-6),
+                          3.0 / (3.0 + 1e-6), 1.5 / (3.0 + 1e-6), 0.3 / (3.0 + 1e-6)};
+  for (int i = 0; i < 6; ++i) CHECK(a[i] == doctest::Approx(want[i]).epsilon(1e-14));
+  // Rank 3, (B, T, K) as the intensity floor calls it: the last axis is the keypoints'.
+  Var<double> raw3(Tensor<double>::from({1, 2, 3}, {0.2, 0.8, 0.4, 3.0, 1.5, 0.3}));
+  const Tensor<double> a3 = normalized_intensity(raw3).value();
+  REQUIRE(a3.shape() == Shape{1, 2, 3});
+  for (int i = 0; i < 6; ++i) CHECK(a3[i] == a[i]);
+  // The max's gradient goes to the brightest entry of each row (no ties here).
+  expect_gradcheck([](const auto& in) { return normalized_intensity(in[0]); }, {positive_var({2, 4, 5}, 77, 0.05, 1.0)});
+}
+
 TEST_CASE("gaussian ops: float op matches double op (dispatch to the fast kernels)") {
   const index_t N = 2, K = 7, g = 11;
   auto mu_d = rand_var({N, K, 3}, 31, true, -0.9, 0.9), al_d = positive_var({N, K}, 32, 0.2, 1.0);

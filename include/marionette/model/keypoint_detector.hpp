@@ -239,7 +239,7 @@ class KeypointDetector : public nn::Module<T> {
     // Read-out (spec 2.3): marginal expectations and intensities normalized per frame.
     HeatmapReadout<T> ro = heatmap_readout(m);                   // mu (N, K, 3), intensity (N, K)
     Var<T> raw = ro.intensity;
-    Var<T> alpha = raw / add_scalar(max(raw, 1, true), T(1e-6));
+    Var<T> alpha = normalized_intensity(raw);
 
     DetectorOutput<T> o;
     o.mu = reshape(ro.mu, {B, T_, K, 3});

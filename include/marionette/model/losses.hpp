@@ -11,6 +11,7 @@
 #include <vector>
 
 #include "../ops/elementwise.hpp"
+#include "../ops/gaussian.hpp"
 #include "../ops/loss.hpp"
 #include "../ops/reduce.hpp"
 #include "../ops/shape.hpp"
@@ -239,14 +240,15 @@ Var<T> window_consistency_loss(const Var<T>& mu, const std::vector<index_t>& row
 }
 
 // The intensity floor (not in the paper): mean over (b, t, k) of max(0, kFloor - alpha_{b,t,k})^2, with alpha the
-// read-out's normalized intensity raw / (max_k raw + 1e-6) (spec 2.3) computed here from raw_alpha (B, T, K).
+// read-out's normalized intensity (spec 2.3; normalized_intensity in ops/gaussian.hpp, as the detector's alpha)
+// computed here from raw_alpha (B, T, K).
 // kFloor 0.3 sits above the 0.2 under which the metrics and the skeleton export drop a keypoint (spec 7), so the
 // term acts only on keypoints close to being dropped and is 0 while every keypoint is brighter. Differentiable ops.
 inline constexpr double kIntensityFloor = 0.3;
 template <class T>
 Var<T> intensity_floor_loss(const Var<T>& raw_alpha) {
   MARIONETTE_CHECK(raw_alpha.rank() == 3, "intensity_floor_loss: raw_alpha ", raw_alpha.shape(), " must be (B, T, K)");
-  Var<T> alpha = raw_alpha / add_scalar(max(raw_alpha, 2, true), T(1e-6));
+  Var<T> alpha = normalized_intensity(raw_alpha);
   return mean(square(relu(affine(alpha, T(-1), T(kIntensityFloor)))));
 }
 

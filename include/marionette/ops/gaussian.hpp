@@ -3,11 +3,13 @@
 //
 //   Var<float> g  = gaussian_render(mu /*(N,K,3)*/, alpha /*(N,K)*/, 16, 1.5f / 16);  // (N,K,16,16,16)
 //   auto r        = heatmap_readout(m /*(N,K,g,g,g), m >= 0*/);   // r.mu (N,K,3), r.intensity (N,K)
+//   Var<float> a  = normalized_intensity(r.intensity);           // (N,K): each frame's brightest is ~1
 //
 // Axis convention (both ops): component 0 of mu pairs with grid dim 2 (D), 1 with dim 3 (H), 2 with dim 4
 // (W); cell coordinates are linspace(-1, 1, g). So heatmap_readout(gaussian_render(mu, 1, g, s)).mu ~ mu.
 // The paper's intensity normalisation (divide by the per-frame max over keypoints) is not part of the
-// read-out: `intensity` is the raw mean over the g^3 cells.
+// read-out: `intensity` is the raw mean over the g^3 cells, and normalized_intensity (a composite of
+// differentiable ops, at the end of this file) is the one place that divides it.
 // Float uses the fast kernels (kernels/cpu/gaussian.hpp), double the reference kernels, as does float
 // when MARIONETTE_FORCE_REFERENCE is defined.
 #pragma once
@@ -15,6 +17,8 @@
 #include <type_traits>
 
 #include "../autograd/tape.hpp"
+#include "elementwise.hpp"
+#include "reduce.hpp"
 #include "../kernels/cpu/gaussian.hpp"
 #include "../kernels/reference/gaussian.hpp"
 
@@ -107,6 +111,15 @@ HeatmapReadout<T> heatmap_readout(const Var<T>& m, std::common_type_t<T> eps = T
                                  backward(nullptr, dint.data(), mu_saved, S);
                                });
   return r;
+}
+
+// Spec 2.3's normalized intensity: each keypoint's raw intensity over the brightest of its frame (the last
+// axis), raw / (max_k raw + 1e-6). The detector's alpha and the intensity floor's (model/losses.hpp) both come
+// from here, so that the loss sees the alpha that the metrics threshold.
+template <class T>
+Var<T> normalized_intensity(const Var<T>& raw) {
+  MARIONETTE_CHECK(raw.defined() && raw.rank() >= 1, "normalized_intensity: needs a tensor of rank >= 1");
+  return raw / add_scalar(max(raw, int(raw.rank()) - 1, true), T(1e-6));
 }
 
 }  // namespace marionette
