@@ -111,8 +111,10 @@ class Var {
 // Records an op's result. If grad mode is on and any input requires grad, the result keeps the inputs
 // and the closure; otherwise it is a plain constant. Ops call this once, after computing `out`:
 //   return make_result<T>(std::move(out), "relu", {x}, [x, ...](const Tensor<T>& dout) { ... });
-template <class T, class F>
-Var<T> make_result(Tensor<T> out, const char* op, std::initializer_list<Var<T>> inputs, F&& backward) {
+// make_result_list is the same for a runtime list of inputs (concat, stack); both record through
+// record_result, whose inputs are any range of Var<T>.
+template <class T, class F, class Inputs>
+Var<T> record_result(Tensor<T> out, const char* op, const Inputs& inputs, F&& backward) {
   Var<T> r(std::move(out), false);
   if (!grad_enabled()) return r;
   bool any = false;
@@ -125,6 +127,14 @@ Var<T> make_result(Tensor<T> out, const char* op, std::initializer_list<Var<T>> 
     if (in.requires_grad()) n->inputs.push_back(in.node_ptr());
   n->backward_fn = std::forward<F>(backward);
   return r;
+}
+template <class T, class F>
+Var<T> make_result(Tensor<T> out, const char* op, std::initializer_list<Var<T>> inputs, F&& backward) {
+  return record_result<T>(std::move(out), op, inputs, std::forward<F>(backward));
+}
+template <class T, class F>
+Var<T> make_result_list(Tensor<T> out, const char* op, const std::vector<Var<T>>& inputs, F&& backward) {
+  return record_result<T>(std::move(out), op, inputs, std::forward<F>(backward));
 }
 
 namespace detail {

@@ -24,17 +24,6 @@
 
 namespace marionette {
 
-namespace detail {
-template <class T>
-constexpr bool gaussian_use_fast() {
-#ifdef MARIONETTE_FORCE_REFERENCE
-  return false;
-#else
-  return std::is_same_v<T, float>;
-#endif
-}
-}  // namespace detail
-
 template <class T>
 struct HeatmapReadout {
   Var<T> mu;         // (N, K, 3) per-axis marginal expectation
@@ -60,7 +49,7 @@ Var<T> gaussian_render(const Var<T>& mu, const Var<T>& alpha, int g,
   const kernels::reference::GaussianShape s{N * K, g};
   const T sigma = sigma_std;
   Tensor<T> out({N, K, index_t(g), index_t(g), index_t(g)});
-  if constexpr (detail::gaussian_use_fast<T>())
+  if constexpr (detail::use_fast_kernels<T>())
     kernels::cpu::gaussian_render_forward(out.data(), mu.value().data(), alpha.value().data(), sigma, s);
   else
     kernels::reference::gaussian_render_forward<T>(out.data(), mu.value().data(), alpha.value().data(), sigma, s);
@@ -68,7 +57,7 @@ Var<T> gaussian_render(const Var<T>& mu, const Var<T>& alpha, int g,
                         [mu, alpha, sigma, s](const Tensor<T>& dout) {
                           T* dmu = needs_grad(mu) ? mu.grad_buffer().data() : nullptr;
                           T* dal = needs_grad(alpha) ? alpha.grad_buffer().data() : nullptr;
-                          if constexpr (detail::gaussian_use_fast<T>())
+                          if constexpr (detail::use_fast_kernels<T>())
                             kernels::cpu::gaussian_render_backward(dmu, dal, dout.data(), mu.value().data(),
                                                                    alpha.value().data(), sigma, s);
                           else
@@ -88,14 +77,14 @@ HeatmapReadout<T> heatmap_readout(const Var<T>& m, std::common_type_t<T> eps = T
   const index_t N = m.dim(0), K = m.dim(1), g = m.dim(2);
   const kernels::reference::GaussianShape s{N * K, g};
   Tensor<T> mu({N, K, 3}), intensity({N, K}), S({N, K});
-  if constexpr (detail::gaussian_use_fast<T>())
+  if constexpr (detail::use_fast_kernels<T>())
     kernels::cpu::heatmap_readout_forward(mu.data(), intensity.data(), S.data(), m.value().data(), T(eps), s);
   else
     kernels::reference::heatmap_readout_forward<T>(mu.data(), intensity.data(), S.data(), m.value().data(), T(eps), s);
   // Two results, two tape nodes; each backward adds its own (separable) part into dm.
   auto backward = [m, s](const T* dmu, const T* dint, const Tensor<T>& mu_saved, const Tensor<T>& S_saved) {
     T* dm = m.grad_buffer().data();
-    if constexpr (detail::gaussian_use_fast<T>())
+    if constexpr (detail::use_fast_kernels<T>())
       kernels::cpu::heatmap_readout_backward(dm, dmu, dint, mu_saved.data(), S_saved.data(), s);
     else
       kernels::reference::heatmap_readout_backward<T>(dm, dmu, dint, mu_saved.data(), S_saved.data(), s);

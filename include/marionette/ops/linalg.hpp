@@ -17,33 +17,24 @@ namespace marionette {
 
 namespace detail {
 template <class T>
-constexpr bool gemm_use_fast() {
-#ifdef MARIONETTE_FORCE_REFERENCE
-  return false;
-#else
-  return std::is_same_v<T, float>;
-#endif
-}
-
-template <class T>
 void matmul_forward_dispatch(T* c, const T* a, const T* b, const reference::MatmulShape& s) {
-  if constexpr (gemm_use_fast<T>()) cpu::matmul_forward(c, a, b, s);
+  if constexpr (use_fast_kernels<T>()) cpu::matmul_forward(c, a, b, s);
   else reference::matmul_forward(c, a, b, s);
 }
 template <class T>
 void matmul_backward_dispatch(T* da, T* db, const T* dc, const T* a, const T* b, const reference::MatmulShape& s) {
-  if constexpr (gemm_use_fast<T>()) cpu::matmul_backward(da, db, dc, a, b, s);
+  if constexpr (use_fast_kernels<T>()) cpu::matmul_backward(da, db, dc, a, b, s);
   else reference::matmul_backward(da, db, dc, a, b, s);
 }
 template <class T>
 void linear_forward_dispatch(T* y, const T* x, const T* w, const T* b, const reference::LinearShape& s) {
-  if constexpr (gemm_use_fast<T>()) cpu::linear_forward(y, x, w, b, s);
+  if constexpr (use_fast_kernels<T>()) cpu::linear_forward(y, x, w, b, s);
   else reference::linear_forward(y, x, w, b, s);
 }
 template <class T>
 void linear_backward_dispatch(T* dx, T* dw, T* db, const T* dy, const T* x, const T* w,
                               const reference::LinearShape& s) {
-  if constexpr (gemm_use_fast<T>()) cpu::linear_backward(dx, dw, db, dy, x, w, s);
+  if constexpr (use_fast_kernels<T>()) cpu::linear_backward(dx, dw, db, dy, x, w, s);
   else reference::linear_backward(dx, dw, db, dy, x, w, s);
 }
 }  // namespace detail

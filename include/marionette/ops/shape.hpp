@@ -56,24 +56,6 @@ void copy_or_add(T* dst, const T* src, index_t n, bool add) {
     std::copy(src, src + n, dst);
 }
 
-// make_result for a runtime list of inputs (concat, stack): the same recording as make_result, which
-// takes an initializer_list.
-template <class T, class F>
-Var<T> make_result_list(Tensor<T> out, const char* op, const std::vector<Var<T>>& inputs, F&& backward) {
-  Var<T> r(std::move(out), false);
-  if (!grad_enabled()) return r;
-  bool any = false;
-  for (const auto& in : inputs) any = any || in.requires_grad();
-  if (!any) return r;
-  Node<T>* n = r.node();
-  n->requires_grad = true;
-  n->op = op;
-  for (const auto& in : inputs)
-    if (in.requires_grad()) n->inputs.push_back(in.node_ptr());
-  n->backward_fn = std::forward<F>(backward);
-  return r;
-}
-
 // dst (+)= src permuted: dst's axis j is src's axis perm[j]. Output axes that stay adjacent in src are
 // merged first, so e.g. (B, T, C, D, H, W) -> (B, C, T, D, H, W) copies runs of D·H·W.
 template <class T>

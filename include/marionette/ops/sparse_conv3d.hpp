@@ -28,15 +28,6 @@ namespace marionette::sparse {
 
 namespace detail {
 
-template <class T>
-constexpr bool use_fast_sparse() {
-#ifdef MARIONETTE_FORCE_REFERENCE
-  return false;
-#else
-  return std::is_same_v<T, float>;
-#endif
-}
-
 // Checks shared by the three convs: w is rank 5 with a cubic kernel of size k (0: any), and its axis
 // `wc_in` matches x's channels; b is (w.dim(wc_out)).
 template <class T>
@@ -69,7 +60,7 @@ SparseTensor<T> conv_over_map(const char* op, const SparseTensor<T>& x, const Va
   MARIONETTE_ASSERT(fwd.K() == s.K && fwd.n_dst() == s.n_out && fwd.n_src() == s.n_in);
   Tensor<T> y({s.n_out, s.Co});
   const T* bp = b.defined() ? b.value().data() : nullptr;
-  if constexpr (use_fast_sparse<T>())
+  if constexpr (marionette::detail::use_fast_kernels<T>())
     kernels::cpu::sparse_conv3d_forward(y.data(), x.feats.value().data(), w.value().data(), bp, fwd, s);
   else
     kernels::ref::sparse_conv3d_forward<T>(y.data(), x.feats.value().data(), w.value().data(), bp, fwd, s);
@@ -80,7 +71,7 @@ SparseTensor<T> conv_over_map(const char* op, const SparseTensor<T>& x, const Va
     T* dx = needs_grad(xf) ? xf.grad_buffer().data() : nullptr;
     T* dw = needs_grad(w) ? w.grad_buffer().data() : nullptr;
     T* db = needs_grad(b) ? b.grad_buffer().data() : nullptr;
-    if constexpr (use_fast_sparse<T>())
+    if constexpr (marionette::detail::use_fast_kernels<T>())
       kernels::cpu::sparse_conv3d_backward(dx, dw, db, dy.data(), xf.value().data(), w.value().data(), f, bw, s);
     else
       kernels::ref::sparse_conv3d_backward<T>(dx, dw, db, dy.data(), xf.value().data(), w.value().data(), f, s);

@@ -38,7 +38,7 @@ SparseTensor<T> group_norm(const SparseTensor<T>& x, int groups, const Var<T>& g
   Tensor<T> y({s.N, C}), stats({2, s.B, s.G});  // stats[0] = mean, stats[1] = rstd
   const T* gp = gamma.defined() ? gamma.value().data() : nullptr;
   const T* bp = beta.defined() ? beta.value().data() : nullptr;
-  if constexpr (detail::use_fast_sparse<T>())
+  if constexpr (marionette::detail::use_fast_kernels<T>())
     kernels::cpu::sparse_group_norm_forward(y.data(), stats.data(), stats.data() + s.B * s.G, x.feats.value().data(),
                                             gp, bp, s, eps);
   else
@@ -53,7 +53,7 @@ SparseTensor<T> group_norm(const SparseTensor<T>& x, int groups, const Var<T>& g
     T* db = needs_grad(beta) ? beta.grad_buffer().data() : nullptr;
     const T* gp = gamma.defined() ? gamma.value().data() : nullptr;
     (void)coords;  // keeps s.coords alive
-    if constexpr (detail::use_fast_sparse<T>())
+    if constexpr (marionette::detail::use_fast_kernels<T>())
       kernels::cpu::sparse_group_norm_backward(dx, dg, db, dy.data(), xf.value().data(), mean, rstd, gp, s);
     else
       kernels::ref::sparse_group_norm_backward<T>(dx, dg, db, dy.data(), xf.value().data(), mean, rstd, gp, s);
