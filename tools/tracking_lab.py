@@ -12,6 +12,7 @@ numbers are its own baseline's (`plain`), not the tool's. Input: the medial poin
   python3 tools/tracking_lab.py --medial MED --gt DATA --k 28 --seeds 0,1,2,3,4 --variant plain
   variants: plain | weights (--rho R --power P) | start (--start first|spread|mid) | anchors (--thr F --ref ...)
             | loop | visibility (--surface DATA --alpha A) | arclength (--radius R --gain G)
+  --choose: how the restart kept by the least deformation compares with other rules and with the best restart
 """
 import argparse
 import json
@@ -86,6 +87,21 @@ def deformation(C):
     d = np.linalg.norm(C[:, :, None] - C[:, None], axis=-1)
     iu = np.triu_indices(C.shape[1], 1)
     return float(np.mean(d.std(0)[iu] / d.mean(0)[iu]))
+
+
+def local_deformation(C, m=3):
+    """deformation() over each centre's m nearest neighbours (by mean distance) only."""
+    d = np.linalg.norm(C[:, :, None] - C[:, None], axis=-1)
+    dm = d.mean(0)
+    np.fill_diagonal(dm, np.inf)
+    nb = np.argsort(dm, 1)[:, :m]
+    rel = d.std(0) / np.where(np.isinf(dm), 1, dm)
+    return float(np.mean(np.take_along_axis(rel, nb, 1)))
+
+
+def energy(X, C):
+    """k-means energy: the mean squared distance from each point to its nearest centre, over the frames."""
+    return float(np.mean([(cKDTree(c).query(x)[0] ** 2).mean() for x, c in zip(X, C)]))
 
 
 def compose(motions, s, T):
@@ -270,6 +286,9 @@ def main():
     ap.add_argument("--alpha", type=float, default=0.8, help="visibility: the medial balls shrunk by this")
     ap.add_argument("--radius", type=float, default=0.04, help="arclength: the medial graph's edges, x the body's size")
     ap.add_argument("--gain", type=float, default=1.0, help="arclength: the share of the spacing error corrected")
+    ap.add_argument("--choose", action="store_true",
+                    help="also score the restarts that other rules would keep (the least deforming over each centre's "
+                         "3 nearest, the least k-means energy), their mean, and the best of them (session 34)")
     a = ap.parse_args()
     X = load_points(a.medial)
     gt = np.load(os.path.join(a.gt, "gt_joints.npy"))
@@ -280,14 +299,24 @@ def main():
             sys.exit("tracking_lab: --variant visibility needs --surface DATA")
         a.surface_points = load_points(a.surface)
     lab = Lab(X, a)
-    kept, every = [], []
+    kept, every, other = [], [], {"local_deformation": [], "energy": [], "best": []}
     for seed in [int(s) for s in a.seeds.split(",")]:
         C, sols = lab.best_of(a.k, seed, a.restarts)
         kept.append(sc_score(C, gt))
-        every.append(np.mean([sc_score(c, gt) for c in sols]))
-    print(json.dumps({"variant": a.variant, "start_frame": lab.start, "kept_sc": round(float(np.mean(kept)), 3),
-                      "kept_per_seed": [round(k, 3) for k in kept], "every_restart_sc": round(float(np.mean(every)), 3),
-                      "anchors": sorted(lab.anchor_motion) if a.variant == "anchors" else None}))
+        scores = [sc_score(c, gt) for c in sols]  # in best_of's order, the least deforming first
+        every.append(np.mean(scores))
+        if a.choose:
+            other["local_deformation"].append(scores[int(np.argmin([local_deformation(c) for c in sols]))])
+            other["energy"].append(scores[int(np.argmin([energy(X, c) for c in sols]))])
+            other["best"].append(max(scores))
+    out = {"variant": a.variant, "start_frame": lab.start, "kept_sc": round(float(np.mean(kept)), 3),
+           "kept_per_seed": [round(k, 3) for k in kept], "every_restart_sc": round(float(np.mean(every)), 3),
+           "anchors": sorted(lab.anchor_motion) if a.variant == "anchors" else None}
+    if a.choose:
+        for rule, v in other.items():
+            out[rule + "_sc"] = round(float(np.mean(v)), 3)
+            out[rule + "_per_seed"] = [round(x, 3) for x in v]
+    print(json.dumps(out))
 
 
 if __name__ == "__main__":
