@@ -222,12 +222,19 @@ expect_in("${last_output}" "its intensity floor weighed 0, the hanco preset's be
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --preset hanco --weight floor=0 --steps 2 --quiet --out ${WORK}/runkhf0)
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --preset hanco --weight floor=0 --steps 3 --quiet --out ${WORK}/runkh)
 expect_in("${last_output}" "its intensity floor weighed 100: train-skeleton --weight floor=100 continues it")
-# Every other preset: 0, 40 and no floor, as before.
+# The panda preset weighs the floor 100 too since session 34, with 0 anchors and 40: its runs of before are told the flag.
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --preset panda --steps 1 --out ${WORK}/runkpanda)
+expect_in("${last_output}" "anchors 0, MSE weight 40 and intensity floor weight 100")
+run(TRUE ${CLI} train-skeleton --data ${WORK}/data --preset panda --weight floor=0 --steps 1 --out ${WORK}/runkpanda0)
+run(FALSE ${CLI} train-skeleton --data ${WORK}/data --preset panda --steps 2 --quiet --out ${WORK}/runkpanda0)
+expect_in("${last_output}" "its intensity floor weighed 0, the panda preset's before session 34: train-skeleton --weight floor=0 continues it")
+# The others (aist, animals, dfaust): 0, 40 and no floor, as before.
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --preset aist --steps 1 --out ${WORK}/runkaist)
 expect_in("${last_output}" "anchors 0, MSE weight 40 and intensity floor weight 0")
 run(FALSE ${CLI} train-skeleton --data ${WORK}/data --preset aist --weight floor=2 --steps 2 --quiet --out ${WORK}/runkaist)
 expect_in("${last_output}" "its intensity floor weighed 0: train-skeleton --weight floor=0 continues it")
 expect_not_in("${last_output}" "before session 33")
+expect_not_in("${last_output}" "before session 34")
 run(FALSE ${CLI} kmeans --data ${WORK}/data --k 12 --anchors 0.5 --out ${WORK}/kmbadka)
 expect_in("${last_output}" "anchors 0.5")
 # A value the flag takes in full (not rounded to six digits).

@@ -205,11 +205,15 @@ struct KmeansSettings {
   static double joint_weight_for_preset(const std::string& preset) {
     return preset == "hanco" ? 160 : pipeline::Stage1Options::kFastKmeansWeight;
   }
-  // And its intensity floor when --weight floor= is not given (session 33; model::intensity_floor_loss, not the
-  // paper's): the hanco preset weighs it 100, so that the keypoints the MSE of 160 leaves dim stay over the
-  // metric's alpha 0.2 (the count's keypoint-frames under it 4.5-19% -> 0%). Every other preset keeps 0, where no
-  // keypoint was seen to fade and the term was not measured; docs/QUALITY.md, session 33.
-  static double floor_weight_for_preset(const std::string& preset) { return preset == "hanco" ? 100 : 0; }
+  // And the intensity floor when --weight floor= is not given (model::intensity_floor_loss, not the paper's),
+  // weighed 100 by two presets: hanco since session 33, so that the keypoints the MSE of 160 leaves dim stay over
+  // the metric's alpha 0.2 (the count's keypoint-frames under it 4.5-19% -> 0%), and panda since session 34 (the
+  // robot's wave 0.952 -> 0.967 over seeds 0-4, none lower, the joint distance level). The aist and animals
+  // presets keep 0: level there (the humanoid's walk 0.907 -> 0.904 over seeds 0-3, the quadruped's seeds 0-1
+  // unchanged); docs/QUALITY.md, sessions 33 and 34.
+  static double floor_weight_for_preset(const std::string& preset) {
+    return preset == "hanco" || preset == "panda" ? 100 : 0;
+  }
   // The library's recipe for these (geometry/kmeans_targets.hpp; max_iters its default: 100 Lloyd iterations in
   // the first frame); train-skeleton hands the same fields to Stage1Options, whose kmeans_recipe() is this.
   KmeansRecipe recipe() const { return KmeansRecipe::from_names(restarts, motion, smooth, frame_iters, points, anchors); }
@@ -527,7 +531,7 @@ int main(int argc, char** argv) {
   train->add_option("--fusion-init", fusion_init, "fusion weights init (0 = the paper's N(0, 0.02^2))");
   train->add_option("--heat-init-std", heat_init_std, "std of the heat heads' init (paper 0.02)");
   train->add_option("--fusion-bias", ta.fusion_bias, "init of the fusion's bias c (paper 0)");
-  train->add_option("--weight", ta.weight_args, "override a loss weight, NAME=VALUE (recon, sparse, sep, vol, local, time, complex, traj, vol_reverse, joint, floor: not the paper's, keeps every keypoint's intensity over 0.3 of the brightest, 0 by default, 100 with --preset hanco); repeatable");
+  train->add_option("--weight", ta.weight_args, "override a loss weight, NAME=VALUE (recon, sparse, sep, vol, local, time, complex, traj, vol_reverse, joint, floor: not the paper's, keeps every keypoint's intensity over 0.3 of the brightest, 0 by default, 100 with --preset hanco or panda); repeatable");
   train->add_option("--encoder", ta.encoder, "dense (spec 2.2) or sparse (submanifold convs on occupied voxels, docs/SPARSE.md)")
       ->check(CLI::IsMember({"dense", "sparse"}));
   train->add_option("--block-init", ta.block_init, "init of the encoders' block convs: paper (N(0, 0.001^2), spec 2.6; the default of both configs) or kaiming (He init, docs/DESIGN.md)")

@@ -602,13 +602,16 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
                          ": train-skeleton --weight joint=" + flag_value(ww[9]) + " continues it)";
         }
         // The intensity floor (session 33; "floor_weight", absent when 0, as every run before it and, since, every
-        // preset's but hanco's, whose tool default is 100): the weight the run trained with.
+        // preset's but hanco's and, since session 34, panda's, whose tool default is 100): the weight the run
+        // trained with.
         const double was_floor = keyed && w.contains("floor_weight") && w["floor_weight"].is_number()
                                      ? w["floor_weight"].get<double>() : 0.0;
         if (keyed && was_floor != opt.weights.floor)
           added_hints += " (its intensity floor weighed " + flag_value(json(was_floor)) +
-                         (!w.contains("floor_weight") && opt.preset == "hanco" ? ", the hanco preset's before session 33"
-                                                                              : "") +
+                         (w.contains("floor_weight") ? ""
+                          : opt.preset == "hanco"    ? ", the hanco preset's before session 33"
+                          : opt.preset == "panda"    ? ", the panda preset's before session 34"
+                                                     : "") +
                          ": train-skeleton --weight floor=" + flag_value(json(was_floor)) + " continues it)";
         return "it was trained with different options (" + was + "); use another --out" +
                (direct_run ? " (it was trained with the direct conv kernels, the default before session 16: "
