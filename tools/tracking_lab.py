@@ -83,20 +83,24 @@ def kmeans_pp(Q, w, K, rng):
     return np.array(c)
 
 
-def deformation(C):
+def pair_distances(C):
+    """Mean and standard deviation over the frames of every pair of centres' distance, (K, K) each."""
     d = np.linalg.norm(C[:, :, None] - C[:, None], axis=-1)
+    return d.mean(0), d.std(0)
+
+
+def deformation(C):
+    mean, std = pair_distances(C)
     iu = np.triu_indices(C.shape[1], 1)
-    return float(np.mean(d.std(0)[iu] / d.mean(0)[iu]))
+    return float(np.mean(std[iu] / mean[iu]))
 
 
 def local_deformation(C, m=3):
     """deformation() over each centre's m nearest neighbours (by mean distance) only."""
-    d = np.linalg.norm(C[:, :, None] - C[:, None], axis=-1)
-    dm = d.mean(0)
-    np.fill_diagonal(dm, np.inf)
-    nb = np.argsort(dm, 1)[:, :m]
-    rel = d.std(0) / np.where(np.isinf(dm), 1, dm)
-    return float(np.mean(np.take_along_axis(rel, nb, 1)))
+    mean, std = pair_distances(C)
+    np.fill_diagonal(mean, np.inf)
+    nb = np.argsort(mean, 1)[:, :m]
+    return float(np.mean(np.take_along_axis(std / mean, nb, 1)))
 
 
 def energy(X, C):
