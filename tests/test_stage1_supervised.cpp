@@ -309,10 +309,24 @@ TEST_CASE("train_stage1 kmeans_targets, no ground truth given: draws the recipe'
   std::filesystem::remove(w + "/kmeans_targets_0.npy");
   pipeline::Stage1Options other = o;
   other.kmeans_restarts = 2;
-  expect_error([&] { pipeline::train_stage1({s}, other, w); }, {"different options"});
+  expect_error([&] { pipeline::train_stage1({s}, other, w); },
+               {"different options", "drawn with --kmeans-restarts 3: train-skeleton --kmeans-restarts 3 continues it"});
+  // The caller's history of its defaults (Stage1Options::resume_history) is asked of the run's value, and its words
+  // follow that value; it is not in the identity.
+  std::vector<std::string> asked;
+  other.resume_history = [&asked](const std::string& key, const nlohmann::json& v) {
+    asked.push_back(key + "=" + v.dump());
+    return key == "kmeans_restarts" && v == 3 ? std::string("the caller's default of before") : std::string();
+  };
+  expect_error([&] { pipeline::train_stage1({s}, other, w); },
+               {"--kmeans-restarts 3, the caller's default of before: train-skeleton --kmeans-restarts 3 continues it"});
+  CHECK(asked == std::vector<std::string>{"kmeans_restarts=3"});
   CHECK_FALSE(std::filesystem::exists(w + "/kmeans_targets_0.npy"));
-  // A run that saved none (sessions 22-28) draws them again, the same, and saves them.
-  const pipeline::Stage1Result rw = pipeline::train_stage1({s}, o, w);
+  // A run that saved none (sessions 22-28) draws them again, the same, and saves them (resumed by options with a
+  // resume_history: not in the identity).
+  pipeline::Stage1Options oh = o;
+  oh.resume_history = other.resume_history;
+  const pipeline::Stage1Result rw = pipeline::train_stage1({s}, oh, w);
   CHECK(rw.resumed_from == 2);
   CHECK(rw.last_loss == ra.last_loss);
   CHECK(max_abs_diff(read_npy_tensor<float>(w + "/kmeans_targets_0.npy"), drawn[0]) == 0.0);

@@ -214,6 +214,19 @@ struct KmeansSettings {
   static double floor_weight_for_preset(const std::string& preset) {
     return preset == "hanco" || preset == "panda" ? 100 : 0;
   }
+  // Which of the defaults above a run's value was before, for the library's message that refuses to resume a run
+  // trained with other options (Stage1Options::resume_history; the library words its own defaults' history):
+  // panda has tracked without the whole-body motion since session 27, hanco anchored its targets and weighed their
+  // MSE 160 since session 32, hanco weighed the floor 100 since session 33 and panda since session 34.
+  static std::string resume_history(const std::string& preset, const std::string& key, const nlohmann::json& v) {
+    if (key == "kmeans_motion" && v == "none") return "the panda preset's since session 27";
+    if (key == "kmeans_anchors" && v == 0) return "the hanco preset's before session 32";
+    if (key == "joint_weight" && v == pipeline::Stage1Options::kFastKmeansWeight && preset == "hanco")
+      return "the hanco preset's before session 32";
+    if (key == "floor_weight" && v == 0 && (preset == "hanco" || preset == "panda"))
+      return "the " + preset + " preset's before session " + (preset == "hanco" ? "33" : "34");
+    return "";
+  }
   // The library's recipe for these (geometry/kmeans_targets.hpp; max_iters its default: 100 Lloyd iterations in
   // the first frame); train-skeleton hands the same fields to Stage1Options, whose kmeans_recipe() is this.
   KmeansRecipe recipe() const { return KmeansRecipe::from_names(restarts, motion, smooth, frame_iters, points, anchors); }
@@ -256,6 +269,9 @@ pipeline::Stage1Result run_train(TrainArgs a) {
   a.opt.kmeans_frame_iters = a.kmeans.frame_iters;
   a.opt.kmeans_points = a.kmeans.points;
   a.opt.kmeans_anchors = a.kmeans.anchors;
+  a.opt.resume_history = [preset = a.preset](const std::string& key, const nlohmann::json& v) {
+    return KmeansSettings::resume_history(preset, key, v);
+  };
   if (a.grid > 0) a.opt.detector.grid = a.grid;
   if (!a.decoder_widths.empty()) {
     a.opt.detector.dec_adjust = a.decoder_widths[0];

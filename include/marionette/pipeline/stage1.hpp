@@ -25,6 +25,7 @@
 #include <cstdio>
 #include <cstring>
 #include <filesystem>
+#include <functional>
 #include <memory>
 #include <nlohmann/json.hpp>
 #include <string>
@@ -206,6 +207,12 @@ struct Stage1Options {
   // With winograd: only on convs whose grid is at least this (cpu::winograd_min_extent(); 0 = all grids).
   // 32 keeps the 16^3-and-coarser layers on the direct kernels at 97% of full Winograd's speed.
   int winograd_min_extent = 32;
+  // The caller's history of its own defaults, for the message that refuses to resume a run trained with other
+  // options: given an identity key ("kmeans_motion", "kmeans_anchors", "joint_weight" or "floor_weight") and the
+  // value the run trained with, the words that say which earlier default of the caller's that value was (the
+  // `marionette` tool's presets: "the hanco preset's before session 32"), or "". The library words the history of
+  // its own defaults itself. Not in the identity.
+  std::function<std::string(const std::string& key, const json& value)> resume_history;
 
   static constexpr double kFastVolWeight = 10;  // L_vol's weight in the fast configuration, every preset
   // The MSE to the k-means targets in the fast configuration (session 25; w_vol = 10 before). At 10 the
@@ -565,11 +572,18 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
           const char* absent;  // what such a run is
         } kmeans_keys[] = {
             {"kmeans_restarts", "--kmeans-restarts", 1, "the default before session 23"},
-            {"kmeans_motion", "--kmeans-motion", "none", "the default before session 24, and the panda preset's since session 27"},
+            {"kmeans_motion", "--kmeans-motion", "none", "the default before session 24"},
             {"kmeans_smooth", "--kmeans-smooth", 0, "the default before session 26"},
             {"kmeans_frame_iters", "--kmeans-frame-iters", 0, "the default before session 27"},
             {"kmeans_points", "--kmeans-points", "surface", "the default before session 28"},
-            {"kmeans_anchors", "--kmeans-anchors", 0, "the default, and the hanco preset's before session 32"}};
+            {"kmeans_anchors", "--kmeans-anchors", 0, "the default"}};
+        // ", " and what the library says of a value (`own`, "" for nothing), and the caller's history of it
+        // (Stage1Options::resume_history) after ", and ".
+        const auto history = [&opt](const char* key, const json& v, const std::string& own) {
+          const std::string theirs = opt.resume_history ? opt.resume_history(key, v) : std::string();
+          const std::string both = own.empty() ? theirs : theirs.empty() ? own : own + ", and " + theirs;
+          return both.empty() ? both : ", " + both;
+        };
         // As a flag takes a value: a string as it is, a whole number without a point, any other value in full.
         const auto flag_value = [](const json& v) {
           const bool whole = v.is_number() && std::floor(v.get<double>()) == v.get<double>() &&
@@ -583,36 +597,28 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
           if (was_v == now_v) continue;  // (json compares an integer and a float by value)
           const std::string v = flag_value(was_v);
           added_hints += std::string(" (its k-means targets were drawn with ") + k.flag + " " + v +
-                         (w.contains(k.key) ? std::string("") : std::string(", ") + k.absent) + ": train-skeleton " +
-                         k.flag + " " + v + " continues it)";
+                         history(k.key, was_v, w.contains(k.key) ? "" : k.absent) + ": train-skeleton " + k.flag +
+                         " " + v + " continues it)";
         }
-        // The MSE to the k-means targets of a fast run weighed otherwise: w_vol = 10 in sessions 22-24, 40 on the
-        // hanco preset in sessions 25-31 (the tool's default there is 160 since session 32), or any --weight
-        // joint=W (weights[9]: joint is the last of to_json's ten weights).
+        // The MSE to the k-means targets of a fast run weighed otherwise: w_vol = 10 in sessions 22-24, or any
+        // --weight joint=W (weights[9]: joint is the last of to_json's ten weights).
         const json ww = keyed ? w.value("weights", json::array()) : json::array();
         const bool other_kmeans_weight = kmeans_run && !opt.detector.is_paper() && ww.is_array() && ww.size() == 10 &&
                                          ww[9].is_number() && ww[9].get<double>() != opt.weights.joint;
         if (other_kmeans_weight) {
           const double v = ww[9].get<double>();
           added_hints += " (the MSE to its k-means targets weighed " + flag_value(ww[9]) +
-                         (v == Stage1Options::kFastVolWeight ? ", the default before session 25"
-                          : v == Stage1Options::kFastKmeansWeight && opt.preset == "hanco"
-                              ? ", the hanco preset's before session 32"
-                              : "") +
+                         history("joint_weight", ww[9], v == Stage1Options::kFastVolWeight ? "the default before session 25" : "") +
                          ": train-skeleton --weight joint=" + flag_value(ww[9]) + " continues it)";
         }
-        // The intensity floor (session 33; "floor_weight", absent when 0, as every run before it and, since, every
-        // preset's but hanco's and, since session 34, panda's, whose tool default is 100): the weight the run
-        // trained with.
+        // The intensity floor (session 33; "floor_weight", absent when 0, as the library's default and every run
+        // before it): the weight the run trained with.
         const double was_floor = keyed && w.contains("floor_weight") && w["floor_weight"].is_number()
                                      ? w["floor_weight"].get<double>() : 0.0;
         if (keyed && was_floor != opt.weights.floor)
           added_hints += " (its intensity floor weighed " + flag_value(json(was_floor)) +
-                         (w.contains("floor_weight") ? ""
-                          : opt.preset == "hanco"    ? ", the hanco preset's before session 33"
-                          : opt.preset == "panda"    ? ", the panda preset's before session 34"
-                                                     : "") +
-                         ": train-skeleton --weight floor=" + flag_value(json(was_floor)) + " continues it)";
+                         history("floor_weight", json(was_floor), "") + ": train-skeleton --weight floor=" +
+                         flag_value(json(was_floor)) + " continues it)";
         return "it was trained with different options (" + was + "); use another --out" +
                (direct_run ? " (it was trained with the direct conv kernels, the default before session 16: "
                              "train-skeleton --no-winograd / Stage1Options::winograd = false continues it)"
