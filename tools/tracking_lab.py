@@ -12,6 +12,8 @@ numbers are its own baseline's (`plain`), not the tool's. Input: the medial poin
   python3 tools/tracking_lab.py --medial MED --gt DATA --k 28 --seeds 0,1,2,3,4 --variant plain
   variants: plain | weights (--rho R --power P) | start (--start first|spread|mid) | anchors (--thr F --ref ...)
             | loop | visibility (--surface DATA --alpha A) | arclength (--radius R --gain G)
+            | radius (anchors, and the medial radius in the assignment: --surface DATA --beta B; session 35)
+  --velocity G: each frame's start also moved by G times each centre's last step (session 35)
   --choose: how the restart kept by the least deformation compares with other rules and with the best restart
 """
 import argparse
@@ -138,8 +140,8 @@ class Lab:
             self.W = [np.array([len(n) for n in cKDTree(x).query_ball_point(x, a.rho * self.size)], float) ** -a.power
                       for x in X]
         spread = [np.sqrt(((x - x.mean(0)) ** 2).sum(1).mean()) for x in X]
-        self.start = {"first": 0, "spread": int(np.argmax(spread)), "mid": self.T // 2}[a.start if a.variant in ("start", "anchors") else "first"]
-        if a.variant == "anchors":  # frames the start frame fits rigidly nearly as well as its best other frame
+        self.start = {"first": 0, "spread": int(np.argmax(spread)), "mid": self.T // 2}[a.start if a.variant in ("start", "anchors", "radius") else "first"]
+        if a.variant in ("anchors", "radius"):  # frames the start frame fits rigidly nearly as well as its best other frame
             A = compose(self.mo, self.start, self.T)
             S = X[self.start][::3]
             fits = [residual(S, X[f], A[f]) for f in range(self.T)]
@@ -161,7 +163,7 @@ class Lab:
                 self.source.append(best[1:])
         if a.variant == "arclength":  # neighbouring centres keep their distance along the medial graph
             self.graphs = {}
-        if a.variant == "visibility":  # a point joins a centre only along a segment inside the medial balls
+        if a.variant in ("visibility", "radius"):  # each medial point's ball: the distance to its surface point
             self.radius = [np.linalg.norm(P - M, axis=1) for P, M in zip(a.surface_points, X)]
 
     def medial_graph(self, f):
@@ -208,9 +210,32 @@ class Lab:
             c = c + self.a.gain * dc / np.maximum(n, 1)
         return c
 
+    def radius_at(self, f, c, iters):
+        """Lloyd's iterations in which a point joins the centre (of its 6 nearest) minimizing |x - c|^2 + beta^2
+        (r_x - r_c)^2, r its medial ball's radius and r_c its cluster's mean radius, so that the palm's thick
+        centres do not take a touching finger's thin points."""
+        Q, R = self.X[f], self.radius[f]
+        d, ic = cKDTree(c).query(Q, 6)
+        lab = ic[:, 0]
+        for _ in range(iters):
+            n = np.bincount(lab, minlength=len(c)).astype(float)
+            rc = np.where(n > 0, np.bincount(lab, weights=R, minlength=len(c)) / np.maximum(n, 1), R.mean())
+            lab = ic[np.arange(len(Q)), (d ** 2 + self.a.beta ** 2 * (R[:, None] - rc[ic]) ** 2).argmin(1)]
+            n = np.bincount(lab, minlength=len(c)).astype(float)
+            s = np.stack([np.bincount(lab, weights=Q[:, k], minlength=len(c)) for k in range(3)], 1)
+            new = c.copy()
+            new[n > 0] = s[n > 0] / n[n > 0, None]
+            if np.allclose(new, c):
+                break
+            c = new
+            d, ic = cKDTree(c).query(Q, 6)
+        return c
+
     def lloyd_at(self, f, c, iters):
         if self.a.variant == "arclength":
             return self.arclength_at(f, c, iters)
+        if self.a.variant == "radius":
+            return self.radius_at(f, c, iters)
         assign = None
         if self.a.variant == "visibility":
             R, tree, s = self.radius[f], cKDTree(self.X[f]), np.linspace(0.15, 0.85, 6)
@@ -233,7 +258,7 @@ class Lab:
                 g, (r, t) = self.source[f]
                 C[f] = self.lloyd_at(f, C[g] @ r.T + t, 8)
             return C
-        anchors = self.anchor_motion if self.a.variant == "anchors" else {s: None}
+        anchors = self.anchor_motion if self.a.variant in ("anchors", "radius") else {s: None}
         from_anchor = {}
         for a_ in sorted(anchors):
             if a_ == s:
@@ -243,11 +268,16 @@ class Lab:
                 c = self.lloyd_at(a_, C[s] @ r.T + t, 8)
             from_anchor[(a_, a_)] = c
             for direction in (1, -1):  # away from the anchor until the next one
-                c_ = c
+                c_, prev = c, None
                 f = a_ + direction
                 while 0 <= f < T and f not in anchors:
                     r, t = self.mo[f] if direction > 0 else self.mo[f + 1]
-                    c_ = self.lloyd_at(f, c_ @ r.T + t if direction > 0 else (c_ - t) @ r, 8)
+                    move = (lambda x: x @ r.T + t) if direction > 0 else (lambda x: (x - t) @ r)
+                    start = move(c_)
+                    if self.a.velocity and prev is not None:  # and each centre's own last step, moved alike
+                        start = start + self.a.velocity * (start - move(prev))
+                    prev = c_
+                    c_ = self.lloyd_at(f, start, 8)
                     from_anchor[(a_, f)] = c_
                     f += direction
         keys = sorted(anchors)
@@ -281,7 +311,7 @@ def main():
     ap.add_argument("--seeds", default="0,1,2,3,4")
     ap.add_argument("--restarts", type=int, default=16)
     ap.add_argument("--variant", default="plain", choices=["plain", "weights", "start", "anchors", "loop", "visibility",
-                                                                    "arclength"])
+                                                                    "arclength", "radius"])
     ap.add_argument("--rho", type=float, default=0.07, help="weights: neighbourhood, a fraction of the body's size")
     ap.add_argument("--power", type=float, default=0.5, help="weights: exponent of the neighbour count")
     ap.add_argument("--start", default="spread", choices=["first", "spread", "mid"], help="start / anchors: the frame")
@@ -290,6 +320,9 @@ def main():
     ap.add_argument("--alpha", type=float, default=0.8, help="visibility: the medial balls shrunk by this")
     ap.add_argument("--radius", type=float, default=0.04, help="arclength: the medial graph's edges, x the body's size")
     ap.add_argument("--gain", type=float, default=1.0, help="arclength: the share of the spacing error corrected")
+    ap.add_argument("--beta", type=float, default=4.0, help="radius: the weight of the medial radius's difference")
+    ap.add_argument("--velocity", type=float, default=0.0,
+                    help="any variant tracked frame to frame: each centre's start also moved by this times its last step")
     ap.add_argument("--choose", action="store_true",
                     help="also score the restarts that other rules would keep (the least deforming over each centre's "
                          "3 nearest, the least k-means energy), their mean, and the best of them (session 34)")
@@ -298,9 +331,9 @@ def main():
     gt = np.load(os.path.join(a.gt, "gt_joints.npy"))
     if len(gt) != len(X):
         sys.exit(f"tracking_lab: {a.gt}/gt_joints.npy has {len(gt)} frames, {a.medial}/points.npy {len(X)}")
-    if a.variant == "visibility":
+    if a.variant in ("visibility", "radius"):
         if not a.surface:
-            sys.exit("tracking_lab: --variant visibility needs --surface DATA")
+            sys.exit(f"tracking_lab: --variant {a.variant} needs --surface DATA")
         a.surface_points = load_points(a.surface)
     lab = Lab(X, a)
     kept, every, other = [], [], {"local_deformation": [], "energy": [], "best": []}
@@ -315,7 +348,7 @@ def main():
             other["best"].append(max(scores))
     out = {"variant": a.variant, "start_frame": lab.start, "kept_sc": round(float(np.mean(kept)), 3),
            "kept_per_seed": [round(k, 3) for k in kept], "every_restart_sc": round(float(np.mean(every)), 3),
-           "anchors": sorted(lab.anchor_motion) if a.variant == "anchors" else None}
+           "anchors": sorted(lab.anchor_motion) if a.variant in ("anchors", "radius") else None}
     if a.choose:
         for rule, v in other.items():
             out[rule + "_sc"] = round(float(np.mean(v)), 3)
