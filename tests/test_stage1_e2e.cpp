@@ -50,8 +50,9 @@ ArmClip three_link_arm(int frames, int points, std::uint64_t seed) {
 
 }  // namespace
 
-TEST_CASE("stage 1 end to end: the fast detector learns keypoints that follow a 3-link arm (SC >= 0.9)" *
-          doctest::timeout(300)) {
+// The time is printed, not asserted (tests never assert timings: until session 35 a doctest::timeout(300) failed
+// this test when other work shared the cores, at 88-122 s alone).
+TEST_CASE("stage 1 end to end: the fast detector learns keypoints that follow a 3-link arm (SC >= 0.9)") {
   constexpr double kMinScScore = 0.9;  // issue 4: "reaches SC-score 0.9 in under two minutes"
   ArmClip arm = three_link_arm(40, 1000, 7);
   // The CPU-fast configuration's recipe (32^3 grid, its inits and schedule) at a quarter of its widths.
