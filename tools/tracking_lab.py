@@ -140,8 +140,9 @@ class Lab:
             self.W = [np.array([len(n) for n in cKDTree(x).query_ball_point(x, a.rho * self.size)], float) ** -a.power
                       for x in X]
         spread = [np.sqrt(((x - x.mean(0)) ** 2).sum(1).mean()) for x in X]
-        self.start = {"first": 0, "spread": int(np.argmax(spread)), "mid": self.T // 2}[a.start if a.variant in ("start", "anchors", "radius") else "first"]
-        if a.variant in ("anchors", "radius"):  # frames the start frame fits rigidly nearly as well as its best other frame
+        self.anchored = a.variant in ("anchors", "radius")  # radius: the anchors' tracking, another assignment
+        self.start = {"first": 0, "spread": int(np.argmax(spread)), "mid": self.T // 2}[a.start if self.anchored or a.variant == "start" else "first"]
+        if self.anchored:  # frames the start frame fits rigidly nearly as well as its best other frame
             A = compose(self.mo, self.start, self.T)
             S = X[self.start][::3]
             fits = [residual(S, X[f], A[f]) for f in range(self.T)]
@@ -210,33 +211,23 @@ class Lab:
             c = c + self.a.gain * dc / np.maximum(n, 1)
         return c
 
-    def radius_at(self, f, c, iters):
-        """Lloyd's iterations in which a point joins the centre (of its 6 nearest) minimizing |x - c|^2 + beta^2
-        (r_x - r_c)^2, r its medial ball's radius and r_c its cluster's mean radius, so that the palm's thick
-        centres do not take a touching finger's thin points."""
-        Q, R = self.X[f], self.radius[f]
-        d, ic = cKDTree(c).query(Q, 6)
-        lab = ic[:, 0]
-        for _ in range(iters):
-            n = np.bincount(lab, minlength=len(c)).astype(float)
-            rc = np.where(n > 0, np.bincount(lab, weights=R, minlength=len(c)) / np.maximum(n, 1), R.mean())
-            lab = ic[np.arange(len(Q)), (d ** 2 + self.a.beta ** 2 * (R[:, None] - rc[ic]) ** 2).argmin(1)]
-            n = np.bincount(lab, minlength=len(c)).astype(float)
-            s = np.stack([np.bincount(lab, weights=Q[:, k], minlength=len(c)) for k in range(3)], 1)
-            new = c.copy()
-            new[n > 0] = s[n > 0] / n[n > 0, None]
-            if np.allclose(new, c):
-                break
-            c = new
-            d, ic = cKDTree(c).query(Q, 6)
-        return c
-
     def lloyd_at(self, f, c, iters):
         if self.a.variant == "arclength":
             return self.arclength_at(f, c, iters)
-        if self.a.variant == "radius":
-            return self.radius_at(f, c, iters)
         assign = None
+        if self.a.variant == "radius":
+            R, last = self.radius[f], []
+
+            def assign(Q, c):
+                """The centre, of a point's 6 nearest, minimizing |x - c|^2 + beta^2 (r_x - r_c)^2: r its medial ball's
+                radius, r_c the mean over the centre's points of the last assignment (the nearest, at first), so that
+                the palm's thick centres do not take a touching finger's thin points."""
+                d, ic = cKDTree(c).query(Q, 6)
+                lab = last[-1] if last else ic[:, 0]
+                n = np.bincount(lab, minlength=len(c)).astype(float)
+                rc = np.where(n > 0, np.bincount(lab, weights=R, minlength=len(c)) / np.maximum(n, 1), R.mean())
+                last.append(ic[np.arange(len(Q)), (d ** 2 + self.a.beta ** 2 * (R[:, None] - rc[ic]) ** 2).argmin(1)])
+                return last[-1]
         if self.a.variant == "visibility":
             R, tree, s = self.radius[f], cKDTree(self.X[f]), np.linspace(0.15, 0.85, 6)
 
@@ -258,7 +249,7 @@ class Lab:
                 g, (r, t) = self.source[f]
                 C[f] = self.lloyd_at(f, C[g] @ r.T + t, 8)
             return C
-        anchors = self.anchor_motion if self.a.variant in ("anchors", "radius") else {s: None}
+        anchors = self.anchor_motion if self.anchored else {s: None}
         from_anchor = {}
         for a_ in sorted(anchors):
             if a_ == s:
@@ -348,7 +339,7 @@ def main():
             other["best"].append(max(scores))
     out = {"variant": a.variant, "start_frame": lab.start, "kept_sc": round(float(np.mean(kept)), 3),
            "kept_per_seed": [round(k, 3) for k in kept], "every_restart_sc": round(float(np.mean(every)), 3),
-           "anchors": sorted(lab.anchor_motion) if a.variant in ("anchors", "radius") else None}
+           "anchors": sorted(lab.anchor_motion) if lab.anchored else None}
     if a.choose:
         for rule, v in other.items():
             out[rule + "_sc"] = round(float(np.mean(v)), 3)
