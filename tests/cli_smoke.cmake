@@ -83,7 +83,15 @@ endif()
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --preset panda --steps 3 --checkpoint-every 1 --out ${WORK}/run)
 expect_in("${last_output}" "the targets drawn when the run started")  # read back, not drawn again
 expect_not_in("${last_output}" "kept solution")
+if(NOT EXISTS ${WORK}/run/tree.json)  # the completed run's tree, the motion of its keypoints, since session 36
+  message(FATAL_ERROR "train-skeleton did not write its tree.json")
+endif()
+expect_in("${last_output}" "the tree of the keypoints' motion")
 run(TRUE ${CLI} skeleton --model ${WORK}/run --input ${WORK}/data --out ${WORK}/skel)
+expect_in("${last_output}" "tree from the run's tree.json")
+run(TRUE ${CLI} skeleton --model ${WORK}/run --input ${WORK}/data --out ${WORK}/skel_aff --no-volumes --tree affinity)
+expect_in("${last_output}" "tree from the affinity (spec 4)")
+run(FALSE ${CLI} skeleton --model ${WORK}/run --input ${WORK}/data --out ${WORK}/skel_bad --tree mst)
 foreach(f skeleton.json keypoints.npy skeleton.bvh preview.png frames/frame_0000.ply recon.npy voxels.npy)
   if(NOT EXISTS ${WORK}/skel/${f})
     message(FATAL_ERROR "skeleton did not write ${f}")
@@ -91,6 +99,7 @@ foreach(f skeleton.json keypoints.npy skeleton.bvh preview.png frames/frame_0000
 endforeach()
 run(TRUE ${CLI} eval --pred ${WORK}/skel --gt ${WORK}/data --json ${WORK}/eval.json)
 expect_in("${last_output}" "SC-score")
+expect_in("${last_output}" "bones following the ground truth's tree")
 # The GT-supervised variant (paper Table 2): K = J = 11 by default; a non-synth --data and K < J are refused.
 run(TRUE ${CLI} train-skeleton --data ${WORK}/data --supervise-gt --steps 2 --quiet --out ${WORK}/runsup)
 expect_in("${last_output}" "GT-supervised")

@@ -315,3 +315,66 @@ TEST_CASE("SC-score (Eq. 21): identity, a constructed 0.5, exclusion, accumulati
           sc.add(Tensor<double>::zeros(Shape{4, 5, 3}), Tensor<double>::zeros(Shape{4, 3, 4}));
         }).find("gt joints must be (..., J = 2, >=3), got (4, 5, 3)") != std::string::npos);
 }
+
+TEST_CASE("tree agreement (session 36; not the paper's): the ground truth's tree induced on the keypoints' joints") {
+  // GT: 0 root; a chain 0-1-2-3 (an arm) and 0-4-5 (a leg). Two frames, the joints on a line apart.
+  const std::vector<int> gpar = {-1, 0, 1, 2, 0, 4};
+  Tensor<double> gt = Tensor<double>::zeros(Shape{2, 6, 3});
+  for (index_t f = 0; f < 2; ++f)
+    for (index_t j = 0; j < 6; ++j) {
+      gt.at({f, j, 0}) = double(j) * 10;
+      gt.at({f, j, 1}) = double(f);
+    }
+  // Keypoints at (near) GT joints 0, 1, 3, 5 and a second one at 3; keypoint 4 at joint 3 in frame 0 only.
+  auto kp_at = [&](const std::vector<std::vector<int>>& joint_per_frame) {
+    const index_t K = index_t(joint_per_frame[0].size());
+    Tensor<double> kp = Tensor<double>::zeros(Shape{2, K, 4});
+    for (index_t f = 0; f < 2; ++f)
+      for (index_t k = 0; k < K; ++k) {
+        const int j = joint_per_frame[std::size_t(f)][std::size_t(k)];
+        for (int c = 0; c < 3; ++c) kp.at({f, k, c}) = gt.at({f, index_t(j), c}) + 0.5;
+        kp.at({f, k, 3}) = 1;
+      }
+    return kp;
+  };
+  const Tensor<double> kp = kp_at({{0, 1, 3, 5, 3}, {0, 1, 3, 5, 3}});
+  const std::vector<int> kept = {0, 1, 2, 3, 4};
+  SUBCASE("the true tree, a skipped joint and a duplicate agree") {
+    // 1 -> 0, 2 (joint 3) -> 1 (joint 1: joint 2 has no keypoint, skipped), 3 (joint 5) -> 0 (joint 4
+    // skipped), 4 (joint 3 again) -> 2 (the same joint).
+    const TreeAgreement r = tree_agreement(gt, gpar, kp, kept, {-1, 0, 1, 0, 2});
+    CHECK(r.bones == 4);
+    CHECK(r.agreeing == 4);
+    CHECK(r.fraction() == 1.0);
+    CHECK(r.modal_joint == std::vector<int>{0, 1, 3, 5, 3});
+    CHECK(r.disagreeing.empty());
+  }
+  SUBCASE("a hand hung from the root past the keypoint on its arm, and a bone across branches, disagree") {
+    const TreeAgreement r = tree_agreement(gt, gpar, kp, kept, {-1, 0, 0, 2, 2});
+    CHECK(r.bones == 4);
+    CHECK(r.agreeing == 2);  // 1 -> 0 and 4 -> 2 (the same joint)
+    CHECK(r.disagreeing == std::vector<std::pair<int, int>>{{2, 0}, {3, 2}});
+    CHECK(r.fraction() == 0.5);
+  }
+  SUBCASE("the parent's direction does not matter; the modal joint is the most frequent (ties: lower)") {
+    const TreeAgreement r = tree_agreement(gt, gpar, kp, kept, {1, -1, 1, 0, 2});
+    CHECK(r.agreeing == 4);
+    const Tensor<double> moving = kp_at({{0, 1, 3, 5, 3}, {0, 1, 3, 5, 1}});  // keypoint 4: joint 3, then 1
+    CHECK(tree_agreement(gt, gpar, moving, kept, {-1, 0, 1, 0, 2}).modal_joint[4] == 1);
+  }
+  SUBCASE("only the exported keypoints stand for joints") {
+    // Without keypoint 1 (joint 1), joint 3 links to the root directly.
+    const TreeAgreement r = tree_agreement(gt, gpar, kp, {0, 2, 3}, {-1, 0, 0});
+    CHECK(r.agreeing == 2);
+  }
+  SUBCASE("bad input") {
+    CHECK(error_message([&] { tree_agreement(gt, {-1, 0}, kp, kept, {-1, 0, 1, 0, 2}); })
+              .find("2 ground-truth parents for 6 joints") != std::string::npos);
+    CHECK(error_message([&] { tree_agreement(gt, gpar, kp, {0, 9}, {-1, 0}); }).find("kept keypoint 9 out of range") !=
+          std::string::npos);
+    CHECK(error_message([&] { tree_agreement(gt, gpar, kp, kept, {-1, 0}); }).find("5 kept keypoints but 2 parents") !=
+          std::string::npos);
+    CHECK(error_message([&] { tree_agreement(gt, {-1, 0, 1, 2, 0, 5}, kp, kept, {-1, 0, 1, 0, 2}); })
+              .find("parent 5 of joint 5") != std::string::npos);
+  }
+}

@@ -1,8 +1,10 @@
 // Skeleton extraction (spec §4) on hand-built affinities, the guards, random invariants, prune_dim,
-// affinity_from_logits.
+// affinity_from_logits, and the motion tree (not the paper's).
 #include <marionette/io/skeleton_json.hpp>
 #include <marionette/model/skeleton.hpp>
 
+#include <array>
+#include <cmath>
 #include <filesystem>
 #include <set>
 #include <unistd.h>
@@ -324,6 +326,155 @@ TEST_CASE("skeleton: prune_dim") {
     }
   }
   CHECK(error_message([&] { prune_dim(s, {1.0}); }).find("prune_dim: 1 intensities") != std::string::npos);
+}
+
+namespace {
+
+// (T, K, 4) keypoints from T frames of K points (intensity `alpha[k]`, 1 if not given).
+Tensor<float> keypoints_of(const std::vector<std::vector<std::array<double, 3>>>& frames,
+                           const std::vector<float>& alpha = {}) {
+  const index_t T = index_t(frames.size()), K = index_t(frames[0].size());
+  Tensor<float> kp({T, K, 4});
+  for (index_t t = 0; t < T; ++t)
+    for (index_t k = 0; k < K; ++k) {
+      for (int d = 0; d < 3; ++d) kp[(t * K + k) * 4 + d] = float(frames[t][k][d]);
+      kp[(t * K + k) * 4 + 3] = alpha.empty() ? 1.0f : alpha[k];
+    }
+  return kp;
+}
+
+std::set<std::pair<int, int>> undirected_bones(const Skeleton& s) {
+  std::set<std::pair<int, int>> e;
+  for (int k = 0; k < s.size(); ++k)
+    if (s.parents[k] >= 0) e.insert({std::min(k, s.parents[k]), std::max(k, s.parents[k])});
+  return e;
+}
+
+// A planar star: keypoint 0 at the origin and `arms` two-link arms (keypoints 1 + 2a at the elbow, 2 + 2a at
+// the tip, links of length 1), each bending on its own over the frames. Keypoints are listed in `perm` order.
+std::vector<std::vector<std::array<double, 3>>> star_frames(int arms, int T, const std::vector<int>& perm) {
+  std::vector<std::vector<std::array<double, 3>>> out;
+  for (int t = 0; t < T; ++t) {
+    std::vector<std::array<double, 3>> p(std::size_t(1 + 2 * arms));
+    p[0] = {0, 0, 0};
+    for (int a = 0; a < arms; ++a) {
+      const double base = 2 * M_PI * a / arms + 0.3 * std::sin(0.7 * t + a);
+      const double bend = 1.2 * std::sin(0.5 * t + 2.0 * a);
+      const std::array<double, 3> e = {std::cos(base), std::sin(base), 0.0};
+      p[std::size_t(1 + 2 * a)] = e;
+      p[std::size_t(2 + 2 * a)] = {e[0] + std::cos(base + bend), e[1] + std::sin(base + bend), 0.1 * a};
+    }
+    std::vector<std::array<double, 3>> q(p.size());
+    for (std::size_t i = 0; i < p.size(); ++i) q[std::size_t(perm[i])] = p[i];
+    out.push_back(q);
+  }
+  return out;
+}
+
+}  // namespace
+
+TEST_CASE("skeleton: motion_tree (session 36; not the paper's)") {
+  SUBCASE("the cost, hand-computed: std plus mean_weight times the mean of the distance") {
+    // Two keypoints 1 apart in frame 0 and 3 apart in frame 1: mean 2, std 1.
+    const Tensor<float> kp = keypoints_of({{{0, 0, 0}, {1, 0, 0}}, {{0, 0, 0}, {0, 3, 0}}});
+    MotionTreeReport rep;
+    MotionTreeOptions o;
+    const Skeleton s = motion_tree({kp}, o, &rep);
+    CHECK(rep.cost[1] == doctest::Approx(1 + 2).epsilon(1e-12));
+    CHECK(rep.cost[2] == doctest::Approx(3).epsilon(1e-12));
+    CHECK(rep.cost[0] == 0);
+    o.mean_weight = 0.5;
+    motion_tree({kp}, o, &rep);
+    CHECK(rep.cost[1] == doctest::Approx(1 + 0.5 * 2).epsilon(1e-12));
+    CHECK(s.parents == std::vector<int>{-1, 0});  // a tie of closeness: the smaller index is the root
+    CHECK(s.order == std::vector<int>{0, 1});
+    CHECK(s.names == std::vector<std::string>{"joint_00", "joint_01"});
+  }
+  SUBCASE("a star of bending arms: every link found, the centre the root, in any numbering") {
+    const std::vector<std::vector<int>> perms = {{0, 1, 2, 3, 4, 5, 6}, {6, 3, 0, 5, 1, 2, 4}, {2, 4, 6, 0, 1, 3, 5}};
+    for (const auto& perm : perms) {
+      const Skeleton s = motion_tree({keypoints_of(star_frames(3, 30, perm))});
+      std::set<std::pair<int, int>> want;
+      for (int a = 0; a < 3; ++a) {
+        const int c = perm[0], e = perm[std::size_t(1 + 2 * a)], t = perm[std::size_t(2 + 2 * a)];
+        want.insert({std::min(c, e), std::max(c, e)});
+        want.insert({std::min(e, t), std::max(e, t)});
+      }
+      CHECK(undirected_bones(s) == want);
+      CHECK(s.root == perm[0]);
+      check_skeleton(s);
+    }
+  }
+  SUBCASE("how the pair moves decides over how near it is, with a small mean_weight") {
+    // Keypoint 1 is nearer 2 on average (0.5 against 0.8) but slides towards and away from it; 0 turns
+    // about 2 at a fixed distance.
+    std::vector<std::vector<std::array<double, 3>>> f;
+    for (int t = 0; t < 20; ++t) {
+      const double a = 0.4 * std::sin(0.6 * t), b = 0.35 * std::sin(1.3 * t + 1);
+      f.push_back({{std::cos(a) * 0.8, std::sin(a) * 0.8, 0}, {0, 0.5 + b, 0}, {0, 0, 0}});
+    }
+    MotionTreeOptions o;
+    o.mean_weight = 0.1;
+    MotionTreeReport rep;
+    const Skeleton rigid = motion_tree({keypoints_of(f)}, o, &rep);
+    CHECK(rep.cost[2 * 3 + 0] < rep.cost[2 * 3 + 1]);
+    CHECK(undirected_bones(rigid).count({0, 2}) == 1);
+    o.mean_weight = 100;  // nearly the Euclidean minimum spanning tree of the mean distances
+    const Skeleton near = motion_tree({keypoints_of(f)}, o, &rep);
+    CHECK(rep.cost[2 * 3 + 1] < rep.cost[2 * 3 + 0]);
+    CHECK(undirected_bones(near).count({1, 2}) == 1);
+  }
+  SUBCASE("dim keypoints hang from their cheapest bright one, and pruning leaves the bright tree") {
+    const std::vector<int> perm = {0, 1, 2, 3, 4, 5, 6};
+    auto frames = star_frames(3, 30, perm);
+    const Skeleton bright = motion_tree({keypoints_of(frames)});
+    for (auto& p : frames) p.push_back({p[2][0] + 0.05, p[2][1], p[2][2]});  // 7: beside the first tip, dim
+    std::vector<float> alpha(8, 0.9f);
+    alpha[7] = 0.1f;
+    MotionTreeReport rep;
+    const Skeleton s = motion_tree({keypoints_of(frames, alpha)}, {}, &rep);
+    CHECK(s.parents[7] == 2);
+    CHECK(rep.bright == std::vector<char>{1, 1, 1, 1, 1, 1, 1, 0});
+    CHECK(rep.mean_intensity[7] == doctest::Approx(0.1));
+    const PrunedSkeleton p = prune_dim(s, rep.mean_intensity);
+    CHECK(p.kept == std::vector<int>{0, 1, 2, 3, 4, 5, 6});
+    CHECK(p.skeleton.parents == bright.parents);
+    CHECK(p.skeleton.root == bright.root);
+    // None bright: all of them count as bright.
+    const Skeleton none = motion_tree({keypoints_of(frames, std::vector<float>(8, 0.1f))});
+    CHECK(undirected_bones(none).count({2, 7}) == 1);
+  }
+  SUBCASE("several clips: the spread of a distance is taken within each clip") {
+    // 0-1 rigid in each clip (1 apart, then 2 apart); 0-2 moves within each clip. Pooled over both clips
+    // 0-1's distance would spread by 0.5 and lose to 0-2.
+    auto clip = [](double d01, int T) {
+      std::vector<std::vector<std::array<double, 3>>> f;
+      for (int t = 0; t < T; ++t) f.push_back({{0, 0, 0}, {d01, 0, 0}, {0, 1.2 + 0.3 * std::sin(double(t)), 0}});
+      return keypoints_of(f);
+    };
+    MotionTreeReport rep;
+    const Skeleton s = motion_tree({clip(1, 10), clip(2, 30)}, {}, &rep);
+    CHECK(rep.cost[1] == doctest::Approx(1.0 * 10 / 40 + 2.0 * 30 / 40).epsilon(1e-6));  // std 0: the mean only
+    CHECK(undirected_bones(s).count({0, 1}) == 1);
+  }
+  SUBCASE("one frame: the tree of the distances") {
+    const Skeleton s = motion_tree({keypoints_of({{{0, 0, 0}, {1, 0, 0}, {3, 0, 0}, {0, 1.5, 0}}})});
+    CHECK(undirected_bones(s) == std::set<std::pair<int, int>>{{0, 1}, {1, 2}, {0, 3}});
+    CHECK(s.root == 0);
+  }
+  SUBCASE("bad input") {
+    const Tensor<float> kp = keypoints_of({{{0, 0, 0}, {1, 0, 0}}});
+    CHECK(error_message([&] { motion_tree({}); }).find("motion_tree: no clips") != std::string::npos);
+    CHECK(error_message([&] { motion_tree({Tensor<float>({2, 3})}); }).find("must be (T, K, 4)") != std::string::npos);
+    CHECK(error_message([&] { motion_tree({kp, Tensor<float>({1, 3, 4})}); }).find("clip 1 must be (T, 2, 4)") !=
+          std::string::npos);
+    Tensor<float> bad = kp;
+    bad[5] = std::numeric_limits<float>::quiet_NaN();
+    CHECK(error_message([&] { motion_tree({bad}); }).find("frame 0 keypoint 1 is not finite") != std::string::npos);
+    MotionTreeOptions o;
+    o.mean_weight = -1;
+    CHECK(error_message([&] { motion_tree({kp}, o); }).find("mean_weight -1") != std::string::npos);
+  }
 }
 
 TEST_CASE("skeleton: affinity_from_logits (spec §3.1)") {

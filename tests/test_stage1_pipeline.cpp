@@ -2,6 +2,7 @@
 // input's coordinates.
 #include <marionette/pipeline/stage1.hpp>
 
+#include <fstream>
 #include <set>
 
 #include "stage1_testing.hpp"
@@ -53,6 +54,55 @@ TEST_CASE("train_stage1: a resumed run equals the uninterrupted one; checkpoints
   CHECK(error_message([&] { pipeline::train_stage1(data, o3, a); }).find("different options") != std::string::npos);
   std::filesystem::remove_all(a);
   std::filesystem::remove_all(b);
+}
+
+TEST_CASE("train_stage1: a completed run writes its tree (tree.json), which skeleton_of returns") {
+  std::vector<Sequence> data = {swinging_bar(12, 1)};
+  auto o = tiny_options();
+  const std::string d = temp_dir("tree"), p = temp_dir("tree_partial");
+  auto o2 = o;
+  o2.stop_after = 2;
+  pipeline::train_stage1(data, o2, p);
+  CHECK_FALSE(std::filesystem::exists(pipeline::tree_path(p)));  // not completed: no tree
+  CHECK_FALSE(pipeline::load_skeleton_model(p)->tree.has_value());
+  pipeline::train_stage1(data, o, d);
+  REQUIRE(std::filesystem::exists(pipeline::tree_path(d)));
+  auto m = pipeline::load_skeleton_model(d);
+  REQUIRE(m->tree.has_value());
+  // The motion tree of the keypoints the trained model detects on its training data.
+  const Skeleton want = motion_tree({pipeline::detect_keypoints(*m, data[0])});
+  CHECK(m->tree->parents == want.parents);
+  CHECK(m->tree->root == want.root);
+  CHECK(m->tree->order == want.order);
+  CHECK(pipeline::skeleton_of(*m).parents == want.parents);
+  CHECK(pipeline::load_skeleton_model(d + "/checkpoint.ckpt")->tree.has_value());  // beside the checkpoint too
+  const Skeleton aff = pipeline::affinity_skeleton(*m);
+  m->tree.reset();
+  CHECK(pipeline::skeleton_of(*m).parents == aff.parents);
+  // Extending the run to more steps and stopping it early leaves the old tree, which is then not used.
+  auto o3 = o;
+  o3.steps = 6;
+  o3.stop_after = 5;
+  pipeline::train_stage1(data, o3, d);
+  CHECK(std::filesystem::exists(pipeline::tree_path(d)));
+  CHECK_FALSE(pipeline::load_skeleton_model(d)->tree.has_value());
+  o3.stop_after = 0;
+  pipeline::train_stage1(data, o3, d);  // completes at 6: a new tree
+  CHECK(pipeline::load_skeleton_model(d)->tree.has_value());
+  // A damaged tree.json is an error that names the file.
+  {
+    std::ofstream(pipeline::tree_path(d)) << "{\"format\": \"marionette-tree\", \"step\": 6, \"root\": 0}";
+  }
+  std::string msg = error_message([&] { pipeline::load_skeleton_model(d); });
+  CHECK(msg.find("tree.json") != std::string::npos);
+  CHECK(msg.find("bad root, parents or order") != std::string::npos);
+  {
+    std::ofstream(pipeline::tree_path(d)) << "not json";
+  }
+  CHECK(error_message([&] { pipeline::load_skeleton_model(d); }).find("not a marionette-tree JSON file") !=
+        std::string::npos);
+  std::filesystem::remove_all(d);
+  std::filesystem::remove_all(p);
 }
 
 TEST_CASE("train_stage1: Stage1Options::winograd picks the conv kernels for the run and restores the switch") {

@@ -359,6 +359,7 @@ struct SkeletonArgs {
   bool track = false;
   pipeline::TrackOptions track_opt;
   bool volumes = true;
+  std::string tree = "run";  // run | affinity | motion
 };
 
 Tensor<float> u1_volume_npy(const std::string& path, const Tensor<float>& v) {
@@ -384,8 +385,20 @@ void run_skeleton(const SkeletonArgs& a) {
     std::printf("skeleton: --track relabelled %d of %lld frames (%d differ from the detector's numbering)\n",
                 tr.relabelled_frames, (long long)kp.dim(0), tr.changed_frames);
   }
-  SkeletonReport rep;
-  Skeleton s = pipeline::skeleton_of(*m, &rep);
+  // The tree: the run's (tree.json, the motion of its training data's keypoints; spec 4's affinity for a run of
+  // before session 36), spec 4's from the affinity, or the motion tree of this input's own keypoints.
+  Skeleton s;
+  const char* from = "";
+  if (a.tree == "affinity" || (a.tree == "run" && !m->tree)) {
+    s = pipeline::affinity_skeleton(*m);
+    from = a.tree == "run" ? "the affinity (spec 4; the run has no tree.json for its checkpoint)" : "the affinity (spec 4)";
+  } else if (a.tree == "run") {
+    s = *m->tree;
+    from = "the run's tree.json (its training data's motion)";
+  } else {
+    s = motion_tree({kp});
+    from = "this input's motion";
+  }
   pipeline::ExportOptions eo = a.exp;
   eo.frame_time = seq.frame_time;
   auto sum = pipeline::export_skeleton(a.out, seq, kp, s, eo, [&](const std::string& dir) {
@@ -400,8 +413,8 @@ void run_skeleton(const SkeletonArgs& a) {
     u1_volume_npy(dir + "/voxels.npy", vox);
     u1_volume_npy(dir + "/recon.npy", recon);
   });
-  std::printf("skeleton: %d keypoints, %d joints exported (root %d), %lld frames -> %s\n", s.size(),
-              sum.pruned.skeleton.size(), sum.pruned.kept[std::size_t(sum.pruned.skeleton.root)],
+  std::printf("skeleton: %d keypoints, %d joints exported (root %d), tree from %s, %lld frames -> %s\n", s.size(),
+              sum.pruned.skeleton.size(), sum.pruned.kept[std::size_t(sum.pruned.skeleton.root)], from,
               (long long)kp.dim(0), a.out.c_str());
 }
 
@@ -462,6 +475,9 @@ pipeline::EvalReport run_eval(const std::string& pred, const std::string& gt, co
               r.sc.score, (long long)r.frames, r.sc.per_joint.size(), r.sc.distinct_keypoints, r.sc.mean_distance,
               100 * r.sc.mean_distance_fraction, r.body_size);
   if (r.chamfer_x1e4 >= 0) std::printf("; Chamfer x1e4 %.3f", r.chamfer_x1e4);
+  if (r.has_tree)
+    std::printf("; bones following the ground truth's tree %d of %d (%.3f)", r.tree.agreeing, r.tree.bones,
+                r.tree.fraction());
   std::printf("\n");
   if (!json_out.empty()) write_text_atomic(json_out, r.to_json().dump(1));
   return r;
@@ -646,6 +662,12 @@ int main(int argc, char** argv) {
                    "of the sequence's longest side")
       ->capture_default_str()->check(CLI::NonNegativeNumber)->needs(track_flag);
   skel->add_flag("!--no-volumes", ka.volumes, "do not write voxels.npy / recon.npy");
+  skel->add_option("--tree", ka.tree,
+                   "where the tree comes from: run (the run's tree.json, the minimum spanning tree of how its "
+                   "training data's keypoints move: not the paper's; the affinity for a run without one), affinity "
+                   "(spec 4, the paper's: the learned affinity, which 2000 steps leave nearly uniform), or motion "
+                   "(as run, from this input's keypoints); docs/QUALITY.md, session 36")
+      ->capture_default_str()->check(CLI::IsMember({"run", "affinity", "motion"}));
 
   KmeansArgs ma;
   auto* km = app.add_subcommand("kmeans", "Tracked k-means of each frame's points as keypoints (not the paper's: a floor "

@@ -7,6 +7,7 @@
 //   double cd = chamfer_distance(a, b);               // squared L2, mean-min both ways, summed (x1e4: caller)
 //   VoxelChamfer vc = voxel_chamfer(gt, recon);       // Table 2: thresholded volumes, all occupied voxels
 //   MotionChamfer mc = motion_chamfer(gt, pred);      // Eq. 22: CD of the +1 and -1 voxel changes
+//   TreeAgreement ta = tree_agreement(gt, gt_parents, kp, kept, parents);  // not the paper's: bones vs the GT tree
 //
 // Conventions and the choices the spec leaves open (each is the documented behaviour, tested):
 // * SC-score: keypoints with alpha < 0.2 are excluded (the code moves them to 1e4). For every GT joint and
@@ -194,6 +195,87 @@ class ScScoreAccumulator {
   std::vector<double> dist_sum_;    // (J, K): sum over frames where k is valid of |joint_j - kp_k|
   std::vector<index_t> valid_frames_;  // (K)
 };
+
+// ------------------------------------------------------------------------------------------------------
+// Tree agreement (not the paper's, which scores keypoints only; session 36): how many of an exported
+// skeleton's bones follow the ground truth's tree.
+// * Each exported keypoint stands for its modal joint: the GT joint nearest it (ties to the lower index) in
+//   the most frames (ties to the lower joint), over all frames.
+// * The GT tree induced on those joints: each one linked to its nearest proper ancestor among them (a
+//   keypoint on the forearm and one on the hand are linked, skipping the wrist if no keypoint stands for it).
+// * A bone (joint, parent) agrees when both ends stand for the same GT joint or for two joints linked in the
+//   induced tree. So a hand hung from the spine past keypoints on its arm disagrees, and so does a bone
+//   between two siblings (the left and the right hip) whose parent no keypoint stands for: strict, on
+//   purpose, since an FK chain through a sibling is wrong too.
+struct TreeAgreement {
+  int bones = 0;                               // exported joints other than the root
+  int agreeing = 0;
+  std::vector<int> modal_joint;                // per exported joint
+  std::vector<std::pair<int, int>> disagreeing;  // (exported joint, its parent)
+  double fraction() const { return bones > 0 ? double(agreeing) / bones : 1.0; }
+};
+
+// gt: (T, J, >=3); gt_parents: J entries, -1 for roots; keypoints: (T, K, >=3); kept[i] = the keypoint of
+// exported joint i; parents[i] = exported parent of joint i (-1: the root).
+template <class T>
+TreeAgreement tree_agreement(const Tensor<T>& gt, const std::vector<int>& gt_parents, const Tensor<T>& keypoints,
+                             const std::vector<int>& kept, const std::vector<int>& parents) {
+  MARIONETTE_CHECK(gt.defined() && gt.rank() == 3 && gt.dim(2) >= 3, "tree_agreement: ground truth must be (T, J, >=3)");
+  MARIONETTE_CHECK(keypoints.defined() && keypoints.rank() == 3 && keypoints.dim(2) >= 3 &&
+                       keypoints.dim(0) == gt.dim(0),
+                   "tree_agreement: keypoints must be (T = ", gt.dim(0), ", K, >=3), got ", keypoints.shape());
+  const index_t F = gt.dim(0), J = gt.dim(1), K = keypoints.dim(1), gc = gt.dim(2), kc = keypoints.dim(2);
+  MARIONETTE_CHECK(index_t(gt_parents.size()) == J, "tree_agreement: ", gt_parents.size(), " ground-truth parents for ",
+                   J, " joints");
+  for (index_t j = 0; j < J; ++j)
+    MARIONETTE_CHECK(gt_parents[j] >= -1 && gt_parents[j] < J && gt_parents[j] != j, "tree_agreement: ground-truth ",
+                     "parent ", gt_parents[j], " of joint ", j, " is not another joint or -1");
+  MARIONETTE_CHECK(kept.size() == parents.size(), "tree_agreement: ", kept.size(), " kept keypoints but ",
+                   parents.size(), " parents");
+  const int M = int(kept.size());
+  TreeAgreement r;
+  r.modal_joint.resize(M);
+  for (int i = 0; i < M; ++i) {
+    MARIONETTE_CHECK(kept[i] >= 0 && kept[i] < K, "tree_agreement: kept keypoint ", kept[i], " out of range (K = ", K,
+                     ")");
+    MARIONETTE_CHECK(parents[i] >= -1 && parents[i] < M && parents[i] != i, "tree_agreement: parent ", parents[i],
+                     " of exported joint ", i, " out of range");
+    std::vector<index_t> votes(J, 0);
+    for (index_t f = 0; f < F; ++f) {
+      const T* p = keypoints.data() + (f * K + kept[i]) * kc;
+      index_t best = 0;
+      double bd = std::numeric_limits<double>::infinity();
+      for (index_t j = 0; j < J; ++j) {
+        const T* g = gt.data() + (f * J + j) * gc;
+        double d = 0;
+        for (int c = 0; c < 3; ++c) d += (double(g[c]) - double(p[c])) * (double(g[c]) - double(p[c]));
+        if (d < bd) {
+          bd = d;
+          best = j;
+        }
+      }
+      ++votes[best];
+    }
+    r.modal_joint[i] = int(std::max_element(votes.begin(), votes.end()) - votes.begin());
+  }
+  std::vector<char> stands(J, 0);
+  for (int m : r.modal_joint) stands[m] = 1;
+  auto nearest_ancestor = [&](int j) {
+    int a = gt_parents[j];
+    for (index_t guard = 0; a >= 0 && !stands[a] && guard <= J; ++guard) a = gt_parents[a];
+    return a;
+  };
+  for (int i = 0; i < M; ++i) {
+    if (parents[i] < 0) continue;
+    ++r.bones;
+    const int a = r.modal_joint[i], b = r.modal_joint[parents[i]];
+    if (a == b || nearest_ancestor(a) == b || nearest_ancestor(b) == a)
+      ++r.agreeing;
+    else
+      r.disagreeing.push_back({i, parents[i]});
+  }
+  return r;
+}
 
 // ------------------------------------------------------------------------------------------------------
 // Chamfer

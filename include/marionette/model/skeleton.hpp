@@ -5,6 +5,7 @@
 //   Tensor<double> A = affinity_from_logits(P);     // P (N, K, K-1) -> A_n (N, K, K)
 //   Skeleton s = extract_skeleton(A);               // parents (root: -1), FK order (root first), names
 //   PrunedSkeleton p = prune_dim(s, mean_alpha);    // drops keypoints with mean intensity < 0.2
+//   Skeleton m = motion_tree({kp});                  // not the paper's: the tree of the keypoints' motion
 //
 // The algorithm (spec §4, steps 1-7), with I = max_n A_n:
 //   1. E: for each k, undirected edges to the N columns with the largest I[k, .].
@@ -562,6 +563,191 @@ inline PrunedSkeleton prune_dim(const Skeleton& s, const std::vector<double>& me
   }
   check_skeleton(p, "prune_dim (internal)");
   return out;
+}
+
+
+// ------------------------------------------------------------------------------------------------------
+// The tree of the keypoints' motion (not the paper's; docs/QUALITY.md, session 36). Spec 4's tree is read
+// from the learned affinity, a softmax over the other keypoints that starts uniform; Adam moves each logit by
+// at most about the learning rate a step, so after the fast configuration's 2000 steps at 4e-4 no logit has
+// moved by more than 0.8 and the rows are still nearly flat (0.04-0.08 for K = 24 on a real character, 1/23
+// uniform), and their top two pick neighbours by noise: a hand hung from the spine, a foot from a hip of the
+// other leg. The paper trains 10-20 thousand steps. Here the tree is taken from what the affinity's losses
+// (L_local, L_time: Eq. 15-16) measure, directly on the detected keypoints: for every pair, over the frames of
+// each clip, the standard deviation of their distance (how far they are from moving as one rigid part) plus
+// `mean_weight` times its mean (how far apart they are), and the minimum spanning tree of that cost over the
+// bright keypoints. Dim ones (mean intensity under `min_intensity`, which export drops anyway) hang as leaves
+// from their cheapest bright keypoint, so that the tree has all K joints for FK and pruning leaves the bright
+// tree as it is.
+//   Root: the joint with the smallest sum of hop distances to the other bright joints over the tree (spec
+//   4's closeness centre, on the tree); ties to the smaller sum of costs along the tree, then the lower index.
+//   Order: by hop depth from the root, ties by index. Names: joint_00, ...
+//   Prim's algorithm from the lowest-index bright joint; equal costs go to the edge found first (the lower
+//   index), so the tree is a function of the keypoints alone.
+struct MotionTreeOptions {
+  double mean_weight = 1.0;    // cost = std_t |mu_i - mu_j| + mean_weight * mean_t |mu_i - mu_j|; >= 0, finite
+  double min_intensity = 0.2;  // the export's threshold (vis_retarget.py's alpha < 0.2)
+};
+
+// What motion_tree measured, for logs and tests.
+struct MotionTreeReport {
+  std::vector<double> cost;            // K x K row-major, the pair cost above (0 on the diagonal)
+  std::vector<double> mean_intensity;  // per keypoint, over every frame of every clip
+  std::vector<char> bright;            // mean intensity >= min_intensity (all of them if none is)
+};
+
+// clips: one (T_c, K, 4) tensor per clip (x, y, z, intensity), the same K in each, T_c >= 1. The standard
+// deviation is taken within each clip (clips are in different places and poses), and both statistics are
+// averaged over the clips weighted by their frames. One frame in all: the tree of the distances alone.
+inline Skeleton motion_tree(const std::vector<Tensor<float>>& clips, const MotionTreeOptions& opt = {},
+                            MotionTreeReport* report = nullptr) {
+  MARIONETTE_CHECK(!clips.empty(), "motion_tree: no clips");
+  MARIONETTE_CHECK(std::isfinite(opt.mean_weight) && opt.mean_weight >= 0, "motion_tree: mean_weight ",
+                   opt.mean_weight, " must be finite and >= 0");
+  const index_t K = clips[0].rank() == 3 ? clips[0].dim(1) : 0;
+  MARIONETTE_CHECK(K >= 1 && K <= skeleton_detail::kMaxKeypoints, "motion_tree: keypoints must be (T, K, 4) with ",
+                   "1 <= K <= ", skeleton_detail::kMaxKeypoints, ", got ", clips[0].shape());
+  std::vector<double> mean(std::size_t(K * K), 0.0), sd(std::size_t(K * K), 0.0), alpha(std::size_t(K), 0.0);
+  double frames = 0;
+  std::vector<double> d(std::size_t(K * K));
+  for (std::size_t c = 0; c < clips.size(); ++c) {
+    const Tensor<float>& kp = clips[c];
+    MARIONETTE_CHECK(kp.rank() == 3 && kp.dim(0) >= 1 && kp.dim(1) == K && kp.dim(2) == 4, "motion_tree: clip ", c,
+                     " must be (T, ", K, ", 4) with T >= 1, got ", kp.shape());
+    const index_t T = kp.dim(0);
+    std::vector<double> s1(std::size_t(K * K), 0.0), s2(std::size_t(K * K), 0.0);
+    for (index_t t = 0; t < T; ++t) {
+      const float* x = kp.data() + t * K * 4;
+      for (index_t i = 0; i < K; ++i) {
+        MARIONETTE_CHECK(std::isfinite(x[i * 4]) && std::isfinite(x[i * 4 + 1]) && std::isfinite(x[i * 4 + 2]) &&
+                             std::isfinite(x[i * 4 + 3]),
+                         "motion_tree: clip ", c, " frame ", t, " keypoint ", i, " is not finite");
+        alpha[std::size_t(i)] += x[i * 4 + 3];
+        for (index_t j = i + 1; j < K; ++j) {
+          double q = 0;
+          for (int e = 0; e < 3; ++e) q += (double(x[i * 4 + e]) - x[j * 4 + e]) * (double(x[i * 4 + e]) - x[j * 4 + e]);
+          const double r = std::sqrt(q);
+          s1[std::size_t(i * K + j)] += r;
+          s2[std::size_t(i * K + j)] += r * r;
+        }
+      }
+    }
+    for (index_t i = 0; i < K; ++i)
+      for (index_t j = i + 1; j < K; ++j) {
+        const std::size_t ij = std::size_t(i * K + j);
+        const double m = s1[ij] / double(T);
+        mean[ij] += m * double(T);
+        sd[ij] += std::sqrt(std::max(0.0, s2[ij] / double(T) - m * m)) * double(T);
+      }
+    frames += double(T);
+  }
+  MotionTreeReport rep;
+  rep.cost.assign(std::size_t(K * K), 0.0);
+  for (index_t i = 0; i < K; ++i)
+    for (index_t j = i + 1; j < K; ++j) {
+      const std::size_t ij = std::size_t(i * K + j);
+      const double c = (sd[ij] + opt.mean_weight * mean[ij]) / frames;
+      rep.cost[ij] = rep.cost[std::size_t(j * K + i)] = c;
+    }
+  rep.mean_intensity.resize(std::size_t(K));
+  rep.bright.assign(std::size_t(K), 0);
+  bool any = false;
+  for (index_t k = 0; k < K; ++k) {
+    rep.mean_intensity[std::size_t(k)] = alpha[std::size_t(k)] / frames;
+    rep.bright[std::size_t(k)] = rep.mean_intensity[std::size_t(k)] >= opt.min_intensity;
+    any = any || rep.bright[std::size_t(k)];
+  }
+  if (!any) std::fill(rep.bright.begin(), rep.bright.end(), char(1));
+  auto cost = [&](index_t i, index_t j) { return rep.cost[std::size_t(i * K + j)]; };
+
+  // Prim over the bright joints.
+  std::vector<std::vector<int>> nb(static_cast<std::size_t>(K));
+  std::vector<char> in(std::size_t(K), 0);
+  std::vector<double> best(std::size_t(K), std::numeric_limits<double>::infinity());
+  std::vector<int> via(std::size_t(K), -1);
+  index_t first = 0;
+  while (!rep.bright[std::size_t(first)]) ++first;
+  best[std::size_t(first)] = 0;
+  for (;;) {
+    index_t u = -1;
+    for (index_t k = 0; k < K; ++k)
+      if (rep.bright[std::size_t(k)] && !in[std::size_t(k)] && (u < 0 || best[std::size_t(k)] < best[std::size_t(u)]))
+        u = k;
+    if (u < 0) break;
+    in[std::size_t(u)] = 1;
+    if (via[std::size_t(u)] >= 0) {
+      nb[std::size_t(u)].push_back(via[std::size_t(u)]);
+      nb[std::size_t(via[std::size_t(u)])].push_back(int(u));
+    }
+    for (index_t v = 0; v < K; ++v)
+      if (rep.bright[std::size_t(v)] && !in[std::size_t(v)] && cost(u, v) < best[std::size_t(v)]) {
+        best[std::size_t(v)] = cost(u, v);
+        via[std::size_t(v)] = int(u);
+      }
+  }
+  // Root: the closeness centre of the bright tree (hops, then costs along the tree, then index).
+  auto distances = [&](int src, std::vector<int>& hop, std::vector<double>& along) {
+    hop.assign(std::size_t(K), -1);
+    along.assign(std::size_t(K), 0.0);
+    std::queue<int> q;
+    hop[std::size_t(src)] = 0;
+    q.push(src);
+    while (!q.empty()) {
+      const int u = q.front();
+      q.pop();
+      for (int v : nb[std::size_t(u)])
+        if (hop[std::size_t(v)] < 0) {
+          hop[std::size_t(v)] = hop[std::size_t(u)] + 1;
+          along[std::size_t(v)] = along[std::size_t(u)] + cost(u, v);
+          q.push(v);
+        }
+    }
+  };
+  int root = -1;
+  long best_hops = 0;
+  double best_along = 0;
+  std::vector<int> hop;
+  std::vector<double> along;
+  for (index_t k = 0; k < K; ++k) {
+    if (!rep.bright[std::size_t(k)]) continue;
+    distances(int(k), hop, along);
+    long h = 0;
+    double a = 0;
+    for (index_t j = 0; j < K; ++j)
+      if (rep.bright[std::size_t(j)]) {
+        h += hop[std::size_t(j)];
+        a += along[std::size_t(j)];
+      }
+    if (root < 0 || h < best_hops || (h == best_hops && a < best_along)) {
+      root = int(k);
+      best_hops = h;
+      best_along = a;
+    }
+  }
+  Skeleton s;
+  s.root = root;
+  s.parents.assign(std::size_t(K), -1);
+  distances(root, hop, along);
+  for (index_t k = 0; k < K; ++k) {
+    s.names.push_back(skeleton_detail::default_name(int(k)));
+    if (k == root) continue;
+    if (rep.bright[std::size_t(k)]) {
+      for (int v : nb[std::size_t(k)])
+        if (hop[std::size_t(v)] == hop[std::size_t(k)] - 1) s.parents[std::size_t(k)] = v;
+    } else {  // a dim joint: a leaf of its cheapest bright joint (the lower index among equals)
+      int p = -1;
+      for (index_t j = 0; j < K; ++j)
+        if (rep.bright[std::size_t(j)] && (p < 0 || cost(k, j) < cost(k, p))) p = int(j);
+      s.parents[std::size_t(k)] = p;
+      hop[std::size_t(k)] = hop[std::size_t(p)] + 1;
+    }
+  }
+  s.order.resize(std::size_t(K));
+  std::iota(s.order.begin(), s.order.end(), 0);
+  std::stable_sort(s.order.begin(), s.order.end(), [&](int a, int b) { return hop[std::size_t(a)] < hop[std::size_t(b)]; });
+  check_skeleton(s, "motion_tree (internal)");
+  if (report) *report = std::move(rep);
+  return s;
 }
 
 }  // namespace marionette

@@ -8,6 +8,8 @@
 //                       the largest extent of the GT joints' bounding box
 //   Chamfer x1e4        of the reconstruction thresholded at 0.5 against the input voxels (spec 7,
 //                       Table 2), when the prediction folder has recon.npy and voxels.npy
+//   tree agreement      not the paper's: how many of skeleton.json's bones follow gt_parents.json's tree
+//                       (eval/metrics.hpp, tree_agreement), when both folders have them
 #pragma once
 #include <filesystem>
 #include <fstream>
@@ -16,6 +18,7 @@
 
 #include "../eval/metrics.hpp"
 #include "../io/npy.hpp"
+#include "../io/skeleton_json.hpp"
 
 namespace marionette::pipeline {
 
@@ -24,6 +27,8 @@ struct EvalReport {
   double body_size = 0;
   double chamfer_x1e4 = -1;  // -1: not available
   index_t frames = 0;
+  bool has_tree = false;  // tree below is set
+  TreeAgreement tree;
   nlohmann::json to_json() const {
     nlohmann::json j = {{"sc_score", sc.score},
                         {"frames", frames},
@@ -35,6 +40,12 @@ struct EvalReport {
                         {"distinct_keypoints", sc.distinct_keypoints},
                         {"joints", sc.per_joint.size()}};
     if (chamfer_x1e4 >= 0) j["chamfer_x1e4"] = chamfer_x1e4;
+    if (has_tree) {
+      j["tree_bones"] = tree.bones;
+      j["tree_agreeing"] = tree.agreeing;
+      j["tree_agreement"] = tree.fraction();
+      j["tree_modal_joint"] = tree.modal_joint;
+    }
     return j;
   }
 };
@@ -84,6 +95,28 @@ inline EvalReport evaluate_dirs(const std::string& pred_dir, const std::string& 
   if (std::filesystem::exists(rp) && std::filesystem::exists(vp)) {
     Tensor<float> recon = read_npy_tensor<float>(rp), vox = read_npy_tensor<float>(vp);
     r.chamfer_x1e4 = voxel_chamfer(vox, recon).mean * 1e4;
+  }
+  const std::string sp = pred_dir + "/skeleton.json", gp = gt_dir + "/gt_parents.json";
+  if (std::filesystem::exists(sp) && std::filesystem::exists(gp)) {
+    const SkeletonFile f = read_skeleton_json(sp);
+    std::ifstream in(gp);
+    const nlohmann::json meta = nlohmann::json::parse(in, nullptr, false);
+    MARIONETTE_CHECK(!meta.is_discarded() && meta.contains("parents") && meta["parents"].is_array(), "evaluate: ", gp,
+                     ": not JSON with a \"parents\" array");
+    std::vector<int> gpar;
+    for (const auto& v : meta["parents"]) {
+      MARIONETTE_CHECK(v.is_number_integer(), "evaluate: ", gp, ": \"parents\" holds a non-integer");
+      gpar.push_back(v.get<int>());
+    }
+    MARIONETTE_CHECK(index_t(gpar.size()) == gt.dim(1), "evaluate: ", gp, ": ", gpar.size(), " parents for the ",
+                     gt.dim(1), " joints of gt_joints.npy");
+    std::vector<int> kept = f.kept;
+    MARIONETTE_CHECK(int(kept.size()) == f.skeleton.size(), "evaluate: ", sp, ": no \"kept\" entry per joint");
+    for (int k : kept)
+      MARIONETTE_CHECK(k >= 0 && k < kp.dim(1), "evaluate: ", sp, ": kept keypoint ", k, " is not one of the ", kp.dim(1),
+                       " in keypoints.npy");
+    r.tree = tree_agreement(gt, gpar, kp, kept, f.skeleton.parents);
+    r.has_tree = true;
   }
   return r;
 }

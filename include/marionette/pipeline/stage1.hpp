@@ -4,6 +4,7 @@
 //   pipeline::train_stage1({seq}, opt, "runs/arm");      // checkpoints runs/arm/checkpoint.ckpt
 //   auto m = pipeline::load_skeleton_model("runs/arm");
 //   Tensor<float> kp = pipeline::detect_keypoints(*m, seq);   // (L, K, 4) in the input's coordinates
+//   Skeleton s = pipeline::skeleton_of(*m);              // the run's tree (runs/arm/tree.json), else spec 4's
 //
 // What the loop does per step (B clips of T frames): draw each clip as a random temporal crop
 // (spec 1.3, padding fixed), normalize it per clip (spec 1.4), voxelize (spec 1.5), run the detector
@@ -25,9 +26,11 @@
 #include <cstdio>
 #include <cstring>
 #include <filesystem>
+#include <fstream>
 #include <functional>
 #include <memory>
 #include <nlohmann/json.hpp>
+#include <optional>
 #include <string>
 #include <vector>
 
@@ -35,6 +38,7 @@
 #include "../data/normalize.hpp"
 #include "../data/voxelize.hpp"
 #include "../geometry/kmeans_targets.hpp"
+#include "../io/atomic_file.hpp"
 #include "../io/checkpoint.hpp"
 #include "../io/npy.hpp"
 #include "../io/sequence.hpp"
@@ -62,6 +66,10 @@ class SkeletonModel : public nn::Module<T> {
   // The clip length T it was trained with (not a parameter; load_skeleton_model reads it from the run):
   // detect_keypoints' default window, since the context branch was trained on the mean of T frames.
   int clip_len = 10;
+  // The run's tree (not a parameter; RUN/tree.json, which train_stage1 writes when a run completes and
+  // load_skeleton_model reads): the motion tree of the keypoints it detects on its training data
+  // (model/skeleton.hpp, motion_tree; not the paper's). Empty: skeleton_of extracts spec 4's from the affinity.
+  std::optional<Skeleton> tree;
   SkeletonModel(Rng& rng, const model::DetectorConfig& c)
       : nn::Module<T>("SkeletonModel"), cfg(c), detector(rng, c), affinity(c.keypoints) {
     this->register_module("detector", detector);
@@ -483,6 +491,14 @@ inline std::string stage1_identity(const Stage1Options& o) {
   return j.dump();
 }
 
+inline std::string tree_path(const std::string& run_dir) { return run_dir + "/tree.json"; }
+
+// Detects the keypoints of every training sequence with the trained model, takes their motion tree
+// (motion_tree) and writes it to RUN/tree.json atomically, with the checkpoint step it belongs to; sets m.tree.
+// train_stage1 calls it when a run completes. Defined below detect_keypoints.
+inline Skeleton write_run_tree(const std::string& run_dir, SkeletonModel<float>& m, const std::vector<Sequence>& data,
+                               long long step);
+
 inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Options opt, const std::string& run_dir) {
   MARIONETTE_CHECK(!data.empty(), "train_stage1: no training sequences");
   // k-means targets the caller did not draw are drawn here (Stage1Options::kmeans_targets): a fresh run's before
@@ -798,6 +814,20 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
   res.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   res.checkpoint = ckpt;
   if (res.resumed_from == step && step > 0 && !std::filesystem::exists(ckpt)) save(step);
+  if (step == opt.steps && step > 0) {  // a completed run: its tree (kept if it is this step's already)
+    bool current = false;
+    if (std::filesystem::exists(tree_path(run_dir))) {
+      std::ifstream in(tree_path(run_dir));
+      const json t = json::parse(in, nullptr, false);
+      current = !t.is_discarded() && t.is_object() && t.value("step", -1LL) == step;
+    }
+    if (!current) {
+      const Skeleton tree = write_run_tree(run_dir, model, data, step);
+      if (!opt.quiet)
+        std::fprintf(stderr, "train-skeleton: the tree of the keypoints' motion (root %d) -> %s\n", tree.root,
+                     tree_path(run_dir).c_str());
+    }
+  }
   return res;
 }
 
@@ -816,6 +846,31 @@ inline std::unique_ptr<SkeletonModel<float>> load_skeleton_model(const std::stri
   m->clip_len = cfg["options"].value("clip_len", 10);
   MARIONETTE_CHECK(m->clip_len >= 1, "load_skeleton_model: ", ckpt, ": options.clip_len ", m->clip_len, " must be >= 1");
   io::load_checkpoint(ckpt, *m, nullptr, nullptr, io::LoadOptions{});
+  // The run's tree, if it has one for this checkpoint's step (a run extended and stopped before completing
+  // keeps the tree of its earlier end: not this model's, so not used).
+  const std::string tp = tree_path(std::filesystem::path(ckpt).parent_path().string());
+  if (std::filesystem::exists(tp)) {
+    std::ifstream in(tp);
+    const json t = json::parse(in, nullptr, false);
+    MARIONETTE_CHECK(!t.is_discarded() && t.is_object() && t.value("format", "") == "marionette-tree",
+                     "load_skeleton_model: ", tp, ": not a marionette-tree JSON file");
+    const long long step = cfg.value("step", -1LL);
+    if (t.value("step", -2LL) == step) {
+      Skeleton s;
+      try {
+        s.root = t.at("root").get<int>();
+        s.parents = t.at("parents").get<std::vector<int>>();
+        s.order = t.at("order").get<std::vector<int>>();
+      } catch (const json::exception& e) {
+        fail("load_skeleton_model: ", tp, ": bad root, parents or order (", e.what(), ")");
+      }
+      MARIONETTE_CHECK(int(s.parents.size()) == dc.keypoints, "load_skeleton_model: ", tp, ": ", s.parents.size(),
+                       " parents for the model's ", dc.keypoints, " keypoints");
+      for (int k = 0; k < dc.keypoints; ++k) s.names.push_back(skeleton_detail::default_name(k));
+      check_skeleton(s, "load_skeleton_model: " + tp);
+      m->tree = std::move(s);
+    }
+  }
   return m;
 }
 
@@ -898,11 +953,39 @@ inline Tensor<float> detect_keypoints(const SkeletonModel<float>& m, const Seque
   return kp;
 }
 
-// The tree skeleton of a trained model (spec 4), from its decomposed affinities.
-inline Skeleton skeleton_of(const SkeletonModel<float>& m, SkeletonReport* report = nullptr) {
+// Spec 4's tree skeleton of a trained model, from its decomposed affinities.
+inline Skeleton affinity_skeleton(const SkeletonModel<float>& m, SkeletonReport* report = nullptr) {
   NoGrad ng;
   Tensor<double> An = m.affinity.decomposed().value().cast<double>();
   return extract_skeleton(An, SkeletonOptions{}, report);
+}
+
+// The tree skeleton of a trained model: its run's tree (SkeletonModel::tree, the motion tree of its training
+// data) when it has one, else spec 4's from the affinity (a run of before session 36, or one not completed).
+inline Skeleton skeleton_of(const SkeletonModel<float>& m, SkeletonReport* report = nullptr) {
+  return m.tree ? *m.tree : affinity_skeleton(m, report);
+}
+
+inline Skeleton write_run_tree(const std::string& run_dir, SkeletonModel<float>& m, const std::vector<Sequence>& data,
+                               long long step) {
+  std::vector<Tensor<float>> kps;
+  for (const Sequence& s : data) kps.push_back(detect_keypoints(m, s));
+  const MotionTreeOptions o;
+  MotionTreeReport rep;
+  Skeleton tree = motion_tree(kps, o, &rep);
+  json t = {{"format", "marionette-tree"},
+            {"version", 1},
+            {"method", "motion"},
+            {"step", step},
+            {"mean_weight", o.mean_weight},
+            {"min_intensity", o.min_intensity},
+            {"root", tree.root},
+            {"parents", tree.parents},
+            {"order", tree.order},
+            {"mean_intensity", rep.mean_intensity}};
+  write_file_atomic(tree_path(run_dir), t.dump(1) + "\n", "train-skeleton");
+  m.tree = tree;
+  return tree;
 }
 
 }  // namespace marionette::pipeline
