@@ -412,6 +412,7 @@ if(NOT kf MATCHES "0.*4.*8")
   message(FATAL_ERROR "interpolation.json: keyframes ${kf}, expected 0, 4, 8")
 endif()
 run(TRUE ${CLI} train-dynamics --model ${WORK}/run --data ${WORK}/data --out ${WORK}/dynpos --decoder position --steps 1 ${tiny})
+run(FALSE ${CLI} train-dynamics --model ${WORK}/run --data ${WORK}/data --out ${WORK}/dynbadtree --tree mst --steps 1 ${tiny})
 run(TRUE ${CLI} generate --model ${WORK}/dynpos --input ${WORK}/data --out ${WORK}/genpos --cond-frames 3 --frames 4)
 expect_in("${last_output}" "position decoder")
 

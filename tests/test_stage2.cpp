@@ -222,10 +222,27 @@ TEST_CASE("stage 2 through a frozen stage-1 detector: train, load, generate, int
   CHECK(dm->keypoints() == 12);
   CHECK(dm->stage1_checkpoint().find("checkpoint.ckpt") != std::string::npos);
   auto det = pipeline::load_detector_of(*dm);
-  // The skeleton stored with the dynamics is the one extracted from the stage-1 affinity.
+  // The skeleton stored with the dynamics is the stage-1 run's: its tree.json (session 36), the motion tree.
+  REQUIRE(det->tree.has_value());
   const Skeleton sk = pipeline::skeleton_of(*det);
+  CHECK(sk.parents == det->tree->parents);
   CHECK(sk.parents == dm->skeleton.parents);
   CHECK(sk.order == dm->skeleton.order);
+  CHECK_FALSE(dm->options.to_json().contains("tree"));  // the default is not stored: older runs keep their identity
+  {  // Stage2Options::tree = "affinity": spec 4's, from the learned affinity, stored with the run's options
+    auto oa = o;
+    oa.tree = "affinity";
+    const std::string s3 = temp_dir("s2_aff");
+    const auto ra = pipeline::train_stage2(data, s1, oa, s3);
+    CHECK(ra.skeleton.parents == pipeline::affinity_skeleton(*det).parents);
+    auto da = pipeline::load_dynamics_model(s3);
+    CHECK(da->options.tree == "affinity");
+    CHECK(da->skeleton.parents == ra.skeleton.parents);
+    oa.tree = "mst";
+    CHECK(error_message([&] { pipeline::train_stage2(data, s1, oa, s3 + "_bad"); })
+              .find("tree must be run or affinity, got 'mst'") != std::string::npos);
+    std::filesystem::remove_all(s3);
+  }
 
   pipeline::GenerateOptions g;
   g.cond_frames = 3;

@@ -71,7 +71,7 @@ inline void write_u1_volumes(const std::string& path, const float* v, const std:
 // ---- stage 2 (cli_dynamics.cpp) ---------------------------------------------------------------------
 
 struct TrainDynamicsArgs {
-  std::string model, out, decoder = "rotation_fk";
+  std::string model, out, decoder = "rotation_fk", tree = "run";
   std::vector<std::string> data;
   long long steps = 2000, checkpoint_every = 250;
   int batch = 16, clip_len = 20, cond_len = 5, sample_rate = 1;

@@ -147,6 +147,7 @@ TrainDynamicsSummary run_train_dynamics(const TrainDynamicsArgs& a) {
   o.checkpoint_every = a.checkpoint_every;
   o.seed = a.seed;
   o.quiet = a.quiet;
+  o.tree = a.tree;
   std::vector<Sequence> seqs;
   for (const auto& p : a.data) seqs.push_back(load_data(p));
   std::fprintf(stderr, "train-dynamics: %zu sequence(s), decoder %s, H %lld Z %lld, %lld steps of %d x %d frames, on %s -> %s\n",
@@ -415,6 +416,10 @@ std::function<bool()> add_dynamics_commands(CLI::App& app) {
       ->check(CLI::PositiveNumber);
   train->add_option("--seed", td->seed, "random seed (init, crops, noise)")->capture_default_str();
   train->add_flag("--quiet", td->quiet, "no progress lines");
+  train->add_option("--tree", td->tree,
+                    "the skeleton FK runs along: run (the stage-1 run's tree.json, the motion of its keypoints; not "
+                    "the paper's) or affinity (spec 4's, the paper's); docs/QUALITY.md, session 36")
+      ->capture_default_str()->check(CLI::IsMember({"run", "affinity"}));
 
   auto* gen = app.add_subcommand("generate", "Generate motion continuations of a sequence with a trained dynamics run");
   gen->add_option("--model", ga->model, "stage-2 run folder or checkpoint (the --out of train-dynamics)")->required();

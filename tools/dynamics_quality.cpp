@@ -51,6 +51,8 @@ struct Args {
   int cond_frames = 5, gen_frames = 25, gen_samples = 3;
   std::uint64_t seed = 0;
   bool quiet = false;
+  std::string tree = "run";  // Stage2Options::tree
+  bool kmeans_targets = false;  // Stage1Options::kmeans_targets, with the library's k-means settings
 };
 
 // Student t quantile t_{0.975, df} (table to 30, then t ~ z + (z^3 + z) / (4 df)).
@@ -143,6 +145,7 @@ json run_body(const Args& a, const std::string& body_name, std::ostringstream& m
   o1.steps = a.stage1_steps;
   o1.batch = a.stage1_batch;
   o1.seed = a.seed;
+  o1.kmeans_targets = a.kmeans_targets;
   o1.quiet = a.quiet;
   o1.checkpoint_every = std::max<long long>(1, a.stage1_steps / 5);
   const std::string run1 = dir + "/stage1";
@@ -163,6 +166,7 @@ json run_body(const Args& a, const std::string& body_name, std::ostringstream& m
     o2.batch = a.stage2_batch;
     o2.seed = a.seed;
     o2.quiet = a.quiet;
+    o2.tree = a.tree;
     o2.checkpoint_every = std::max<long long>(1, a.stage2_steps / 5);
     const std::string run2 = dir + "/dyn_" + dec;
     auto r2 = pipeline::train_stage2(train, run1, o2, run2);
@@ -296,6 +300,11 @@ int main(int argc, char** argv) {
   app.add_option("--gen-samples", a.gen_samples, "generation: samples (>= 2 for diversity)")->capture_default_str()->check(CLI::PositiveNumber);
   app.add_option("--seed", a.seed, "seed of the data, the inits and the noise")->capture_default_str();
   app.add_flag("--quiet", a.quiet, "no progress lines");
+  app.add_option("--tree", a.tree, "stage 2's skeleton: run (the stage-1 run's tree.json) or affinity (spec 4's)")
+      ->capture_default_str()->check(CLI::IsMember({"run", "affinity"}));
+  app.add_flag("--kmeans-targets", a.kmeans_targets,
+               "stage 1 on tracked k-means targets beside L_vol (train-skeleton's fast default since session 22, with "
+               "the library's k-means settings: not the hanco and panda presets' own; off: the paper's losses)");
   CLI11_PARSE(app, argc, argv);
   a.bodies.clear();
   for (std::size_t p = 0; p <= bodies.size();) {
@@ -312,7 +321,7 @@ int main(int argc, char** argv) {
                   {"stage1_batch", a.stage1_batch}, {"stage2_batch", a.stage2_batch}, {"hidden", a.hidden}, {"latent", a.latent},
                   {"train_seeds", a.train_seeds}, {"test_seeds", a.test_seeds}, {"frames", a.frames}, {"points", a.points},
                   {"interp_frames", a.interp_frames}, {"keyframe_every", a.keyframe_every}, {"trajectories", a.trajectories},
-                  {"cond_frames", a.cond_frames}, {"gen_frames", a.gen_frames}, {"gen_samples", a.gen_samples}, {"seed", a.seed}}}};
+                  {"cond_frames", a.cond_frames}, {"gen_frames", a.gen_frames}, {"gen_samples", a.gen_samples}, {"seed", a.seed}, {"tree", a.tree}, {"kmeans_targets", a.kmeans_targets}}}};
     std::ostringstream md;
     md << "## Dynamics quality (marionette_dynamics_quality)\n\nSettings: " << all["settings"].dump() << "\n\n";
     for (const auto& b : a.bodies) all[b] = run_body(a, b, md);

@@ -11,8 +11,9 @@
 // The stage-2 step (B clips of T frames): each clip is a random temporal crop (spec 1.3), normalized on
 // its own (spec 1.4) and voxelized (spec 1.5); the frozen detector gives its keypoints (T, K, 4) in the
 // linspace frame ([-1, 1], spec 2.3); the VRNN encodes the B clips (model/vrnn.hpp) and Adam (constant
-// LR, spec 6.2) steps on recon + 0.003 KL. The skeleton is extracted once from the stage-1 affinity and
-// stored in the stage-2 checkpoint, so a dynamics model loads on its own.
+// LR, spec 6.2) steps on recon + 0.003 KL. The skeleton is the stage-1 run's (skeleton_of: its tree.json since
+// session 36, else spec 4's extraction from the affinity; Stage2Options::tree) and is stored in the stage-2
+// checkpoint, so a dynamics model loads on its own.
 // Determinism and resume, as stage 1 (pipeline/stage1.hpp): the clips of sample i = step * B + b come
 // from Rng(seed, i), the order of sequences per epoch from (seed, epoch), the posterior noise of a step
 // from (seed, step), so a resumed run draws what the uninterrupted run would have drawn; the checkpoint
@@ -65,6 +66,10 @@ struct Stage2Options {
   std::uint64_t seed = 0;
   bool quiet = false;
   bool cache_keypoints = true;          // keep each (sequence, crop)'s detector keypoints (not part of the identity)
+  // The skeleton FK runs along: "run", the stage-1 run's (skeleton_of: its tree.json, the motion tree, since
+  // session 36; spec 4's for a run without one), or "affinity", spec 4's from the learned affinity (the paper's).
+  // Stored in the options only when "affinity", so that runs of before session 36 keep their identity.
+  std::string tree = "run";
 
   static model::VrnnConfig auto_k() {
     model::VrnnConfig c;
@@ -81,9 +86,10 @@ struct Stage2Options {
     MARIONETTE_CHECK(sample_rate >= 1 && batch >= 1 && steps >= 1 && checkpoint_every >= 1,
                      "stage 2: sample_rate, batch, steps and checkpoint_every must be >= 1");
     MARIONETTE_CHECK(lr > 0 && std::isfinite(lr), "stage 2: lr ", lr, " must be positive");
+    MARIONETTE_CHECK(tree == "run" || tree == "affinity", "stage 2: tree must be run or affinity, got '", tree, "'");
   }
   json to_json() const {
-    return {{"stage", 2},
+    json j = {{"stage", 2},
             {"vrnn",
              {{"keypoints", vrnn.keypoints},
               {"hidden", vrnn.hidden},
@@ -99,6 +105,8 @@ struct Stage2Options {
             {"steps", steps},
             {"lr", lr},
             {"seed", seed}};
+    if (tree != "run") j["tree"] = tree;
+    return j;
   }
   static Stage2Options from_json(const json& j, const std::string& who) {
     try {
@@ -118,6 +126,7 @@ struct Stage2Options {
       o.steps = j.at("steps");
       o.lr = j.at("lr");
       o.seed = j.at("seed");
+      o.tree = j.value("tree", std::string("run"));
       o.validate();
       return o;
     } catch (const json::exception& e) {
@@ -372,7 +381,7 @@ inline Stage2Result train_stage2(const std::vector<Sequence>& data, const std::s
                    opt.vrnn.keypoints, " but the stage-1 detector has K = ", K);
   opt.vrnn.keypoints = K;
   opt.validate();
-  const Skeleton sk = skeleton_of(*det);
+  const Skeleton sk = opt.tree == "affinity" ? affinity_skeleton(*det) : skeleton_of(*det);
   Rng init_rng(detail::mix(detail::mix(opt.seed, detail::kStage2InitSalt), 0));
   DynamicsModel dm(opt, sk, init_rng);
   dm.stage1 = {{"checkpoint", std::filesystem::absolute(ckpt1).lexically_normal().string()},
