@@ -961,7 +961,8 @@ inline Skeleton affinity_skeleton(const SkeletonModel<float>& m, SkeletonReport*
 }
 
 // The tree skeleton of a trained model: its run's tree (SkeletonModel::tree, the motion tree of its training
-// data) when it has one, else spec 4's from the affinity (a run of before session 36, or one not completed).
+// data) when it has one, else spec 4's from the affinity (a run of before session 36, or one not completed);
+// `report` is filled only in the second case.
 inline Skeleton skeleton_of(const SkeletonModel<float>& m, SkeletonReport* report = nullptr) {
   return m.tree ? *m.tree : affinity_skeleton(m, report);
 }
