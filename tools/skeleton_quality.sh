@@ -2,7 +2,8 @@
 # tools/skeleton_quality.sh: the skeleton module's quality on the built-in bodies (issue 4), or on a rigged
 # character file, from real runs.
 # For each body: synthesize (or import) a sequence with ground truth, train stage 1 on it, extract the skeleton, evaluate
-# (SC-score, joint-to-keypoint distance as a fraction of body size, Chamfer x1e4 of the reconstruction), and
+# (SC-score, joint-to-keypoint distance as a fraction of body size, Chamfer x1e4 of the reconstruction, the share
+# of the exported bones that follow the ground truth's tree), and
 # write one markdown table + the JSON reports. A long run (minutes per body), not a test.
 set -euo pipefail
 
@@ -61,8 +62,8 @@ for s in "${seeds[@]}"; do
 done
 table="$out/quality.md"
 {
-  echo "| body | preset | steps | train seed | SC-score | target | distinct keypoints / joints | joint distance / body size | Chamfer x1e4 | train s |"
-  echo "|---|---|---|---|---|---|---|---|---|---|"
+  echo "| body | preset | steps | train seed | SC-score | target | distinct keypoints / joints | joint distance / body size | Chamfer x1e4 | bones on the GT tree | train s |"
+  echo "|---|---|---|---|---|---|---|---|---|---|---|"
 } > "$table.tmp"
 if [[ -n "$scene" ]]; then
   [[ -f "$scene" ]] || { echo "$script: --scene $scene: no such file" >&2; exit 2; }
@@ -87,7 +88,7 @@ for body in "${list[@]}"; do
   fi
   "${made[@]}" > "$out/$body/synth_log.txt" 2>&1 ||
     { echo "$script: ${made[*]} failed:" >&2; tail -n 3 "$out/$body/synth_log.txt" >&2; exit 1; }
-  sums="0 0 0"
+  sums="0 0 0 0"
   for ts in "${seeds[@]}"; do
     d="$out/$body"; [[ ${#seeds[@]} -gt 1 ]] && d="$out/$body/seed$ts"
     mkdir -p "$d"
@@ -100,13 +101,14 @@ for body in "${list[@]}"; do
     "${mk[@]}" eval --pred "$d/skeleton" --gt "$data" --json "$d/eval.json" | tee -a "$d/log.txt"
     sc=$(field "$d/eval.json" sc_score); fr=$(field "$d/eval.json" mean_joint_distance_fraction)
     ch=$(field "$d/eval.json" chamfer_x1e4); dk=$(field "$d/eval.json" distinct_keypoints); nj=$(field "$d/eval.json" joints)
-    sums=$(echo "$sums $sc $fr $ch" | awk '{print $1 + $4, $2 + $5, $3 + $6}')
-    echo "$body $preset $steps $ts $sc $target $fr $ch $((t1 - t0)) $dk $nj" |
-      awk '{printf "| %s | %s | %s | %s | %.3f | %s | %s / %s | %.1f%% | %.1f | %s |\n", $1, $2, $3, $4, $5, $6, $10, $11, 100 * $7, $8, $9}' >> "$table.tmp"
+    tr=$(field "$d/eval.json" tree_agreement)  # the exported bones that follow the GT tree (session 36)
+    sums=$(echo "$sums $sc $fr $ch $tr" | awk '{print $1 + $5, $2 + $6, $3 + $7, $4 + $8}')
+    echo "$body $preset $steps $ts $sc $target $fr $ch $((t1 - t0)) $dk $nj $tr" |
+      awk '{printf "| %s | %s | %s | %s | %.3f | %s | %s / %s | %.1f%% | %.1f | %.3f | %s |\n", $1, $2, $3, $4, $5, $6, $10, $11, 100 * $7, $8, $12, $9}' >> "$table.tmp"
   done
   if [[ ${#seeds[@]} -gt 1 ]]; then
     echo "$sums ${#seeds[@]}" | awk -v b="$body" -v p="$preset" -v st="$steps" -v t="$target" \
-      '{printf "| %s | %s | %s | mean of %d | %.3f | %s | | %.1f%% | %.1f | |\n", b, p, st, $4, $1 / $4, t, 100 * $2 / $4, $3 / $4}' >> "$table.tmp"
+      '{printf "| %s | %s | %s | mean of %d | %.3f | %s | | %.1f%% | %.1f | %.3f | |\n", b, p, st, $5, $1 / $5, t, 100 * $2 / $5, $3 / $5, $4 / $5}' >> "$table.tmp"
   fi
 done
 [[ ${#track[@]} -eq 0 ]] || echo "(keypoints extracted with \`marionette skeleton --track\`)" >> "$table.tmp"
