@@ -207,6 +207,8 @@ class ScScoreAccumulator {
 //   induced tree. So a hand hung from the spine past keypoints on its arm disagrees, and so does a bone
 //   between two siblings (the left and the right hip) whose parent no keypoint stands for: strict, on
 //   purpose, since an FK chain through a sibling is wrong too.
+// * Read it beside SC's distinct keypoints, as SC itself: keypoints in one clump all stand for one joint, and
+//   every bone between them agrees.
 struct TreeAgreement {
   int bones = 0;                               // exported joints other than the root
   int agreeing = 0;
