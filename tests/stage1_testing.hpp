@@ -7,7 +7,8 @@
 namespace mt_test {
 
 // The smallest stage-1 options that still run every part of the pipeline: the fast configuration at widths 8,
-// hourglass 4/4/4 and decoder 4/4/4, the panda preset, 4-frame clips, no progress lines. For tests of what the
+// hourglass 4/4/4 and decoder 4/4/4, the panda preset, 4-frame clips, no progress lines, no tree.json at the end
+// (Stage1Options::write_tree; the tests of the tree turn it on). For tests of what the
 // pipeline does, not of how well it learns (tests/test_stage1_e2e.cpp is that).
 inline marionette::pipeline::Stage1Options tiny_stage1_options(std::uint64_t seed, long long steps) {
   marionette::pipeline::Stage1Options o;
@@ -22,6 +23,7 @@ inline marionette::pipeline::Stage1Options tiny_stage1_options(std::uint64_t see
   o.steps = steps;
   o.quiet = true;
   o.seed = seed;
+  o.write_tree = false;  // the detection pass at the end, where a test asks for the tree (session 36)
   return o;
 }
 

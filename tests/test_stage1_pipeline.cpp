@@ -59,6 +59,17 @@ TEST_CASE("train_stage1: a resumed run equals the uninterrupted one; checkpoints
 TEST_CASE("train_stage1: a completed run writes its tree (tree.json), which skeleton_of returns") {
   std::vector<Sequence> data = {swinging_bar(12, 1)};
   auto o = tiny_options();
+  o.write_tree = true;  // the library's default (tiny_stage1_options turns it off)
+  {
+    auto off = o;
+    off.write_tree = false;
+    const std::string n = temp_dir("tree_off");
+    pipeline::train_stage1(data, off, n);
+    CHECK_FALSE(std::filesystem::exists(pipeline::tree_path(n)));
+    CHECK(pipeline::skeleton_of(*pipeline::load_skeleton_model(n)).parents ==
+          pipeline::affinity_skeleton(*pipeline::load_skeleton_model(n)).parents);
+    std::filesystem::remove_all(n);
+  }
   const std::string d = temp_dir("tree"), p = temp_dir("tree_partial");
   auto o2 = o;
   o2.stop_after = 2;

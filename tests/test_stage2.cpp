@@ -211,7 +211,9 @@ TEST_CASE("train_stage2: a NaN loss stops the run and keeps the last good checkp
 TEST_CASE("stage 2 through a frozen stage-1 detector: train, load, generate, interpolate; stage guards") {
   std::vector<Sequence> data = {swinging_bar(12, 1)};
   const std::string s1 = temp_dir("s2_s1"), s2 = temp_dir("s2_s2");
-  pipeline::train_stage1(data, tiny_stage1(), s1);
+  auto o1 = tiny_stage1();
+  o1.write_tree = true;  // the library's default: stage 2 takes the run's tree
+  pipeline::train_stage1(data, o1, s1);
   auto o = tiny_stage2();
   auto r = pipeline::train_stage2(data, s1, o, s2);
   CHECK(r.steps_done == 2);

@@ -138,6 +138,10 @@ struct Stage1Options {
   long long stop_after = 0;       // > 0: stop (with a checkpoint) at this step, as if the run were killed
   std::uint64_t seed = 0;
   bool quiet = false;
+  // Write the run's tree (RUN/tree.json, motion_tree of the trained detector's keypoints on the training data)
+  // when the run completes: one detection pass over the data, seconds at the fast configuration's size (session
+  // 36). false: none, and skeleton_of gives spec 4's tree from the affinity. Not in the identity.
+  bool write_tree = true;
   int keypoints_override = 0;     // > 0: use this K instead of the preset's
   double sigma_override = 0;      // != 0: use this sigma_g (heat-map cells, spec 2.4) instead of the preset's
   double vol_reverse = -1;        // >= 0 overrides the default (0 for paper, 1 for fast; docs/DESIGN.md)
@@ -814,7 +818,7 @@ inline Stage1Result train_stage1(const std::vector<Sequence>& data, Stage1Option
   res.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
   res.checkpoint = ckpt;
   if (res.resumed_from == step && step > 0 && !std::filesystem::exists(ckpt)) save(step);
-  if (step == opt.steps && step > 0) {  // a completed run: its tree (kept if it is this step's already)
+  if (opt.write_tree && step == opt.steps && step > 0) {  // a completed run: its tree (kept if this step's already)
     bool current = false;
     if (std::filesystem::exists(tree_path(run_dir))) {
       std::ifstream in(tree_path(run_dir));
