@@ -609,7 +609,6 @@ inline Skeleton motion_tree(const std::vector<Tensor<float>>& clips, const Motio
                    "1 <= K <= ", skeleton_detail::kMaxKeypoints, ", got ", clips[0].shape());
   std::vector<double> mean(std::size_t(K * K), 0.0), sd(std::size_t(K * K), 0.0), alpha(std::size_t(K), 0.0);
   double frames = 0;
-  std::vector<double> d(std::size_t(K * K));
   for (std::size_t c = 0; c < clips.size(); ++c) {
     const Tensor<float>& kp = clips[c];
     MARIONETTE_CHECK(kp.rank() == 3 && kp.dim(0) >= 1 && kp.dim(1) == K && kp.dim(2) == 4, "motion_tree: clip ", c,

@@ -110,12 +110,10 @@ inline EvalReport evaluate_dirs(const std::string& pred_dir, const std::string& 
     }
     MARIONETTE_CHECK(index_t(gpar.size()) == gt.dim(1), "evaluate: ", gp, ": ", gpar.size(), " parents for the ",
                      gt.dim(1), " joints of gt_joints.npy");
-    std::vector<int> kept = f.kept;
-    MARIONETTE_CHECK(int(kept.size()) == f.skeleton.size(), "evaluate: ", sp, ": no \"kept\" entry per joint");
-    for (int k : kept)
-      MARIONETTE_CHECK(k >= 0 && k < kp.dim(1), "evaluate: ", sp, ": kept keypoint ", k, " is not one of the ", kp.dim(1),
+    for (int k : f.kept)  // read_skeleton_json checked one distinct entry >= 0 per joint
+      MARIONETTE_CHECK(k < kp.dim(1), "evaluate: ", sp, ": kept keypoint ", k, " is not one of the ", kp.dim(1),
                        " in keypoints.npy");
-    r.tree = tree_agreement(gt, gpar, kp, kept, f.skeleton.parents);
+    r.tree = tree_agreement(gt, gpar, kp, f.kept, f.skeleton.parents);
     r.has_tree = true;
   }
   return r;
