@@ -24,7 +24,7 @@ set(_slow_tests test_stage1_e2e)
 set(_group_pipeline test_stage1_pipeline test_stage1_supervised test_stage2 test_retarget test_dynamics_eval)
 set(_group_models test_model_stage1 test_sparse_encoder test_vrnn)
 set(_group_kernels test_conv3d test_sparse_conv test_gaussian test_parity test_upsample test_norm test_gru)
-set(_group_ops test_autograd test_shape_ops test_linalg test_loss test_nn test_optim test_rotation test_storage)
+set(_group_ops test_autograd test_shape_ops test_linalg test_loss test_nn test_optim test_rotation test_storage test_progress)
 set(_group_io test_bvh test_checkpoint test_data test_gltf test_io_formats test_kmeans test_medial test_metrics test_npy test_scene test_skeleton test_track
     test_skinning test_synth test_viz)
 set(_groups pipeline models kernels ops io)

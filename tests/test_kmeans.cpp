@@ -269,6 +269,14 @@ TEST_CASE("tracked_kmeans_best_of: the least deforming of the restarts, the same
     set_num_threads(threads);
     CHECK(std::equal(best[0].begin(), best[0].end(), best2[0].begin()));
     CHECK(why.chosen == why2.chosen);
+    // A Progress, ticked from the parallel region once a restart, changes nothing else.
+    Progress progress("restarts", 0, 0, /*quiet=*/true);
+    set_num_threads(2);
+    const std::vector<Tensor<float>> best3 = tracked_kmeans_best_of(seqs, 4, seed, 12, {}, nullptr, &progress);
+    set_num_threads(threads);
+    CHECK(progress.total() == 12);
+    CHECK(progress.done() == 12);
+    CHECK(std::equal(best[0].begin(), best[0].end(), best3[0].begin()));
     REQUIRE(why.seeds.size() == 12);
     REQUIRE(why.deformation.size() == 12);
     // Each restart's deformation is that of tracked_kmeans from its seed, the kept one the least of them,

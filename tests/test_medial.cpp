@@ -143,6 +143,12 @@ TEST_CASE("medial_points: order, small frames, threads, sequences and bad option
   CHECK((ms.frames[1] - sixteen).cwiseAbs().maxCoeff() == 0.0f);
   CHECK(ms.frame_time == 0.1);
   CHECK(ms.source == "clip.npy");
+  // with a Progress: the frames are added to its total and ticked, the points the same
+  Progress progress("medial", 3, 0, /*quiet=*/true);
+  const Sequence mp = medial_sequence(s, {}, &progress);
+  CHECK(progress.total() == 5);
+  CHECK(progress.done() == 2);
+  CHECK((mp.frames[0] - M).cwiseAbs().maxCoeff() == 0.0f);
   MedialOptions bad;
   bad.normal_k = 2;
   expect_error([&] { medial_points(P, bad); }, {"medial_points", "normal_k >= 3"});

@@ -80,8 +80,10 @@ TEST_CASE("train_stage1: a completed run writes its tree (tree.json), which skel
   REQUIRE(std::filesystem::exists(pipeline::tree_path(d)));
   auto m = pipeline::load_skeleton_model(d);
   REQUIRE(m->tree.has_value());
-  // The motion tree of the keypoints the trained model detects on its training data.
-  const Skeleton want = motion_tree({pipeline::detect_keypoints(*m, data[0])});
+  // The motion tree of the keypoints the trained model detects on its training data, in disjoint windows.
+  pipeline::DetectOptions disjoint;
+  disjoint.stride = disjoint.window(*m);
+  const Skeleton want = motion_tree({pipeline::detect_keypoints(*m, data[0], disjoint)});
   CHECK(m->tree->parents == want.parents);
   CHECK(m->tree->root == want.root);
   CHECK(m->tree->order == want.order);
@@ -209,6 +211,15 @@ TEST_CASE("detect_keypoints: keypoints come back in the input's coordinates") {
   auto m = pipeline::load_skeleton_model(d);
   Tensor<float> kp = pipeline::detect_keypoints(*m, data[0], {o.clip_len});
   CHECK(kp.shape() == Shape({9, 12, 4}));
+  // A Progress counts one tick a window (stride 1: one window at each start 0 .. 9 - clip_len) and changes
+  // nothing else.
+  Progress progress("windows", 0, 0, /*quiet=*/true);
+  pipeline::DetectOptions with_progress{o.clip_len};
+  with_progress.progress = &progress;
+  const Tensor<float> kp2 = pipeline::detect_keypoints(*m, data[0], with_progress);
+  CHECK(progress.total() == 9 - o.clip_len + 1);
+  CHECK(progress.done() == progress.total());
+  CHECK(std::equal(kp.begin(), kp.end(), kp2.begin()));
   // The body lives in x in [10, 11.2], y in [1.6, 3], z in [-3, -2.6]: keypoints are expectations over
   // the clip's box, so they must lie inside the clip's bounding box (in input units).
   for (index_t f = 0; f < 9; ++f)

@@ -379,7 +379,10 @@ void run_skeleton(const SkeletonArgs& a) {
   seq.frame_time = frame_time_of(a.input, seq.frame_time);
   std::vector<pipeline::PreparedClip> clips;
   Tensor<float> recon;
-  Tensor<float> kp = pipeline::detect_keypoints(*m, seq, a.detect, &clips, a.volumes ? &recon : nullptr);
+  Progress progress("skeleton: keypoints, window", 0);
+  pipeline::DetectOptions detect = a.detect;
+  detect.progress = &progress;
+  Tensor<float> kp = pipeline::detect_keypoints(*m, seq, detect, &clips, a.volumes ? &recon : nullptr);
   if (a.track) {
     const auto tr = pipeline::track_keypoints(kp, ClipNormalization::fit(seq).L, a.track_opt);
     std::printf("skeleton: --track relabelled %d of %lld frames (%d differ from the detector's numbering)\n",
@@ -461,7 +464,8 @@ struct MedialArgs {
 void run_medial(const MedialArgs& a) {
   const Sequence seq = load_data(a.data);
   std::fprintf(stderr, "medial: moving the points of %zu frame(s) onto the medial axis\n", seq.frames.size());
-  const Sequence m = medial_sequence(seq, a.options);
+  Progress progress("medial: frame", 0);
+  const Sequence m = medial_sequence(seq, a.options, &progress);
   pipeline::detail::write_folder_atomically(a.out, [&](const std::string& dir) { write_clip_points(dir, a.out, a.format, m); });
   std::printf("medial: %s: %zu frames -> %s/%s\n", a.data.c_str(), m.frames.size(), a.out.c_str(),
               a.format == "npy" ? "points.npy" : "frames/*.ply");

@@ -4,6 +4,7 @@
 #include "config.hpp"
 #include "core/error.hpp"
 #include "core/parallel.hpp"
+#include "core/progress.hpp"
 #include "core/rng.hpp"
 #include "core/shape.hpp"
 #include "core/tensor.hpp"

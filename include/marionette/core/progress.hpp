@@ -3,11 +3,22 @@
 // On a terminal the line is redrawn in place ("\r"); otherwise (a log file, CI) a plain line is printed
 // at most every `plain_every_s` seconds and at the end. Shows done/total, a caller's text (loss terms),
 // the rate and the ETA. Quiet mode prints nothing.
+//
+// Two ways to drive it. A loop that knows its length calls update(done) (training: the step). Work made of
+// parts that each know their own length takes a `Progress*` (nullptr: say nothing): each part add()s its
+// item count to the total and tick()s once per item done, so a caller can run several parts (sequences,
+// restarts) under one line. add() and tick() are thread-safe (a parallel_for body may tick); update() is not.
+//
+//   Progress p("skeleton: keypoints, window", 0);   // total 0: the parts announce theirs
+//   DetectOptions o;
+//   o.progress = &p;
+//   detect_keypoints(m, seq, o);                     // adds its window count, ticks once a window
 #pragma once
 #include <unistd.h>
 
 #include <chrono>
 #include <cstdio>
+#include <mutex>
 #include <string>
 
 namespace marionette {
@@ -29,10 +40,22 @@ class Progress {
     const double el = std::chrono::duration<double>(now - t0_).count();
     const double rate = el > 0 ? double(done - start_) / el : 0;
     const double eta = rate > 0 ? double(total_ - done) / rate : 0;
-    std::fprintf(stderr, "%s%s %lld/%lld %s | %.2f/s ETA %s%s", tty_ ? "\r\033[K" : "", what_.c_str(), done, total_,
-                 text.c_str(), rate, hms(eta).c_str(), tty_ && !final ? "" : "\n");
+    std::fprintf(stderr, "%s%s %lld/%lld %s%s| %.2f/s ETA %s%s", tty_ ? "\r\033[K" : "", what_.c_str(), done, total_,
+                 text.c_str(), text.empty() ? "" : " ", rate, hms(eta).c_str(), tty_ && !final ? "" : "\n");
     std::fflush(stderr);
   }
+  // The parts' interface (see the top): grow the total by n items; count one item done.
+  void add(long long n) {
+    std::lock_guard<std::mutex> g(mu_);
+    total_ += n;
+  }
+  void tick(const std::string& text = "") {
+    std::lock_guard<std::mutex> g(mu_);
+    update(++done_, text);
+  }
+  long long done() const { return done_; }
+  long long total() const { return total_; }
+
   static std::string hms(double s) {
     long long t = (long long)(s + 0.5);
     char b[32];
@@ -48,6 +71,8 @@ class Progress {
   double every_;
   bool tty_;
   clock::time_point t0_, last_;
+  long long done_ = 0;  // tick()'s count
+  std::mutex mu_;
 };
 
 }  // namespace marionette

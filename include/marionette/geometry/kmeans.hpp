@@ -51,6 +51,7 @@
 
 #include "../core/error.hpp"
 #include "../core/parallel.hpp"
+#include "../core/progress.hpp"
 #include "../core/rng.hpp"
 #include "../core/tensor.hpp"
 #include "../io/sequence.hpp"
@@ -672,9 +673,10 @@ struct KmeansChoice {
 // the result depends on the seed, the restart count and the tracking only. Every restart is tracked as
 // `tracking` says, and tracking.smooth > 0 then averages the kept centres over the frames (after the choice: the
 // deformation is scored on the centres as tracked). choice: if given, which restart was kept and why.
+// progress: if given, its total grows by `restarts` and it ticks as each restart ends (core/progress.hpp).
 inline std::vector<Tensor<float>> tracked_kmeans_best_of(const std::vector<Sequence>& seqs, int K, std::uint64_t seed,
                                                          int restarts, const KmeansTracking& tracking = {},
-                                                         KmeansChoice* choice = nullptr) {
+                                                         KmeansChoice* choice = nullptr, Progress* progress = nullptr) {
   MARIONETTE_CHECK(restarts >= 1, "tracked_kmeans_best_of: needs at least one restart (got ", restarts, ")");
   kmeans_detail::check(seqs.data(), seqs.data() + seqs.size(), K, tracking);  // before the parallel region
   const std::vector<std::vector<RigidMotion>> motions = kmeans_detail::clip_motions(seqs, tracking.motion);  // shared
@@ -683,10 +685,12 @@ inline std::vector<Tensor<float>> tracked_kmeans_best_of(const std::vector<Seque
   KmeansChoice c;
   c.deformation.assign(std::size_t(restarts), 0.0);
   for (int r = 0; r < restarts; ++r) c.seeds.push_back(kmeans_restart_seed(seed, r));
+  if (progress) progress->add(restarts);
   parallel_for(0, restarts, 1, [&](index_t b, index_t e) {
     for (index_t r = b; r < e; ++r) {
       sol[std::size_t(r)] = kmeans_detail::track_clips(seqs, K, c.seeds[std::size_t(r)], motions, anchors, tracking);
       c.deformation[std::size_t(r)] = centre_deformation(sol[std::size_t(r)]);
+      if (progress) progress->tick();
     }
   });
   for (int r = 1; r < restarts; ++r)

@@ -21,6 +21,7 @@
 #include <vector>
 
 #include "../core/error.hpp"
+#include "../core/progress.hpp"
 #include "../core/tensor.hpp"
 #include "../io/sequence.hpp"
 #include "kmeans.hpp"
@@ -79,9 +80,10 @@ inline std::string describe(const KmeansChoice& c) {
 }
 
 // K centres per frame of every clip (each (T_i, K, 3), in the clip's own coordinates; the clips numbered
-// alike, as tracked_kmeans_best_of), seeded by `seed`. who: if given, two lines on stderr, "who: k-means: ..."
+// alike, as tracked_kmeans_best_of), seeded by `seed`. who: if given, lines on stderr, "who: k-means: ..."
 // (the medial axis, 3 s of one core for 80 frames of 3000 points and 44 s for BCN's 100 of 20,000; the
-// solution kept). choice: if given, which solution was kept and why.
+// solution kept) and progress lines for the medial axis (a frame at a time) and the restarts. choice: if given,
+// which solution was kept and why.
 inline std::vector<Tensor<float>> draw_kmeans_centres(const std::vector<Sequence>& seqs, int K, std::uint64_t seed,
                                                       const KmeansRecipe& r, const char* who = nullptr,
                                                       KmeansChoice* choice = nullptr) {
@@ -93,10 +95,13 @@ inline std::vector<Tensor<float>> draw_kmeans_centres(const std::vector<Sequence
     std::size_t frames = 0;
     for (const Sequence& s : seqs) frames += s.frames.size();
     if (who) std::fprintf(stderr, "%s: k-means: moving the points of %zu frame(s) onto the medial axis\n", who, frames);
-    for (const Sequence& s : seqs) medial.push_back(medial_sequence(s));
+    Progress p(std::string(who ? who : "") + ": k-means: medial axis, frame", 0, 0, who == nullptr);
+    for (const Sequence& s : seqs) medial.push_back(medial_sequence(s, {}, &p));
   }
   KmeansChoice why;
-  std::vector<Tensor<float>> cs = tracked_kmeans_best_of(r.medial ? medial : seqs, K, seed, r.restarts, r.tracking, &why);
+  Progress p(std::string(who ? who : "") + ": k-means: tracked solution", 0, 0, who == nullptr);
+  std::vector<Tensor<float>> cs =
+      tracked_kmeans_best_of(r.medial ? medial : seqs, K, seed, r.restarts, r.tracking, &why, &p);
   const std::string kept = describe(why);
   if (who && !kept.empty()) std::fprintf(stderr, "%s: k-means: %s\n", who, kept.c_str());
   if (choice) *choice = std::move(why);

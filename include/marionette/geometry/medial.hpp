@@ -3,7 +3,7 @@
 // nearest neighbors and the normal field"). Not the paper's (session 28).
 //
 //   Points m = medial_points(frame);          // one point per input point, in the same order and coordinates
-//   Sequence ms = medial_sequence(seq);       // every frame's
+//   Sequence ms = medial_sequence(seq);       // every frame's (a Progress* third: ticked once a frame)
 //
 // Why: the `marionette` tool's k-means targets (geometry/kmeans.hpp) cluster the points of each frame, and a
 // cluster's centre is where a keypoint is taught to be. On the surface, a thick part (a palm, a torso) holds
@@ -39,6 +39,7 @@
 
 #include "marionette/core/error.hpp"
 #include "marionette/core/parallel.hpp"
+#include "marionette/core/progress.hpp"
 #include "marionette/geometry/knn.hpp"
 #include "marionette/io/sequence.hpp"
 
@@ -136,8 +137,14 @@ inline Points medial_points(const Points& P, const MedialOptions& o = {}) {
   return out;
 }
 
-inline Sequence medial_sequence(const Sequence& seq, const MedialOptions& o = {}) {
-  return map_frames(seq, [&](const Points& P) { return medial_points(P, o); });
+// progress: if given, its total grows by the frame count and it ticks once a frame (core/progress.hpp).
+inline Sequence medial_sequence(const Sequence& seq, const MedialOptions& o = {}, Progress* progress = nullptr) {
+  if (progress) progress->add(index_t(seq.frames.size()));
+  return map_frames(seq, [&](const Points& P) {
+    Points m = medial_points(P, o);
+    if (progress) progress->tick();
+    return m;
+  });
 }
 
 }  // namespace marionette
