@@ -66,8 +66,8 @@ TEST_CASE("train_stage1: a completed run writes its tree (tree.json), which skel
     const std::string n = temp_dir("tree_off");
     pipeline::train_stage1(data, off, n);
     CHECK_FALSE(std::filesystem::exists(pipeline::tree_path(n)));
-    CHECK(pipeline::skeleton_of(*pipeline::load_skeleton_model(n)).parents ==
-          pipeline::affinity_skeleton(*pipeline::load_skeleton_model(n)).parents);
+    const auto mn = pipeline::load_skeleton_model(n);
+    CHECK(pipeline::skeleton_of(*mn).parents == pipeline::affinity_skeleton(*mn).parents);
     std::filesystem::remove_all(n);
   }
   const std::string d = temp_dir("tree"), p = temp_dir("tree_partial");

@@ -90,16 +90,17 @@ inline std::vector<Tensor<float>> draw_kmeans_centres(const std::vector<Sequence
   // Every argument checked before the medial axis (44 s on BCN) is computed: the medial points are one per point.
   MARIONETTE_CHECK(r.restarts >= 1, "draw_kmeans_centres: needs at least one restart (got ", r.restarts, ")");
   kmeans_detail::check(seqs.data(), seqs.data() + seqs.size(), K, r.tracking);
+  const std::string label = who ? who : "";  // of the progress lines (quiet without `who`)
   std::vector<Sequence> medial;
   if (r.medial) {
     std::size_t frames = 0;
     for (const Sequence& s : seqs) frames += s.frames.size();
     if (who) std::fprintf(stderr, "%s: k-means: moving the points of %zu frame(s) onto the medial axis\n", who, frames);
-    Progress p(std::string(who ? who : "") + ": k-means: medial axis, frame", 0, 0, who == nullptr);
+    Progress p(label + ": k-means: medial axis, frame", 0, 0, who == nullptr);
     for (const Sequence& s : seqs) medial.push_back(medial_sequence(s, {}, &p));
   }
   KmeansChoice why;
-  Progress p(std::string(who ? who : "") + ": k-means: tracked solution", 0, 0, who == nullptr);
+  Progress p(label + ": k-means: tracked solution", 0, 0, who == nullptr);
   std::vector<Tensor<float>> cs =
       tracked_kmeans_best_of(r.medial ? medial : seqs, K, seed, r.restarts, r.tracking, &why, &p);
   const std::string kept = describe(why);

@@ -984,7 +984,7 @@ inline Skeleton write_run_tree(const std::string& run_dir, SkeletonModel<float>&
                                long long step, Progress* progress) {
   std::vector<Tensor<float>> kps;
   DetectOptions d;
-  d.stride = d.window(m);  // disjoint windows, one pass a frame: the same trees as stride 1, 10x sooner (below)
+  d.stride = d.window(m);  // disjoint windows, one pass a frame: the same trees as stride 1, 10x sooner (above)
   d.progress = progress;
   for (const Sequence& s : data) kps.push_back(detect_keypoints(m, s, d));
   const MotionTreeOptions o;
