@@ -161,6 +161,21 @@ TEST_CASE("sample_scene: frames over the key range at fps, the bone pivots, surf
   const SceneClip v = sample_scene(r, s);
   CHECK(v.seq.frames.size() == 3);
   CHECK(v.seq.frames[0].rows() == 4);
+  // A range of the timeline (from/to, seconds on the animation's clock): the frames of the whole clip at the
+  // same times, from `from` on; outside the keys it is an error.
+  s.frames = 0;
+  s.points = 50;
+  s.from = 0.5;  // tick 2.5: frame 5 of the whole clip
+  s.to = 1.25;   // frames 5..12
+  const SceneClip cut = sample_scene(r, s);
+  REQUIRE(cut.seq.frames.size() == 8);
+  for (index_t t = 0; t < 8; ++t)
+    for (int k = 0; k < 6; ++k) CHECK(cut.gt.joints[t * 6 + k] == c.gt.joints[(t + 5) * 6 + k]);
+  s.to = 2.5;
+  expect_error([&] { sample_scene(r, s); }, {"toy: the range 0.5 to 2.5 s is not within the animation's keys (0 to 2 s)"});
+  s.from = 1.5, s.to = 1;
+  expect_error([&] { sample_scene(r, s); }, {"the range 1.5 to 1 s"});
+  s.from = s.to = -1;
   // Bad settings and rigs name the source.
   s.fps = 0;
   expect_error([&] { sample_scene(r, s); }, {"toy: frames per second"});
@@ -285,6 +300,77 @@ TEST_CASE("assimp_rig: a real character (BCN_Epileptic.X of assimp-testmodels) a
   REQUIRE(b.gt.joints.dim(1) == 36);
   CHECK(b.gt.names.back() == "B_Neck");
   CHECK(b.seq.frames[1] == c.seq.frames[1]);
+}
+
+namespace {
+// A minimal Blitz3D (.b3d) file: a root node with a triangle, and a child bone that weighs all three vertices
+// and keys its position at frames 1, 2, 3 (x = 0, 1, 2; rotation and scale the identity) under an ANIM chunk of 2 frames at 30 fps. B3D keys
+// count from 1, so assimp's reader declares a duration of 2 ticks with keys up to 3, and its validation
+// rejects the scene, as it does Minetest's player model (character.b3d, Debian's minetest-data).
+std::string b3d_two_frame_bone() {
+  auto i32 = [](std::string& s, std::int32_t v) { s.append(reinterpret_cast<const char*>(&v), 4); };
+  auto f32 = [](std::string& s, float v) { s.append(reinterpret_cast<const char*>(&v), 4); };
+  auto chunk = [&](const char* tag, const std::string& body) {
+    std::string s(tag, 4);
+    i32(s, std::int32_t(body.size()));
+    return s + body;
+  };
+  auto node = [&](const std::string& name, const std::string& children) {
+    std::string s = name + '\0';
+    for (float v : {0.f, 0.f, 0.f, 1.f, 1.f, 1.f, 1.f, 0.f, 0.f, 0.f}) f32(s, v);  // position, scale, quat w x y z
+    return chunk("NODE", s + children);
+  };
+  std::string vrts, tris, bone, keys, anim, mesh;
+  for (std::int32_t v : {0, 0, 0}) i32(vrts, v);  // flags, texture coordinate sets, their size
+  for (float v : {0.f, 0.f, 0.f, 1.f, 0.f, 0.f, 0.f, 1.f, 0.f}) f32(vrts, v);
+  i32(tris, -1);  // no brush
+  for (std::int32_t v : {0, 1, 2}) i32(tris, v);
+  for (std::int32_t v = 0; v < 3; ++v) i32(bone, v), f32(bone, 1.f);
+  i32(keys, 7);  // position, scale and rotation (assimp gives a channel that lacks one a key at tick 0)
+  for (std::int32_t f = 1; f <= 3; ++f) {
+    i32(keys, f);
+    for (float v : {float(f - 1), 0.f, 0.f, 1.f, 1.f, 1.f, 1.f, 0.f, 0.f, 0.f}) f32(keys, v);
+  }
+  i32(anim, 0), i32(anim, 2), f32(anim, 30.f);
+  i32(mesh, -1);
+  mesh += chunk("VRTS", vrts) + chunk("TRIS", tris);
+  std::string version;
+  i32(version, 1);
+  return chunk("BB3D", version + node("root", chunk("ANIM", anim) + chunk("MESH", mesh) +
+                                                  node("bone", chunk("BONE", bone) + chunk("KEYS", keys))));
+}
+}  // namespace
+
+TEST_CASE("assimp_read: a scene that fails assimp's validation is read without it, and says so") {
+  TempDir dir("scene_b3d");
+  const std::string path = dir.file("bone.b3d");
+  std::ofstream(path, std::ios::binary) << b3d_two_frame_bone();
+  Assimp::Importer strict;
+  CHECK(strict.ReadFile(path, kAssimpFlags) == nullptr);  // what assimp alone does with it
+  CHECK(std::string(strict.GetErrorString()).find("is larger than aiAnimation::mDuration") != std::string::npos);
+  Assimp::Importer importer;
+  std::string warning;
+  const aiScene* scene = assimp_read(path, importer, &warning);
+  CHECK(warning.find("assimp's validation failed (Validation failed: aiNodeAnim::mPositionKeys[2]") == 0);
+  const SceneRig rig = assimp_rig(scene, 0, path);
+  CHECK(rig.start == 1);  // the keys' range, not the declared duration
+  CHECK(rig.end == 3);
+  CHECK(rig.ticks_per_second == 30);
+  SceneSampling s;
+  s.fps = 30;
+  s.points = 0;
+  const SceneClip c = sample_scene(rig, s);
+  REQUIRE(c.gt.joints.shape() == Shape({3, 1, 3}));
+  for (index_t t = 0; t < 3; ++t) {
+    CHECK(c.gt.joints[t * 3] == doctest::Approx(double(t)));
+    CHECK(c.seq.frames[std::size_t(t)](1, 0) == doctest::Approx(1.0 + double(t)));  // the vertex at x = 1 rides the bone
+  }
+  s.from = 2.0 / 30;  // frames 2 and 3 of the file
+  const SceneClip cut = sample_scene(rig, s);
+  REQUIRE(cut.gt.joints.dim(0) == 2);
+  CHECK(cut.gt.joints[0] == doctest::Approx(1.0));
+  s.from = 0;
+  expect_error([&] { sample_scene(rig, s); }, {"bone.b3d: the range 0 to 0.1 s is not within the animation's keys"});
 }
 
 TEST_CASE("assimp_rig: bad files are refused with their name") {

@@ -126,7 +126,7 @@ void run_synth(SynthArgs a) {
 struct ImportArgs {
   std::string scene, out, format = "npy", exclude;
   int animation = 0, frames = 0, points = 20000;
-  double fps = 30;
+  double fps = 30, from = -1, to = -1;
   std::uint64_t seed = 0;
   bool list = false;
 };
@@ -134,15 +134,19 @@ struct ImportArgs {
 #if MARIONETTE_HAVE_ASSIMP
 void run_import(const ImportArgs& a) {
   Assimp::Importer importer;
-  const aiScene* scene = assimp_read(a.scene, importer);
+  std::string warning;
+  const aiScene* scene = assimp_read(a.scene, importer, &warning);
+  if (!warning.empty()) std::fprintf(stderr, "import: %s: %s\n", a.scene.c_str(), warning.c_str());
   if (a.list) {
-    const auto names = assimp_animation_names(scene);
-    std::printf("import: %s: %zu animation(s)\n", a.scene.c_str(), names.size());
-    for (std::size_t i = 0; i < names.size(); ++i) {
+    MARIONETTE_CHECK(scene->mAnimations != nullptr || scene->mNumAnimations == 0, a.scene, ": no animation array");
+    std::printf("import: %s: %u animation(s)\n", a.scene.c_str(), scene->mNumAnimations);
+    for (unsigned i = 0; i < scene->mNumAnimations; ++i) {
       const aiAnimation* an = scene->mAnimations[i];
-      const double tps = an->mTicksPerSecond > 0 ? an->mTicksPerSecond : 25.0;
-      std::printf("  %zu  %-24s %.3f s, %u channels\n", i, names[i].empty() ? "(no name)" : names[i].c_str(),
-                  an->mDuration / tps, an->mNumChannels);
+      if (an == nullptr) continue;
+      const auto [lo, hi] = assimp_key_range(an);
+      const double tps = assimp_ticks_per_second(an);
+      std::printf("  %u  %-24s %.3f to %.3f s (%g ticks/s), %u channels\n", i,
+                  an->mName.length ? an->mName.C_Str() : "(no name)", lo / tps, hi / tps, tps, an->mNumChannels);
     }
     return;
   }
@@ -154,6 +158,8 @@ void run_import(const ImportArgs& a) {
   smp.points = a.points;
   smp.seed = a.seed;
   smp.exclude = a.exclude;
+  smp.from = a.from;
+  smp.to = a.to;
   const SceneClip c = sample_scene(rig, smp);
   write_clip_folder(a.out, a.format, c.seq, c.gt,
                     {{"source", a.scene}, {"animation", rig.animation_name}, {"animation_index", a.animation},
@@ -523,6 +529,11 @@ int main(int argc, char** argv) {
   imp->add_option("--fps", ia.fps, "frames per second to sample the animation at")->capture_default_str()
       ->check(CLI::PositiveNumber);
   imp->add_option("--frames", ia.frames, "frames (0: the whole animation at --fps)")->capture_default_str()
+      ->check(CLI::NonNegativeNumber);
+  imp->add_option("--from", ia.from, "start at this time, in seconds on the animation's clock as --list prints it "
+                                     "(default: its first key; for files with several motions on one timeline)")
+      ->check(CLI::NonNegativeNumber);
+  imp->add_option("--to", ia.to, "stop at this time, in seconds (default: the animation's last key)")
       ->check(CLI::NonNegativeNumber);
   imp->add_option("--points", ia.points, "surface points per frame (0: the skinned vertices)")->capture_default_str()
       ->check(CLI::NonNegativeNumber);

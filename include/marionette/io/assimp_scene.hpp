@@ -11,6 +11,9 @@
 // channel names its node, and the first node of that name is taken (assimp's own rule). A file assimp
 // cannot read, one without an animation, or an animation index out of range is a marionette::Error that
 // names the file. A skinned mesh that several nodes instance is read once (its bones pose it, not its node).
+// A file that assimp's own validation rejects is read again without it (assimp_read says why): real files
+// fail it over things marionette checks itself or does not use, and every array, index, time and coordinate
+// used here is checked (below and in validate_rig, sample_scene).
 #pragma once
 #include <assimp/postprocess.h>
 #include <assimp/scene.h>
@@ -18,6 +21,7 @@
 #include <assimp/Importer.hpp>
 #include <limits>
 #include <string>
+#include <tuple>
 #include <unordered_map>
 #include <utility>
 #include <vector>
@@ -26,8 +30,10 @@
 
 namespace marionette {
 
-// How marionette asks assimp to read a file: polygons as triangles, points and lines split off.
-constexpr unsigned kAssimpFlags = aiProcess_Triangulate | aiProcess_SortByPType | aiProcess_ValidateDataStructure;
+// How marionette asks assimp to read a file: polygons as triangles, points and lines split off, the scene
+// validated (assimp_read retries without kAssimpValidate when that alone fails).
+constexpr unsigned kAssimpValidate = aiProcess_ValidateDataStructure;
+constexpr unsigned kAssimpFlags = aiProcess_Triangulate | aiProcess_SortByPType | kAssimpValidate;
 
 namespace assimp_detail {
 
@@ -37,13 +43,22 @@ inline Eigen::Matrix4d matrix(const aiMatrix4x4& m) {
   return M;
 }
 
-inline void add_nodes(const aiNode* node, int parent, SceneRig& rig, std::vector<const aiNode*>& order) {
+// An array of `count` items that an unvalidated scene may leave null.
+inline void check_array(const void* p, unsigned count, const std::string& path, const std::string& what) {
+  MARIONETTE_CHECK(p != nullptr || count == 0, path, ": ", what, " says ", count, " but has none");
+}
+
+inline void add_nodes(const aiNode* node, int parent, SceneRig& rig, std::vector<const aiNode*>& order,
+                      const std::string& path) {
+  MARIONETTE_CHECK(node != nullptr, path, ": a node of the scene graph is missing");
+  check_array(node->mChildren, node->mNumChildren, path, "node '" + std::string(node->mName.C_Str()) + "'s children");
+  check_array(node->mMeshes, node->mNumMeshes, path, "node '" + std::string(node->mName.C_Str()) + "'s meshes");
   const int index = int(order.size());
   order.push_back(node);
   rig.node_names.emplace_back(node->mName.C_Str());
   rig.node_parents.push_back(parent);
   rig.node_rest.push_back(matrix(node->mTransformation));
-  for (unsigned c = 0; c < node->mNumChildren; ++c) add_nodes(node->mChildren[c], index, rig, order);
+  for (unsigned c = 0; c < node->mNumChildren; ++c) add_nodes(node->mChildren[c], index, rig, order, path);
 }
 
 }  // namespace assimp_detail
@@ -51,9 +66,33 @@ inline void add_nodes(const aiNode* node, int parent, SceneRig& rig, std::vector
 // The names of the file's animations, in order (to choose one by index).
 inline std::vector<std::string> assimp_animation_names(const aiScene* scene) {
   std::vector<std::string> names;
-  for (unsigned a = 0; a < scene->mNumAnimations; ++a) names.emplace_back(scene->mAnimations[a]->mName.C_Str());
+  for (unsigned a = 0; a < scene->mNumAnimations && scene->mAnimations; ++a)
+    names.emplace_back(scene->mAnimations[a] ? scene->mAnimations[a]->mName.C_Str() : "");
   return names;
 }
+
+// The animation's time range in ticks: from its first key to its last over all channels (the declared
+// mDuration only when there are no keys: files disagree on whether it counts from 0 or from the first key).
+// Call it on a channel array that assimp_rig has checked, or on a validated scene.
+inline std::pair<double, double> assimp_key_range(const aiAnimation* an) {
+  double lo = std::numeric_limits<double>::infinity(), hi = -lo;
+  auto take = [&](double first, double last) { lo = std::min(lo, first), hi = std::max(hi, last); };
+  for (unsigned c = 0; c < an->mNumChannels; ++c) {
+    const aiNodeAnim* ch = an->mChannels[c];
+    if (ch == nullptr) continue;
+    if (ch->mNumPositionKeys > 0 && ch->mPositionKeys)
+      take(ch->mPositionKeys[0].mTime, ch->mPositionKeys[ch->mNumPositionKeys - 1].mTime);
+    if (ch->mNumRotationKeys > 0 && ch->mRotationKeys)
+      take(ch->mRotationKeys[0].mTime, ch->mRotationKeys[ch->mNumRotationKeys - 1].mTime);
+    if (ch->mNumScalingKeys > 0 && ch->mScalingKeys)
+      take(ch->mScalingKeys[0].mTime, ch->mScalingKeys[ch->mNumScalingKeys - 1].mTime);
+  }
+  if (lo > hi) lo = 0, hi = std::max(0.0, an->mDuration);  // no keys at all: the declared duration
+  return {lo, hi};
+}
+
+// The ticks per second assimp gives, or its default of 25 when the file leaves it unset.
+inline double assimp_ticks_per_second(const aiAnimation* an) { return an->mTicksPerSecond > 0 ? an->mTicksPerSecond : 25.0; }
 
 inline SceneRig assimp_rig(const aiScene* scene, int animation, const std::string& path) {
   using namespace assimp_detail;
@@ -61,7 +100,9 @@ inline SceneRig assimp_rig(const aiScene* scene, int animation, const std::strin
   SceneRig rig;
   rig.source = path;
   std::vector<const aiNode*> order;
-  add_nodes(scene->mRootNode, -1, rig, order);
+  add_nodes(scene->mRootNode, -1, rig, order, path);
+  check_array(scene->mMeshes, scene->mNumMeshes, path, "the scene's mesh count");
+  check_array(scene->mAnimations, scene->mNumAnimations, path, "the scene's animation count");
   std::unordered_map<std::string, int> by_name;
   for (std::size_t i = 0; i < order.size(); ++i) by_name.emplace(rig.node_names[i], int(i));  // first one wins
   rig.channels.resize(order.size());
@@ -74,7 +115,11 @@ inline SceneRig assimp_rig(const aiScene* scene, int animation, const std::strin
       MARIONETTE_CHECK(order[i]->mMeshes[k] < scene->mNumMeshes, path, ": node '", rig.node_names[i],
                        "' names mesh ", order[i]->mMeshes[k], " of ", scene->mNumMeshes);
       const aiMesh* am = scene->mMeshes[order[i]->mMeshes[k]];
-      if (am->mNumBones > 0 && std::exchange(skinned_taken[order[i]->mMeshes[k]], 1)) continue;
+      MARIONETTE_CHECK(am != nullptr, path, ": mesh ", order[i]->mMeshes[k], " is missing");
+      const std::string mesh = "mesh '" + std::string(am->mName.C_Str()) + "'";
+      check_array(am->mVertices, am->mNumVertices, path, mesh + "'s vertex count");
+      check_array(am->mFaces, am->mNumFaces, path, mesh + "'s face count");
+      check_array(am->mBones, am->mNumBones, path, mesh + "'s bone count");      if (am->mNumBones > 0 && std::exchange(skinned_taken[order[i]->mMeshes[k]], 1)) continue;
       SceneMesh m;
       m.name = am->mName.C_Str();
       m.node = int(i);
@@ -88,11 +133,13 @@ inline SceneRig assimp_rig(const aiScene* scene, int animation, const std::strin
       for (unsigned f = 0; f < am->mNumFaces; ++f) {
         const aiFace& face = am->mFaces[f];
         if (face.mNumIndices != 3) continue;
+        check_array(face.mIndices, face.mNumIndices, path, mesh + "'s face " + std::to_string(f));
         m.faces.row(tri++) << int(face.mIndices[0]), int(face.mIndices[1]), int(face.mIndices[2]);
       }
       for (unsigned b = 0; b < am->mNumBones; ++b) {
         const aiBone* ab = am->mBones[b];
-        auto it = by_name.find(ab->mName.C_Str());
+        MARIONETTE_CHECK(ab != nullptr, path, ": bone ", b, " of ", mesh, " is missing");
+        check_array(ab->mWeights, ab->mNumWeights, path, "bone '" + std::string(ab->mName.C_Str()) + "'s weight count");        auto it = by_name.find(ab->mName.C_Str());
         MARIONETTE_CHECK(it != by_name.end(), path, ": bone '", ab->mName.C_Str(), "' of mesh '", m.name,
                          "' names no node of the scene");
         SceneBone bone;
@@ -113,12 +160,16 @@ inline SceneRig assimp_rig(const aiScene* scene, int animation, const std::strin
   MARIONETTE_CHECK(animation >= 0 && unsigned(animation) < scene->mNumAnimations, path, ": animation ", animation,
                    " asked for, the file has ", scene->mNumAnimations, " (0 to ", scene->mNumAnimations - 1, ")");
   const aiAnimation* an = scene->mAnimations[animation];
-  rig.animation_name = an->mName.C_Str();
-  rig.ticks_per_second = an->mTicksPerSecond > 0 ? an->mTicksPerSecond : 25.0;  // assimp's default when unset
-  double lo = std::numeric_limits<double>::infinity(), hi = -lo;
+  MARIONETTE_CHECK(an != nullptr, path, ": animation ", animation, " is missing");
+  check_array(an->mChannels, an->mNumChannels, path, "the animation's channel count");  rig.animation_name = an->mName.C_Str();
+  rig.ticks_per_second = assimp_ticks_per_second(an);
   for (unsigned c = 0; c < an->mNumChannels; ++c) {
     const aiNodeAnim* ch = an->mChannels[c];
-    auto it = by_name.find(ch->mNodeName.C_Str());
+    MARIONETTE_CHECK(ch != nullptr, path, ": animation channel ", c, " is missing");
+    const std::string chan = "animation channel " + std::to_string(c) + "'s ";
+    check_array(ch->mPositionKeys, ch->mNumPositionKeys, path, chan + "position key count");
+    check_array(ch->mRotationKeys, ch->mNumRotationKeys, path, chan + "rotation key count");
+    check_array(ch->mScalingKeys, ch->mNumScalingKeys, path, chan + "scaling key count");    auto it = by_name.find(ch->mNodeName.C_Str());
     MARIONETTE_CHECK(it != by_name.end(), path, ": animation channel ", c, " names node '", ch->mNodeName.C_Str(),
                      "', which the scene does not have");
     SceneChannel& sc = rig.channels[std::size_t(it->second)];
@@ -134,22 +185,26 @@ inline SceneRig assimp_rig(const aiScene* scene, int animation, const std::strin
       const aiVectorKey& key = ch->mScalingKeys[k];
       sc.scaling.push_back({key.mTime, Eigen::Vector3d(key.mValue.x, key.mValue.y, key.mValue.z)});
     }
-    for (const auto* keys : {&sc.position, &sc.scaling})
-      if (!keys->empty()) lo = std::min(lo, keys->front().time), hi = std::max(hi, keys->back().time);
-    if (!sc.rotation.empty()) lo = std::min(lo, sc.rotation.front().time), hi = std::max(hi, sc.rotation.back().time);
   }
-  if (lo > hi) lo = 0, hi = std::max(0.0, an->mDuration);  // no keys at all: the declared duration
-  rig.start = lo;
-  rig.end = hi;
+  std::tie(rig.start, rig.end) = assimp_key_range(an);
   validate_rig(rig);
   return rig;
 }
 
 // Reads `path` with `importer` (which owns the scene: keep it alive while the scene is used); a missing file,
-// one assimp cannot read, or an incomplete scene is an Error naming the file.
-inline const aiScene* assimp_read(const std::string& path, Assimp::Importer& importer) {
+// one assimp cannot read, or an incomplete scene is an Error naming the file. When assimp reads the file but
+// its validation rejects the scene, the file is read again without validation and `warning` (when given) is
+// set to assimp's complaint. Example: Minetest's player model (character.b3d, Debian's minetest-data), whose
+// keys run one tick past the duration that assimp's B3D reader declares; Blender and Minetest read it.
+inline const aiScene* assimp_read(const std::string& path, Assimp::Importer& importer,
+                                  std::string* warning = nullptr) {
   MARIONETTE_CHECK(std::filesystem::is_regular_file(path), path, ": no such file");
   const aiScene* scene = importer.ReadFile(path, kAssimpFlags);
+  if (scene == nullptr && std::string(importer.GetErrorString()).rfind("Validation failed", 0) == 0) {
+    const std::string complaint = importer.GetErrorString();
+    scene = importer.ReadFile(path, kAssimpFlags & ~kAssimpValidate);
+    if (scene != nullptr && warning != nullptr) *warning = "assimp's validation failed (" + complaint + "); read without it";
+  }
   MARIONETTE_CHECK(scene != nullptr, path, ": assimp cannot read it: ", importer.GetErrorString());
   MARIONETTE_CHECK(!(scene->mFlags & AI_SCENE_FLAGS_INCOMPLETE), path, ": assimp read an incomplete scene");
   return scene;

@@ -243,6 +243,8 @@ struct SceneSampling {
   int points = 20000;       // surface samples per frame (spec 1.1's P); 0 = the skinned vertices
   std::uint64_t seed = 0;   // frame t samples with seed + t
   std::string exclude;      // bones left out of the ground truth (scene_joints); their meshes still move
+  double from = -1;         // where to start, in seconds on the animation's clock (ticks / ticks per second);
+  double to = -1;           //   and to stop (the last frame is the last at fps not after it); < 0: the key range's end
 };
 
 struct SceneClip {
@@ -250,8 +252,9 @@ struct SceneClip {
   GroundTruth gt;
 };
 
-// Samples the animation at t_i = start + i / fps seconds: surface points of the skinned meshes and the
-// bone pivots, both in the file's coordinates.
+// Samples the animation at t_i = from + i / fps seconds (from: the first key unless given): surface points of
+// the skinned meshes and the bone pivots, both in the file's coordinates. A range outside the keys is an error
+// (many game files keep several motions on one timeline, and from/to cut one out).
 inline SceneClip sample_scene(const SceneRig& rig, const SceneSampling& s) {
   const std::string& who = rig.source;
   MARIONETTE_CHECK(s.fps > 0 && std::isfinite(s.fps), who, ": frames per second must be positive, not ", s.fps);
@@ -260,8 +263,13 @@ inline SceneClip sample_scene(const SceneRig& rig, const SceneSampling& s) {
   MARIONETTE_CHECK(!joints.nodes.empty(), who, s.exclude.empty() ? ": no mesh is skinned to a bone, so there are no "
                                                                    "joints to evaluate against (marionette needs a rigged character)"
                                                                  : ": every bone matches the excluded pattern '" + s.exclude + "'");
-  const double seconds = (rig.end - rig.start) / rig.ticks_per_second;
-  const int T = s.frames > 0 ? s.frames : int(std::floor(seconds * s.fps + 1e-9)) + 1;
+  const double tps = rig.ticks_per_second, first = rig.start / tps, last = rig.end / tps;
+  const double from = s.from >= 0 ? s.from : first, to = s.to >= 0 ? s.to : last;
+  const double slack = 1e-9 * std::max(1.0, std::abs(last));
+  MARIONETTE_CHECK(std::isfinite(from) && std::isfinite(to) && from >= first - slack && to <= last + slack &&
+                       to >= from, who, ": the range ", from, " to ", to, " s is not within the animation's keys (",
+                   first, " to ", last, " s)");
+  const int T = s.frames > 0 ? s.frames : int(std::floor((to - from) * s.fps + 1e-9)) + 1;
   SceneClip c;
   c.seq.frame_time = 1.0 / s.fps;
   c.seq.source = who;
@@ -270,7 +278,7 @@ inline SceneClip sample_scene(const SceneRig& rig, const SceneSampling& s) {
   const index_t J = index_t(joints.nodes.size());
   c.gt.joints = Tensor<float>({index_t(T), J, 3});
   for (int t = 0; t < T; ++t) {
-    const std::vector<Eigen::Matrix4d> G = pose_nodes(rig, rig.start + t / s.fps * rig.ticks_per_second);
+    const std::vector<Eigen::Matrix4d> G = pose_nodes(rig, (from + t / s.fps) * tps);
     Mesh m = skinned_mesh(rig, G);
     MARIONETTE_CHECK(m.vertices.rows() > 0, who, ": the scene has no vertices");
     if (s.points > 0) {
