@@ -348,11 +348,9 @@ TEST_CASE("assimp_read: a scene that fails assimp's validation is read without i
   Assimp::Importer strict;
   CHECK(strict.ReadFile(path, kAssimpFlags) == nullptr);  // what assimp alone does with it
   CHECK(std::string(strict.GetErrorString()).find("is larger than aiAnimation::mDuration") != std::string::npos);
-  Assimp::Importer importer;
-  std::string warning;
-  const aiScene* scene = assimp_read(path, importer, &warning);
-  CHECK(warning.find("assimp's validation failed (Validation failed: aiNodeAnim::mPositionKeys[2]") == 0);
-  const SceneRig rig = assimp_rig(scene, 0, path);
+  const AssimpFile file = assimp_read(path);
+  CHECK(file.warning.find("assimp's validation failed (Validation failed: aiNodeAnim::mPositionKeys[2]") == 0);
+  const SceneRig rig = assimp_rig(file.scene, 0, path);
   CHECK(rig.start == 1);  // the keys' range, not the declared duration
   CHECK(rig.end == 3);
   CHECK(rig.ticks_per_second == 30);
@@ -389,5 +387,13 @@ TEST_CASE("assimp_rig: bad files are refused with their name") {
   if (fs::exists(x)) expect_error([&] { assimp_rig(x, 3); }, {"animation 3 asked for, the file has 1"});
   const std::string a = "/usr/share/assimp/models/X/anim_test.x";
   if (fs::exists(a)) expect_error([&] { assimp_rig(a); }, {"bone 'joint3' of mesh 'pCylinder1' names no node"});
+  // A file that fails assimp's validation and has no animation: read again by a fresh importer (assimp's
+  // OpenGEX reader crashed on a second read by the same one), then refused by marionette's own checks.
+  const std::string gex = "/usr/share/assimp/models/OpenGEX/camera.ogex";
+  if (fs::exists(gex)) {
+    CHECK(assimp_read(gex).warning.find("aiScene::mLights[1] has no corresponding node") != std::string::npos);
+    expect_error([&] { assimp_rig(gex); }, {"camera.ogex: the file has no animation"});
+  }
+  if (fs::exists(x)) CHECK(assimp_read(x).warning.empty());  // a file that passes the validation
 }
 #endif

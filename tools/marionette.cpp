@@ -133,10 +133,9 @@ struct ImportArgs {
 
 #if MARIONETTE_HAVE_ASSIMP
 void run_import(const ImportArgs& a) {
-  Assimp::Importer importer;
-  std::string warning;
-  const aiScene* scene = assimp_read(a.scene, importer, &warning);
-  if (!warning.empty()) std::fprintf(stderr, "import: %s: %s\n", a.scene.c_str(), warning.c_str());
+  const AssimpFile file = assimp_read(a.scene);
+  const aiScene* scene = file.scene;
+  if (!file.warning.empty()) std::fprintf(stderr, "import: %s: %s\n", a.scene.c_str(), file.warning.c_str());
   if (a.list) {
     MARIONETTE_CHECK(scene->mAnimations != nullptr || scene->mNumAnimations == 0, a.scene, ": no animation array");
     std::printf("import: %s: %u animation(s)\n", a.scene.c_str(), scene->mNumAnimations);

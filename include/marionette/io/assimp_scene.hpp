@@ -20,6 +20,7 @@
 
 #include <assimp/Importer.hpp>
 #include <limits>
+#include <memory>
 #include <string>
 #include <tuple>
 #include <unordered_map>
@@ -191,28 +192,38 @@ inline SceneRig assimp_rig(const aiScene* scene, int animation, const std::strin
   return rig;
 }
 
-// Reads `path` with `importer` (which owns the scene: keep it alive while the scene is used); a missing file,
-// one assimp cannot read, or an incomplete scene is an Error naming the file. When assimp reads the file but
-// its validation rejects the scene, the file is read again without validation and `warning` (when given) is
-// set to assimp's complaint. Example: Minetest's player model (character.b3d, Debian's minetest-data), whose
-// keys run one tick past the duration that assimp's B3D reader declares; Blender and Minetest read it.
-inline const aiScene* assimp_read(const std::string& path, Assimp::Importer& importer,
-                                  std::string* warning = nullptr) {
+// A file as assimp read it: the importer owns the scene (keep it alive while the scene is used).
+struct AssimpFile {
+  std::unique_ptr<Assimp::Importer> importer;
+  const aiScene* scene = nullptr;
+  std::string warning;  // set when the scene was read without assimp's validation, to assimp's complaint
+};
+
+// Reads `path`; a missing file, one assimp cannot read, or an incomplete scene is an Error naming the file.
+// When assimp reads the file but its validation rejects the scene, the file is read again, by a fresh
+// importer (some of assimp's readers, OpenGEX's, keep state and crash on a second read) and without the
+// validation, and `warning` quotes the complaint. Example: Minetest's player model (character.b3d, Debian's
+// minetest-data), whose keys run one tick past the duration that assimp's B3D reader declares; Blender and
+// Minetest read it.
+inline AssimpFile assimp_read(const std::string& path) {
   MARIONETTE_CHECK(std::filesystem::is_regular_file(path), path, ": no such file");
-  const aiScene* scene = importer.ReadFile(path, kAssimpFlags);
-  if (scene == nullptr && std::string(importer.GetErrorString()).rfind("Validation failed", 0) == 0) {
-    const std::string complaint = importer.GetErrorString();
-    scene = importer.ReadFile(path, kAssimpFlags & ~kAssimpValidate);
-    if (scene != nullptr && warning != nullptr) *warning = "assimp's validation failed (" + complaint + "); read without it";
+  AssimpFile f;
+  f.importer = std::make_unique<Assimp::Importer>();
+  f.scene = f.importer->ReadFile(path, kAssimpFlags);
+  if (f.scene == nullptr && std::string(f.importer->GetErrorString()).rfind("Validation failed", 0) == 0) {
+    const std::string complaint = f.importer->GetErrorString();
+    f.importer = std::make_unique<Assimp::Importer>();
+    f.scene = f.importer->ReadFile(path, kAssimpFlags & ~kAssimpValidate);
+    if (f.scene != nullptr) f.warning = "assimp's validation failed (" + complaint + "); read without it";
   }
-  MARIONETTE_CHECK(scene != nullptr, path, ": assimp cannot read it: ", importer.GetErrorString());
-  MARIONETTE_CHECK(!(scene->mFlags & AI_SCENE_FLAGS_INCOMPLETE), path, ": assimp read an incomplete scene");
-  return scene;
+  MARIONETTE_CHECK(f.scene != nullptr, path, ": assimp cannot read it: ", f.importer->GetErrorString());
+  MARIONETTE_CHECK(!(f.scene->mFlags & AI_SCENE_FLAGS_INCOMPLETE), path, ": assimp read an incomplete scene");
+  return f;
 }
 
 inline SceneRig assimp_rig(const std::string& path, int animation = 0) {
-  Assimp::Importer importer;
-  return assimp_rig(assimp_read(path, importer), animation, path);
+  const AssimpFile f = assimp_read(path);
+  return assimp_rig(f.scene, animation, path);
 }
 
 }  // namespace marionette
