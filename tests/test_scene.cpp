@@ -172,7 +172,8 @@ TEST_CASE("sample_scene: frames over the key range at fps, the bone pivots, surf
   for (index_t t = 0; t < 8; ++t)
     for (int k = 0; k < 6; ++k) CHECK(cut.gt.joints[t * 6 + k] == c.gt.joints[(t + 5) * 6 + k]);
   s.to = 2.5;
-  expect_error([&] { sample_scene(r, s); }, {"toy: the range 0.5 to 2.5 s is not within the animation's keys (0 to 2 s)"});
+  expect_error([&] { sample_scene(r, s); },
+               {"toy: the range 0.5 to 2.5 s is not within the animation's keys (0 to 2 s)"});
   s.from = 1.5, s.to = 1;
   expect_error([&] { sample_scene(r, s); }, {"the range 1.5 to 1 s"});
   s.from = s.to = -1;
@@ -304,9 +305,10 @@ TEST_CASE("assimp_rig: a real character (BCN_Epileptic.X of assimp-testmodels) a
 
 namespace {
 // A minimal Blitz3D (.b3d) file: a root node with a triangle, and a child bone that weighs all three vertices
-// and keys its position at frames 1, 2, 3 (x = 0, 1, 2; rotation and scale the identity) under an ANIM chunk of 2 frames at 30 fps. B3D keys
-// count from 1, so assimp's reader declares a duration of 2 ticks with keys up to 3, and its validation
-// rejects the scene, as it does Minetest's player model (character.b3d, Debian's minetest-data).
+// and keys its position at frames 1, 2, 3 (x = 0, 1, 2; rotation and scale the identity) under an ANIM chunk
+// of 2 frames at 30 fps. B3D keys count from 1, so assimp's reader declares a duration of 2 ticks with keys up
+// to 3, and its validation rejects the scene, as it does Minetest's player model (character.b3d, Debian's
+// minetest-data).
 std::string b3d_two_frame_bone() {
   auto i32 = [](std::string& s, std::int32_t v) { s.append(reinterpret_cast<const char*>(&v), 4); };
   auto f32 = [](std::string& s, float v) { s.append(reinterpret_cast<const char*>(&v), 4); };
@@ -361,7 +363,8 @@ TEST_CASE("assimp_read: a scene that fails assimp's validation is read without i
   REQUIRE(c.gt.joints.shape() == Shape({3, 1, 3}));
   for (index_t t = 0; t < 3; ++t) {
     CHECK(c.gt.joints[t * 3] == doctest::Approx(double(t)));
-    CHECK(c.seq.frames[std::size_t(t)](1, 0) == doctest::Approx(1.0 + double(t)));  // the vertex at x = 1 rides the bone
+    // The vertex at x = 1 rides the bone.
+    CHECK(c.seq.frames[std::size_t(t)](1, 0) == doctest::Approx(1.0 + double(t)));
   }
   s.from = 2.0 / 30;  // frames 2 and 3 of the file
   const SceneClip cut = sample_scene(rig, s);

@@ -74,11 +74,11 @@ inline std::vector<std::string> assimp_animation_names(const aiScene* scene) {
 
 // The animation's time range in ticks: from its first key to its last over all channels (the declared
 // mDuration only when there are no keys: files disagree on whether it counts from 0 or from the first key).
-// Call it on a channel array that assimp_rig has checked, or on a validated scene.
+// Missing arrays of an unvalidated scene count as no keys.
 inline std::pair<double, double> assimp_key_range(const aiAnimation* an) {
   double lo = std::numeric_limits<double>::infinity(), hi = -lo;
   auto take = [&](double first, double last) { lo = std::min(lo, first), hi = std::max(hi, last); };
-  for (unsigned c = 0; c < an->mNumChannels; ++c) {
+  for (unsigned c = 0; c < an->mNumChannels && an->mChannels; ++c) {
     const aiNodeAnim* ch = an->mChannels[c];
     if (ch == nullptr) continue;
     if (ch->mNumPositionKeys > 0 && ch->mPositionKeys)
@@ -93,7 +93,9 @@ inline std::pair<double, double> assimp_key_range(const aiAnimation* an) {
 }
 
 // The ticks per second assimp gives, or its default of 25 when the file leaves it unset.
-inline double assimp_ticks_per_second(const aiAnimation* an) { return an->mTicksPerSecond > 0 ? an->mTicksPerSecond : 25.0; }
+inline double assimp_ticks_per_second(const aiAnimation* an) {
+  return an->mTicksPerSecond > 0 ? an->mTicksPerSecond : 25.0;
+}
 
 inline SceneRig assimp_rig(const aiScene* scene, int animation, const std::string& path) {
   using namespace assimp_detail;
@@ -120,7 +122,8 @@ inline SceneRig assimp_rig(const aiScene* scene, int animation, const std::strin
       const std::string mesh = "mesh '" + std::string(am->mName.C_Str()) + "'";
       check_array(am->mVertices, am->mNumVertices, path, mesh + "'s vertex count");
       check_array(am->mFaces, am->mNumFaces, path, mesh + "'s face count");
-      check_array(am->mBones, am->mNumBones, path, mesh + "'s bone count");      if (am->mNumBones > 0 && std::exchange(skinned_taken[order[i]->mMeshes[k]], 1)) continue;
+      check_array(am->mBones, am->mNumBones, path, mesh + "'s bone count");
+      if (am->mNumBones > 0 && std::exchange(skinned_taken[order[i]->mMeshes[k]], 1)) continue;
       SceneMesh m;
       m.name = am->mName.C_Str();
       m.node = int(i);
@@ -140,7 +143,8 @@ inline SceneRig assimp_rig(const aiScene* scene, int animation, const std::strin
       for (unsigned b = 0; b < am->mNumBones; ++b) {
         const aiBone* ab = am->mBones[b];
         MARIONETTE_CHECK(ab != nullptr, path, ": bone ", b, " of ", mesh, " is missing");
-        check_array(ab->mWeights, ab->mNumWeights, path, "bone '" + std::string(ab->mName.C_Str()) + "'s weight count");        auto it = by_name.find(ab->mName.C_Str());
+        check_array(ab->mWeights, ab->mNumWeights, path, "bone '" + std::string(ab->mName.C_Str()) + "'s weight count");
+        auto it = by_name.find(ab->mName.C_Str());
         MARIONETTE_CHECK(it != by_name.end(), path, ": bone '", ab->mName.C_Str(), "' of mesh '", m.name,
                          "' names no node of the scene");
         SceneBone bone;
@@ -162,7 +166,8 @@ inline SceneRig assimp_rig(const aiScene* scene, int animation, const std::strin
                    " asked for, the file has ", scene->mNumAnimations, " (0 to ", scene->mNumAnimations - 1, ")");
   const aiAnimation* an = scene->mAnimations[animation];
   MARIONETTE_CHECK(an != nullptr, path, ": animation ", animation, " is missing");
-  check_array(an->mChannels, an->mNumChannels, path, "the animation's channel count");  rig.animation_name = an->mName.C_Str();
+  check_array(an->mChannels, an->mNumChannels, path, "the animation's channel count");
+  rig.animation_name = an->mName.C_Str();
   rig.ticks_per_second = assimp_ticks_per_second(an);
   for (unsigned c = 0; c < an->mNumChannels; ++c) {
     const aiNodeAnim* ch = an->mChannels[c];
@@ -170,7 +175,8 @@ inline SceneRig assimp_rig(const aiScene* scene, int animation, const std::strin
     const std::string chan = "animation channel " + std::to_string(c) + "'s ";
     check_array(ch->mPositionKeys, ch->mNumPositionKeys, path, chan + "position key count");
     check_array(ch->mRotationKeys, ch->mNumRotationKeys, path, chan + "rotation key count");
-    check_array(ch->mScalingKeys, ch->mNumScalingKeys, path, chan + "scaling key count");    auto it = by_name.find(ch->mNodeName.C_Str());
+    check_array(ch->mScalingKeys, ch->mNumScalingKeys, path, chan + "scaling key count");
+    auto it = by_name.find(ch->mNodeName.C_Str());
     MARIONETTE_CHECK(it != by_name.end(), path, ": animation channel ", c, " names node '", ch->mNodeName.C_Str(),
                      "', which the scene does not have");
     SceneChannel& sc = rig.channels[std::size_t(it->second)];
