@@ -137,7 +137,7 @@ void run_import(const ImportArgs& a) {
   const aiScene* scene = file.scene;
   if (!file.warning.empty()) std::fprintf(stderr, "import: %s: %s\n", a.scene.c_str(), file.warning.c_str());
   if (a.list) {
-    MARIONETTE_CHECK(scene->mAnimations != nullptr || scene->mNumAnimations == 0, a.scene, ": no animation array");
+    assimp_detail::check_array(scene->mAnimations, scene->mNumAnimations, a.scene, "the scene's animation count");
     std::printf("import: %s: %u animation(s)\n", a.scene.c_str(), scene->mNumAnimations);
     for (unsigned i = 0; i < scene->mNumAnimations; ++i) {
       const aiAnimation* an = scene->mAnimations[i];

@@ -44,16 +44,18 @@ inline Eigen::Matrix4d matrix(const aiMatrix4x4& m) {
   return M;
 }
 
-// An array of `count` items that an unvalidated scene may leave null.
-inline void check_array(const void* p, unsigned count, const std::string& path, const std::string& what) {
-  MARIONETTE_CHECK(p != nullptr || count == 0, path, ": ", what, " says ", count, " but has none");
+// An array of `count` items that an unvalidated scene may leave null; `what` names it (pieces of the message,
+// joined only when the check fails: it runs once per face).
+template <class... What>
+inline void check_array(const void* p, unsigned count, const std::string& path, const What&... what) {
+  MARIONETTE_CHECK(p != nullptr || count == 0, path, ": ", what..., " says ", count, " but has none");
 }
 
 inline void add_nodes(const aiNode* node, int parent, SceneRig& rig, std::vector<const aiNode*>& order,
                       const std::string& path) {
   MARIONETTE_CHECK(node != nullptr, path, ": a node of the scene graph is missing");
-  check_array(node->mChildren, node->mNumChildren, path, "node '" + std::string(node->mName.C_Str()) + "'s children");
-  check_array(node->mMeshes, node->mNumMeshes, path, "node '" + std::string(node->mName.C_Str()) + "'s meshes");
+  check_array(node->mChildren, node->mNumChildren, path, "node '", node->mName.C_Str(), "'s children");
+  check_array(node->mMeshes, node->mNumMeshes, path, "node '", node->mName.C_Str(), "'s meshes");
   const int index = int(order.size());
   order.push_back(node);
   rig.node_names.emplace_back(node->mName.C_Str());
@@ -64,29 +66,20 @@ inline void add_nodes(const aiNode* node, int parent, SceneRig& rig, std::vector
 
 }  // namespace assimp_detail
 
-// The names of the file's animations, in order (to choose one by index).
-inline std::vector<std::string> assimp_animation_names(const aiScene* scene) {
-  std::vector<std::string> names;
-  for (unsigned a = 0; a < scene->mNumAnimations && scene->mAnimations; ++a)
-    names.emplace_back(scene->mAnimations[a] ? scene->mAnimations[a]->mName.C_Str() : "");
-  return names;
-}
-
 // The animation's time range in ticks: from its first key to its last over all channels (the declared
 // mDuration only when there are no keys: files disagree on whether it counts from 0 or from the first key).
 // Missing arrays of an unvalidated scene count as no keys.
 inline std::pair<double, double> assimp_key_range(const aiAnimation* an) {
   double lo = std::numeric_limits<double>::infinity(), hi = -lo;
-  auto take = [&](double first, double last) { lo = std::min(lo, first), hi = std::max(hi, last); };
+  auto take = [&](unsigned n, const auto* keys) {
+    if (n > 0 && keys) lo = std::min(lo, keys[0].mTime), hi = std::max(hi, keys[n - 1].mTime);
+  };
   for (unsigned c = 0; c < an->mNumChannels && an->mChannels; ++c) {
     const aiNodeAnim* ch = an->mChannels[c];
     if (ch == nullptr) continue;
-    if (ch->mNumPositionKeys > 0 && ch->mPositionKeys)
-      take(ch->mPositionKeys[0].mTime, ch->mPositionKeys[ch->mNumPositionKeys - 1].mTime);
-    if (ch->mNumRotationKeys > 0 && ch->mRotationKeys)
-      take(ch->mRotationKeys[0].mTime, ch->mRotationKeys[ch->mNumRotationKeys - 1].mTime);
-    if (ch->mNumScalingKeys > 0 && ch->mScalingKeys)
-      take(ch->mScalingKeys[0].mTime, ch->mScalingKeys[ch->mNumScalingKeys - 1].mTime);
+    take(ch->mNumPositionKeys, ch->mPositionKeys);
+    take(ch->mNumRotationKeys, ch->mRotationKeys);
+    take(ch->mNumScalingKeys, ch->mScalingKeys);
   }
   if (lo > hi) lo = 0, hi = std::max(0.0, an->mDuration);  // no keys at all: the declared duration
   return {lo, hi};
@@ -120,9 +113,9 @@ inline SceneRig assimp_rig(const aiScene* scene, int animation, const std::strin
       const aiMesh* am = scene->mMeshes[order[i]->mMeshes[k]];
       MARIONETTE_CHECK(am != nullptr, path, ": mesh ", order[i]->mMeshes[k], " is missing");
       const std::string mesh = "mesh '" + std::string(am->mName.C_Str()) + "'";
-      check_array(am->mVertices, am->mNumVertices, path, mesh + "'s vertex count");
-      check_array(am->mFaces, am->mNumFaces, path, mesh + "'s face count");
-      check_array(am->mBones, am->mNumBones, path, mesh + "'s bone count");
+      check_array(am->mVertices, am->mNumVertices, path, mesh, "'s vertex count");
+      check_array(am->mFaces, am->mNumFaces, path, mesh, "'s face count");
+      check_array(am->mBones, am->mNumBones, path, mesh, "'s bone count");
       if (am->mNumBones > 0 && std::exchange(skinned_taken[order[i]->mMeshes[k]], 1)) continue;
       SceneMesh m;
       m.name = am->mName.C_Str();
@@ -137,13 +130,13 @@ inline SceneRig assimp_rig(const aiScene* scene, int animation, const std::strin
       for (unsigned f = 0; f < am->mNumFaces; ++f) {
         const aiFace& face = am->mFaces[f];
         if (face.mNumIndices != 3) continue;
-        check_array(face.mIndices, face.mNumIndices, path, mesh + "'s face " + std::to_string(f));
+        check_array(face.mIndices, face.mNumIndices, path, mesh, "'s face ", f);
         m.faces.row(tri++) << int(face.mIndices[0]), int(face.mIndices[1]), int(face.mIndices[2]);
       }
       for (unsigned b = 0; b < am->mNumBones; ++b) {
         const aiBone* ab = am->mBones[b];
         MARIONETTE_CHECK(ab != nullptr, path, ": bone ", b, " of ", mesh, " is missing");
-        check_array(ab->mWeights, ab->mNumWeights, path, "bone '" + std::string(ab->mName.C_Str()) + "'s weight count");
+        check_array(ab->mWeights, ab->mNumWeights, path, "bone '", ab->mName.C_Str(), "'s weight count");
         auto it = by_name.find(ab->mName.C_Str());
         MARIONETTE_CHECK(it != by_name.end(), path, ": bone '", ab->mName.C_Str(), "' of mesh '", m.name,
                          "' names no node of the scene");
@@ -172,10 +165,9 @@ inline SceneRig assimp_rig(const aiScene* scene, int animation, const std::strin
   for (unsigned c = 0; c < an->mNumChannels; ++c) {
     const aiNodeAnim* ch = an->mChannels[c];
     MARIONETTE_CHECK(ch != nullptr, path, ": animation channel ", c, " is missing");
-    const std::string chan = "animation channel " + std::to_string(c) + "'s ";
-    check_array(ch->mPositionKeys, ch->mNumPositionKeys, path, chan + "position key count");
-    check_array(ch->mRotationKeys, ch->mNumRotationKeys, path, chan + "rotation key count");
-    check_array(ch->mScalingKeys, ch->mNumScalingKeys, path, chan + "scaling key count");
+    check_array(ch->mPositionKeys, ch->mNumPositionKeys, path, "animation channel ", c, "'s position key count");
+    check_array(ch->mRotationKeys, ch->mNumRotationKeys, path, "animation channel ", c, "'s rotation key count");
+    check_array(ch->mScalingKeys, ch->mNumScalingKeys, path, "animation channel ", c, "'s scaling key count");
     auto it = by_name.find(ch->mNodeName.C_Str());
     MARIONETTE_CHECK(it != by_name.end(), path, ": animation channel ", c, " names node '", ch->mNodeName.C_Str(),
                      "', which the scene does not have");
